@@ -1,0 +1,87 @@
+"""Argument checks for the public boundary: each failure is a ValueError naming the argument.
+
+Shape and dtype checks work on tracers too (shapes are static). Value checks (NaN, ranges) run only
+on concrete arrays; inside jit the documented NaN rules apply instead.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def check_array(
+    name: str,
+    x,
+    *,
+    shape: Sequence[int | None] | None = None,
+    ndim: int | None = None,
+    kind: str = "float",
+    finite: bool = False,
+) -> None:
+    """Checks rank, shape (None matches any size), dtype kind ('float' or 'int') and finiteness.
+
+    Args:
+      name: the argument's name, used in the message.
+      x: the array.
+      shape: the expected shape; None entries are free. Implies ndim.
+      ndim: the expected rank when shape is not given.
+      kind: "float" (any floating dtype) or "int" (any integer dtype).
+      finite: if True and x is concrete, every entry must be finite.
+    """
+    if not hasattr(x, "shape") or not hasattr(x, "dtype"):
+        raise ValueError(f"{name}: expected an array, got {type(x).__name__}")
+    if shape is not None:
+        ndim = len(shape)
+    if ndim is not None and x.ndim != ndim:
+        want = "(" + ", ".join("?" if s is None else str(s) for s in shape) + ")" if shape is not None else f"rank {ndim}"
+        raise ValueError(f"{name}: expected shape {want} (rank {ndim}), got shape {tuple(x.shape)}")
+    if shape is not None:
+        for axis, (want, got) in enumerate(zip(shape, x.shape)):
+            if want is not None and want != got:
+                pretty = "(" + ", ".join("?" if s is None else str(s) for s in shape) + ")"
+                raise ValueError(
+                    f"{name}: expected shape {pretty}, got {tuple(x.shape)} (axis {axis}: {got} != {want})"
+                )
+    if kind == "float" and not jnp.issubdtype(x.dtype, jnp.floating):
+        raise ValueError(f"{name}: expected a floating dtype, got {x.dtype}")
+    if kind == "int" and not jnp.issubdtype(x.dtype, jnp.integer):
+        raise ValueError(f"{name}: expected an integer dtype, got {x.dtype}")
+    if finite and is_concrete(x):
+        bad = ~np.isfinite(np.asarray(x))
+        if bad.any():
+            first = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise ValueError(f"{name}: contains {int(bad.sum())} non-finite value(s) (NaN/inf), first at index {first}")
+
+
+def check_int(name: str, v, *, minimum: int) -> None:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < minimum:
+        raise ValueError(f"{name}: expected an int >= {minimum}, got {v!r}")
+
+
+def check_threshold(name: str, v) -> None:
+    """A selection threshold: a finite number >= 0 (checked when concrete)."""
+    if isinstance(v, jax.core.Tracer):
+        return
+    arr = np.asarray(v)
+    if arr.ndim != 0 or not np.issubdtype(arr.dtype, np.number):
+        raise ValueError(f"{name}: expected a scalar number, got {v!r}")
+    if not np.isfinite(arr) or arr < 0:
+        raise ValueError(f"{name}: expected a finite number >= 0, got {float(arr)!r}")
+
+
+def check_dims(name: str, dims: Sequence[int], size: int) -> tuple[int, ...]:
+    """Normalises possibly negative dimension indices into [0, size)."""
+    out = []
+    for d in dims:
+        if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or not -size <= d < size:
+            raise ValueError(f"{name}: expected indices in [-{size}, {size}), got {tuple(dims)!r}")
+        out.append(int(d) % size)
+    return tuple(out)

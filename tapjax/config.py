@@ -1,0 +1,203 @@
+"""Frozen, hashable configs of the models and the sampler.
+
+Every config validates itself on construction, so a bad value fails where it is written, with a
+message that names the field. Configs are hashable and are passed to jitted functions as static
+arguments.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal
+
+DType = Literal["float32", "bfloat16", "float16"]
+
+
+def _check(cond: bool, cls: str, field: str, want: str, got) -> None:
+    if not cond:
+        raise ValueError(f"{cls}.{field}: expected {want}, got {got!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class VAEConfig:
+    """Action-VAE: a post-norm transformer with U-Net long skips over one action chunk (H, A).
+
+    Defaults are the authors' configuration (App. B of the paper, and their public code).
+    """
+
+    horizon: int = 10  # H: steps per chunk
+    action_dim: int = 7  # A: dims per step
+    latent_dim: int = 24  # D
+    width: int = 256
+    mlp_dim: int = 256
+    num_heads: int = 4
+    num_layers: int = 7  # odd: (L - 1) / 2 down, 1 middle, (L - 1) / 2 up
+    dropout: float = 0.1
+    logvar_clamp: float = 10.0  # log-variance clamped to [-c, c]
+    kl_weight: float = 1e-6
+    huber_delta: float = 1.0
+
+    def __post_init__(self):
+        n = type(self).__name__
+        for f in ("horizon", "action_dim", "latent_dim", "width", "mlp_dim", "num_heads", "num_layers"):
+            v = getattr(self, f)
+            _check(isinstance(v, int) and v >= 1, n, f, "a positive int", v)
+        _check(self.num_layers % 2 == 1, n, "num_layers", "an odd number (down, middle, up)", self.num_layers)
+        _check(self.width % self.num_heads == 0, n, "width", f"a multiple of num_heads={self.num_heads}", self.width)
+        _check(0.0 <= self.dropout < 1.0, n, "dropout", "a rate in [0, 1)", self.dropout)
+        _check(self.logvar_clamp > 0, n, "logvar_clamp", "> 0", self.logvar_clamp)
+        _check(self.kl_weight >= 0, n, "kl_weight", ">= 0", self.kl_weight)
+        _check(self.huber_delta > 0, n, "huber_delta", "> 0", self.huber_delta)
+
+
+@dataclasses.dataclass(frozen=True)
+class StateBackboneConfig:
+    """Small transformer over state tokens: each observation group and each instruction word is a token.
+
+    The flat observation vector (O,) is cut into consecutive groups of `obs_token_sizes` (e.g. the
+    proprioception, then each object's pose, then the articulation states); O = sum(obs_token_sizes).
+    """
+
+    obs_token_sizes: tuple[int, ...] = (16, 7, 7, 7, 4)
+    vocab_size: int = 256
+    max_instruction_len: int = 16
+    width: int = 256
+    mlp_dim: int = 512
+    num_heads: int = 4
+    num_layers: int = 4
+    pad_id: int = 0
+    dtype: DType = "float32"
+
+    @property
+    def obs_dim(self) -> int:
+        return sum(self.obs_token_sizes)
+
+    def __post_init__(self):
+        n = type(self).__name__
+        _check(
+            len(self.obs_token_sizes) >= 1 and all(isinstance(s, int) and s >= 1 for s in self.obs_token_sizes),
+            n, "obs_token_sizes", "a non-empty tuple of positive ints", self.obs_token_sizes,
+        )
+        for f in ("vocab_size", "max_instruction_len", "width", "mlp_dim", "num_heads", "num_layers"):
+            v = getattr(self, f)
+            _check(isinstance(v, int) and v >= 1, n, f, "a positive int", v)
+        _check(self.width % self.num_heads == 0, n, "width", f"a multiple of num_heads={self.num_heads}", self.width)
+        _check(0 <= self.pad_id < self.vocab_size, n, "pad_id", f"in [0, vocab_size={self.vocab_size})", self.pad_id)
+
+
+@dataclasses.dataclass(frozen=True)
+class QwenBackboneConfig:
+    """A transformer shaped like Qwen2.5-0.5B (RMSNorm, RoPE, grouped-query attention, SwiGLU).
+
+    Used with random weights for latency work. The observation stands in for the image: it is
+    projected and added to `num_obs_tokens` learned tokens (576 + a 24-word instruction is about
+    the 600 tokens VLA-Adapter feeds its Qwen backbone).
+    """
+
+    obs_dim: int = 39
+    num_obs_tokens: int = 576
+    vocab_size: int = 151_936
+    max_instruction_len: int = 24
+    width: int = 896
+    mlp_dim: int = 4864
+    num_heads: int = 14
+    num_kv_heads: int = 2
+    num_layers: int = 24
+    rope_theta: float = 1_000_000.0
+    pad_id: int = 0
+    dtype: DType = "float32"
+
+    def __post_init__(self):
+        n = type(self).__name__
+        for f in ("obs_dim", "num_obs_tokens", "vocab_size", "max_instruction_len", "width", "mlp_dim",
+                  "num_heads", "num_kv_heads", "num_layers"):
+            v = getattr(self, f)
+            _check(isinstance(v, int) and v >= 1, n, f, "a positive int", v)
+        _check(self.width % self.num_heads == 0, n, "width", f"a multiple of num_heads={self.num_heads}", self.width)
+        _check((self.width // self.num_heads) % 2 == 0, n, "width", "an even head size (RoPE)", self.width)
+        _check(self.num_heads % self.num_kv_heads == 0, n, "num_kv_heads",
+               f"a divisor of num_heads={self.num_heads}", self.num_kv_heads)
+        _check(0 <= self.pad_id < self.vocab_size, n, "pad_id", f"in [0, vocab_size={self.vocab_size})", self.pad_id)
+
+
+BackboneConfig = StateBackboneConfig | QwenBackboneConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class VerifierConfig:
+    """Verifier = backbone (read once per observation) + light action head (run per candidate)."""
+
+    horizon: int = 10
+    action_dim: int = 7
+    backbone: StateBackboneConfig | QwenBackboneConfig = StateBackboneConfig()
+    head_width: int = 256
+    head_mlp_dim: int = 512
+    head_heads: int = 4
+    head_layers: int = 2
+    num_queries: int = 4
+
+    @property
+    def obs_dim(self) -> int:
+        return self.backbone.obs_dim
+
+    @property
+    def max_instruction_len(self) -> int:
+        return self.backbone.max_instruction_len
+
+    def __post_init__(self):
+        n = type(self).__name__
+        for f in ("horizon", "action_dim", "head_width", "head_mlp_dim", "head_heads", "head_layers", "num_queries"):
+            v = getattr(self, f)
+            _check(isinstance(v, int) and v >= 1, n, f, "a positive int", v)
+        _check(isinstance(self.backbone, (StateBackboneConfig, QwenBackboneConfig)), n, "backbone",
+               "a StateBackboneConfig or QwenBackboneConfig", type(self.backbone).__name__)
+        _check(self.head_width % self.head_heads == 0, n, "head_width",
+               f"a multiple of head_heads={self.head_heads}", self.head_width)
+
+
+Strategy = Literal["posterior", "gaussian", "policy"]
+Rule = Literal["threshold", "greedy", "softmax"]
+Scoring = Literal["shared", "per_candidate"]
+
+
+@dataclasses.dataclass(frozen=True)
+class SamplerConfig:
+    """Static settings of one `sample_and_select` call.
+
+    The candidate pool is the N policy chunks followed by M more (K = N + M), drawn by `strategy`:
+    "posterior" (Action-VAE mixture posterior, the paper's method), "gaussian" (RoboMonkey's diagonal
+    Gaussian fit to the N chunks) or "policy" (M more policy draws). M = 0 verifies the N policy
+    chunks alone.
+    """
+
+    num_policy: int = 4  # N
+    num_samples: int = 20  # M
+    strategy: Strategy = "posterior"
+    threshold: float = 0.08
+    rule: Rule = "threshold"
+    temperature: float = 0.05  # softmax rule only
+    scoring: Scoring = "shared"
+    gripper_dims: tuple[int, ...] = ()
+    gaussian_std_floor: float = 1e-3
+
+    @property
+    def num_candidates(self) -> int:
+        return self.num_policy + self.num_samples
+
+    def __post_init__(self):
+        n = type(self).__name__
+        _check(isinstance(self.num_policy, int) and self.num_policy >= 1, n, "num_policy", "an int >= 1 (N)", self.num_policy)
+        _check(isinstance(self.num_samples, int) and self.num_samples >= 0, n, "num_samples", "an int >= 0 (M)",
+               self.num_samples)
+        _check(self.strategy in ("posterior", "gaussian", "policy"), n, "strategy",
+               "'posterior', 'gaussian' or 'policy'", self.strategy)
+        _check(self.rule in ("threshold", "greedy", "softmax"), n, "rule", "'threshold', 'greedy' or 'softmax'", self.rule)
+        _check(self.scoring in ("shared", "per_candidate"), n, "scoring", "'shared' or 'per_candidate'", self.scoring)
+        _check(isinstance(self.threshold, (int, float)) and math.isfinite(self.threshold) and self.threshold >= 0,
+               n, "threshold", "a finite number >= 0", self.threshold)
+        _check(self.temperature > 0 and math.isfinite(self.temperature), n, "temperature", "a finite number > 0",
+               self.temperature)
+        _check(all(isinstance(d, int) for d in self.gripper_dims), n, "gripper_dims", "a tuple of ints",
+               self.gripper_dims)
+        _check(self.gaussian_std_floor > 0, n, "gaussian_std_floor", "> 0", self.gaussian_std_floor)
