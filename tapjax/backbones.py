@@ -1,0 +1,103 @@
+"""Verifier backbones: read (observation, instruction tokens) once, return feature tokens.
+
+One interface: `backbone(obs, tokens) -> (features, mask)` with
+  obs: (B, O) float, tokens: (B, L) int (pad_id = padding)
+  features: (B, T, width), mask: (B, T) bool (True = a real token).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from tapjax.config import QwenBackboneConfig, StateBackboneConfig
+from tapjax.nn import PreNormBlock, QwenBlock
+
+
+class StateTokenBackbone(nnx.Module):
+    """Each observation group (proprioception, an object's pose, ...) and each instruction word is a token.
+
+    Group g of size s_g is zero-padded to max(s) and mapped by its own linear layer to the width, so
+    tokens carry their identity; words get an embedding plus a learned position.
+    """
+
+    def __init__(self, config: StateBackboneConfig, rngs: nnx.Rngs):
+        c = config
+        self.config = c
+        g, smax, d = len(c.obs_token_sizes), max(c.obs_token_sizes), c.width
+        self.dtype = jnp.dtype(c.dtype)
+        init = nnx.initializers.lecun_normal()
+        self.obs_kernel = nnx.Param(init(rngs.params(), (g, smax, d)))  # per-group linear maps
+        self.obs_bias = nnx.Param(jnp.zeros((g, d)))
+        self.embed = nnx.Embed(c.vocab_size, d, rngs=rngs)
+        self.word_pos = nnx.Param(nnx.initializers.normal(0.02)(rngs.params(), (c.max_instruction_len, d)))
+        self.blocks = nnx.List(
+            [PreNormBlock(d, c.mlp_dim, c.num_heads, dtype=self.dtype, rngs=rngs) for _ in range(c.num_layers)]
+        )
+        self.norm = nnx.LayerNorm(d, dtype=self.dtype, rngs=rngs)
+
+    @property
+    def width(self) -> int:
+        return self.config.width
+
+    def __call__(self, obs: jax.Array, tokens: jax.Array) -> tuple[jax.Array, jax.Array]:
+        c = self.config
+        smax = max(c.obs_token_sizes)
+        groups, start = [], 0
+        for s in c.obs_token_sizes:
+            groups.append(jnp.pad(obs[..., start : start + s], [(0, 0)] * (obs.ndim - 1) + [(0, smax - s)]))
+            start += s
+        groups = jnp.stack(groups, axis=-2)  # (B, G, smax)
+        obs_tok = jnp.einsum("...gs,gsd->...gd", groups, self.obs_kernel[...]) + self.obs_bias[...]
+        words = self.embed(tokens) + self.word_pos[...][: tokens.shape[-1]]
+        x = jnp.concatenate([obs_tok, words], axis=-2).astype(self.dtype)
+        mask = jnp.concatenate(
+            [jnp.ones(obs_tok.shape[:-1], bool), tokens != c.pad_id], axis=-1
+        )  # (B, G + L)
+        for blk in self.blocks:
+            x = blk(x, mask)
+        return self.norm(x), mask
+
+
+class QwenShapedBackbone(nnx.Module):
+    """Qwen2.5-0.5B-shaped transformer (24 layers, width 896, 14 query / 2 key-value heads, SwiGLU 4864).
+
+    The observation is projected and added to `num_obs_tokens` learned tokens (the stand-in for
+    image patches), followed by the instruction's word embeddings; RoPE positions over all tokens.
+    """
+
+    def __init__(self, config: QwenBackboneConfig, rngs: nnx.Rngs):
+        c = config
+        self.config = c
+        d = c.width
+        self.dtype = jnp.dtype(c.dtype)
+        self.obs_in = nnx.Linear(c.obs_dim, d, dtype=self.dtype, rngs=rngs)
+        self.obs_tokens = nnx.Param(nnx.initializers.normal(0.02)(rngs.params(), (c.num_obs_tokens, d)))
+        self.embed = nnx.Embed(c.vocab_size, d, dtype=self.dtype, rngs=rngs)
+        self.blocks = nnx.List(
+            [QwenBlock(d, c.mlp_dim, c.num_heads, c.num_kv_heads, c.rope_theta, dtype=self.dtype, rngs=rngs)
+             for _ in range(c.num_layers)]
+        )
+        self.norm = nnx.RMSNorm(d, epsilon=1e-6, dtype=self.dtype, rngs=rngs)
+
+    @property
+    def width(self) -> int:
+        return self.config.width
+
+    def __call__(self, obs: jax.Array, tokens: jax.Array) -> tuple[jax.Array, jax.Array]:
+        c = self.config
+        vis = self.obs_tokens[...].astype(self.dtype) + self.obs_in(obs)[..., None, :]  # (B, P, d)
+        x = jnp.concatenate([vis, self.embed(tokens)], axis=-2)
+        mask = jnp.concatenate([jnp.ones(vis.shape[:-1], bool), tokens != c.pad_id], axis=-1)
+        for blk in self.blocks:
+            x = blk(x, mask)
+        return self.norm(x), mask
+
+
+def make_backbone(config: StateBackboneConfig | QwenBackboneConfig, rngs: nnx.Rngs) -> nnx.Module:
+    if isinstance(config, StateBackboneConfig):
+        return StateTokenBackbone(config, rngs)
+    if isinstance(config, QwenBackboneConfig):
+        return QwenShapedBackbone(config, rngs)
+    raise ValueError(f"backbone: unknown config type {type(config).__name__}")

@@ -1,0 +1,61 @@
+"""`Model`: an NNX module crossed into plain JAX once, as (static graph definition, parameter arrays).
+
+A `Model` is a pytree whose leaves are the parameters; the graph definition and the config travel in
+the tree structure (static), so a `Model` can be passed straight into `jax.jit`, `jax.grad` or
+`jax.tree.map`, and a second call with the same shapes does not retrace.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Callable
+
+import jax
+from flax import nnx, struct
+
+
+@struct.dataclass
+class Model:
+    graphdef: nnx.GraphDef = struct.field(pytree_node=False)
+    params: nnx.State
+    config: Any = struct.field(pytree_node=False)
+
+    @classmethod
+    def from_module(cls, module: nnx.Module, config) -> "Model":
+        graphdef, params = nnx.split(module)
+        return cls(graphdef=graphdef, params=params, config=config)
+
+    def module(self, params: nnx.State | None = None) -> nnx.Module:
+        """The NNX module with these (or the given) parameters."""
+        return nnx.merge(self.graphdef, self.params if params is None else params)
+
+    def replace_params(self, params: nnx.State) -> "Model":
+        return self.replace(params=params)
+
+
+@functools.lru_cache(maxsize=32)
+def _expected_shapes(init: Callable, config) -> Any:
+    abstract = jax.eval_shape(lambda: nnx.split(init(config, nnx.Rngs(0)))[1])
+    return jax.tree.map(lambda x: (tuple(x.shape), str(x.dtype)), abstract)
+
+
+def check_model(name: str, model, init: Callable, config_type: type) -> None:
+    """Raises ValueError if `model` is not a Model of `config_type` whose params fit its config."""
+    if not isinstance(model, Model):
+        raise ValueError(f"{name}: expected a tapjax.Model, got {type(model).__name__}")
+    if not isinstance(model.config, config_type):
+        raise ValueError(f"{name}: expected a model with a {config_type.__name__}, got {type(model.config).__name__}")
+    want = _expected_shapes(init, model.config)
+    got = jax.tree.map(lambda x: (tuple(x.shape), str(x.dtype)), model.params)
+    want_flat = dict(jax.tree_util.tree_flatten_with_path(want, is_leaf=lambda x: isinstance(x, tuple))[0])
+    got_flat = dict(jax.tree_util.tree_flatten_with_path(got, is_leaf=lambda x: isinstance(x, tuple))[0])
+    if want_flat.keys() != got_flat.keys():
+        missing = sorted(jax.tree_util.keystr(k) for k in want_flat.keys() - got_flat.keys())[:3]
+        extra = sorted(jax.tree_util.keystr(k) for k in got_flat.keys() - want_flat.keys())[:3]
+        raise ValueError(f"{name}: params do not match its config: missing {missing}, unexpected {extra}")
+    for k, w in want_flat.items():
+        if got_flat[k][0] != w[0]:
+            raise ValueError(
+                f"{name}: params do not match its config {model.config}: {jax.tree_util.keystr(k)} has shape "
+                f"{got_flat[k][0]}, the config needs {w[0]}"
+            )

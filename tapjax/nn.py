@@ -1,0 +1,159 @@
+"""Shared building blocks: attention, feed-forward layers and the transformer stacks built from them.
+
+All modules are Flax NNX. Dropout takes an explicit PRNG key at call time (`key=None` means
+deterministic), so that every jitted function stays a pure function of (params, inputs, key).
+Shapes: B = any leading batch axes (flattened internally), S = tokens, d = width.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+
+def _split(key, n):
+    return [None] * n if key is None else list(jax.random.split(key, n))
+
+
+def rope(x: jax.Array, positions: jax.Array, theta: float) -> jax.Array:
+    """Rotary position embedding (rotate-half form). x: (..., S, heads, dh); positions: (S,)."""
+    dh = x.shape[-1]
+    freqs = theta ** (-jnp.arange(0, dh // 2, dtype=jnp.float32) * 2.0 / dh)  # (dh/2,)
+    angles = positions.astype(jnp.float32)[:, None] * freqs[None, :]  # (S, dh/2)
+    cos = jnp.cos(angles)[:, None, :].astype(x.dtype)  # (S, 1, dh/2)
+    sin = jnp.sin(angles)[:, None, :].astype(x.dtype)
+    x1, x2 = x[..., : dh // 2], x[..., dh // 2 :]
+    return jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], axis=-1)
+
+
+class Attention(nnx.Module):
+    """Multi-head self-attention with optional grouped-query heads and RoPE.
+
+    x: (..., S, d), key_mask: (..., S) bool (True = attend) or None -> (..., S, d).
+    """
+
+    def __init__(self, width: int, num_heads: int, *, num_kv_heads: int | None = None, use_bias: bool = True,
+                 rope_theta: float | None = None, dtype=jnp.float32, rngs: nnx.Rngs):
+        self.num_heads = num_heads
+        self.num_kv_heads = num_kv_heads or num_heads
+        self.head_dim = width // num_heads
+        self.rope_theta = rope_theta
+        kv = self.num_kv_heads * self.head_dim
+        self.q = nnx.Linear(width, width, use_bias=use_bias, dtype=dtype, rngs=rngs)
+        self.k = nnx.Linear(width, kv, use_bias=use_bias, dtype=dtype, rngs=rngs)
+        self.v = nnx.Linear(width, kv, use_bias=use_bias, dtype=dtype, rngs=rngs)
+        self.o = nnx.Linear(width, width, use_bias=False if rope_theta else True, dtype=dtype, rngs=rngs)
+
+    def __call__(self, x: jax.Array, key_mask: jax.Array | None = None) -> jax.Array:
+        lead, (s, d) = x.shape[:-2], x.shape[-2:]
+        x2 = x.reshape((-1, s, d))
+        q = self.q(x2).reshape(x2.shape[0], s, self.num_heads, self.head_dim)
+        k = self.k(x2).reshape(x2.shape[0], s, self.num_kv_heads, self.head_dim)
+        v = self.v(x2).reshape(x2.shape[0], s, self.num_kv_heads, self.head_dim)
+        if self.rope_theta is not None:
+            pos = jnp.arange(s)
+            q, k = rope(q, pos, self.rope_theta), rope(k, pos, self.rope_theta)
+        mask = None
+        if key_mask is not None:
+            mask = key_mask.reshape((-1, 1, 1, s))  # (B, heads, S_q, S_k) by broadcasting
+        out = jax.nn.dot_product_attention(q, k, v, mask=mask)
+        return self.o(out.reshape(x2.shape[0], s, d)).reshape(lead + (s, d))
+
+
+class MLP(nnx.Module):
+    """Linear -> GELU -> Linear."""
+
+    def __init__(self, width: int, hidden: int, *, dtype=jnp.float32, rngs: nnx.Rngs):
+        self.fc1 = nnx.Linear(width, hidden, dtype=dtype, rngs=rngs)
+        self.fc2 = nnx.Linear(hidden, width, dtype=dtype, rngs=rngs)
+
+    def __call__(self, x):
+        return self.fc2(jax.nn.gelu(self.fc1(x)))
+
+
+class SwiGLU(nnx.Module):
+    """Qwen-style gated feed-forward: down(silu(gate(x)) * up(x))."""
+
+    def __init__(self, width: int, hidden: int, *, dtype=jnp.float32, rngs: nnx.Rngs):
+        self.gate = nnx.Linear(width, hidden, use_bias=False, dtype=dtype, rngs=rngs)
+        self.up = nnx.Linear(width, hidden, use_bias=False, dtype=dtype, rngs=rngs)
+        self.down = nnx.Linear(hidden, width, use_bias=False, dtype=dtype, rngs=rngs)
+
+    def __call__(self, x):
+        return self.down(jax.nn.silu(self.gate(x)) * self.up(x))
+
+
+class PostNormBlock(nnx.Module):
+    """x = LN(x + Drop(Attn(x))); x = LN(x + Drop(MLP(x))) (the original transformer, as in ACT)."""
+
+    def __init__(self, width: int, mlp_dim: int, num_heads: int, dropout: float, *, rngs: nnx.Rngs):
+        self.attn = Attention(width, num_heads, rngs=rngs)
+        self.mlp = MLP(width, mlp_dim, rngs=rngs)
+        self.norm1 = nnx.LayerNorm(width, rngs=rngs)
+        self.norm2 = nnx.LayerNorm(width, rngs=rngs)
+        self.drop = nnx.Dropout(dropout)
+
+    def __call__(self, x, key=None):
+        k1, k2 = _split(key, 2)
+        x = self.norm1(x + self.drop(self.attn(x), deterministic=k1 is None, rngs=k1))
+        return self.norm2(x + self.drop(self.mlp(x), deterministic=k2 is None, rngs=k2))
+
+
+class PreNormBlock(nnx.Module):
+    """x = x + Attn(LN(x)); x = x + MLP(LN(x))."""
+
+    def __init__(self, width: int, mlp_dim: int, num_heads: int, *, dtype=jnp.float32, rngs: nnx.Rngs):
+        self.norm1 = nnx.LayerNorm(width, dtype=dtype, rngs=rngs)
+        self.attn = Attention(width, num_heads, dtype=dtype, rngs=rngs)
+        self.norm2 = nnx.LayerNorm(width, dtype=dtype, rngs=rngs)
+        self.mlp = MLP(width, mlp_dim, dtype=dtype, rngs=rngs)
+
+    def __call__(self, x, key_mask=None):
+        x = x + self.attn(self.norm1(x), key_mask)
+        return x + self.mlp(self.norm2(x))
+
+
+class QwenBlock(nnx.Module):
+    """Qwen2-style decoder layer: RMSNorm, grouped-query attention with RoPE, SwiGLU."""
+
+    def __init__(self, width: int, mlp_dim: int, num_heads: int, num_kv_heads: int, rope_theta: float, *,
+                 dtype=jnp.float32, rngs: nnx.Rngs):
+        self.norm1 = nnx.RMSNorm(width, epsilon=1e-6, dtype=dtype, rngs=rngs)
+        self.attn = Attention(width, num_heads, num_kv_heads=num_kv_heads, rope_theta=rope_theta, dtype=dtype,
+                              rngs=rngs)
+        self.norm2 = nnx.RMSNorm(width, epsilon=1e-6, dtype=dtype, rngs=rngs)
+        self.mlp = SwiGLU(width, mlp_dim, dtype=dtype, rngs=rngs)
+
+    def __call__(self, x, key_mask=None):
+        x = x + self.attn(self.norm1(x), key_mask)
+        return x + self.mlp(self.norm2(x))
+
+
+class SkipTransformer(nnx.Module):
+    """Post-norm transformer with U-Net long skips: (L-1)/2 down, 1 middle, (L-1)/2 up blocks.
+
+    Before each up block the activation is concatenated with the output of the matching down block
+    (innermost first) and fused back to width d by a linear layer 2d -> d.
+    x: (..., S, d) -> (..., S, d).
+    """
+
+    def __init__(self, width: int, mlp_dim: int, num_heads: int, num_layers: int, dropout: float, *,
+                 rngs: nnx.Rngs):
+        half = (num_layers - 1) // 2
+        block = lambda: PostNormBlock(width, mlp_dim, num_heads, dropout, rngs=rngs)  # noqa: E731
+        self.down = nnx.List([block() for _ in range(half)])
+        self.middle = block()
+        self.up = nnx.List([block() for _ in range(half)])
+        self.fuse = nnx.List([nnx.Linear(2 * width, width, rngs=rngs) for _ in range(half)])
+
+    def __call__(self, x, key=None):
+        keys = _split(key, 2 * len(self.down) + 1)
+        skips = []
+        for blk in self.down:
+            x = blk(x, keys.pop())
+            skips.append(x)
+        x = self.middle(x, keys.pop())
+        for blk, fuse in zip(self.up, self.fuse):
+            x = blk(fuse(jnp.concatenate([x, skips.pop()], axis=-1)), keys.pop())
+        return x

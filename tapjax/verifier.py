@@ -1,0 +1,198 @@
+"""Verifier: predicts a candidate chunk's change in task progress, V(s, l, a) -> scalar.
+
+A backbone reads (observation, instruction) once and returns feature tokens; a light action head
+scores candidates: learnable query tokens plus the chunk as H tokens (linear A -> d) pass through a
+few pre-norm residual blocks whose attention runs over [queries, action tokens, backbone tokens];
+the H per-step outputs are projected to scalars and averaged.
+
+Two scoring modes compute the same scores:
+  "shared":        backbone once per observation; each head block projects the backbone tokens to
+                   keys/values once and all K candidates attend to them (the paper's design).
+  "per_candidate": the observation is really tiled K times and the backbone re-run for each
+                   candidate (the cost profile of RoboMonkey's verifier).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from tapjax import _checks
+from tapjax.backbones import make_backbone
+from tapjax.config import VerifierConfig
+from tapjax.model import Model, check_model
+from tapjax.nn import MLP
+
+
+class HeadBlock(nnx.Module):
+    """Candidate tokens x attend to themselves and to the shared memory tokens, then an MLP.
+
+    x: (B, K, S, d); mem: (B, T, d); mem_mask: (B, T) -> (B, K, S, d).
+    Keys/values of the memory are computed once per observation, not per candidate.
+    """
+
+    def __init__(self, width: int, mlp_dim: int, num_heads: int, rngs: nnx.Rngs):
+        self.num_heads = num_heads
+        self.norm1 = nnx.LayerNorm(width, rngs=rngs)
+        self.q = nnx.Linear(width, width, rngs=rngs)
+        self.k = nnx.Linear(width, width, rngs=rngs)
+        self.v = nnx.Linear(width, width, rngs=rngs)
+        self.o = nnx.Linear(width, width, rngs=rngs)
+        self.norm2 = nnx.LayerNorm(width, rngs=rngs)
+        self.mlp = MLP(width, mlp_dim, rngs=rngs)
+
+    def __call__(self, x, mem, mem_mask):
+        b, k, s, d = x.shape
+        nh, dh = self.num_heads, d // self.num_heads
+        h = self.norm1(x)
+        q = self.q(h).reshape(b, k, s, nh, dh) * dh**-0.5
+        ks = self.k(h).reshape(b, k, s, nh, dh)
+        vs = self.v(h).reshape(b, k, s, nh, dh)
+        km = self.k(mem).reshape(b, -1, nh, dh)  # once per observation
+        vm = self.v(mem).reshape(b, -1, nh, dh)
+        logits_self = jnp.einsum("bksnh,bkjnh->bknsj", q, ks)
+        logits_mem = jnp.einsum("bksnh,btnh->bknst", q, km)
+        neg = jnp.finfo(logits_mem.dtype).min
+        logits_mem = jnp.where(mem_mask[:, None, None, None, :], logits_mem, neg)
+        w = jax.nn.softmax(jnp.concatenate([logits_self, logits_mem], axis=-1), axis=-1)
+        out = jnp.einsum("bknsj,bkjnh->bksnh", w[..., :s], vs) + jnp.einsum("bknst,btnh->bksnh", w[..., s:], vm)
+        x = x + self.o(out.reshape(b, k, s, d))
+        return x + self.mlp(self.norm2(x))
+
+
+class ActionHead(nnx.Module):
+    """features (B, T, d_b), mask (B, T), candidates (B, K, H, A) -> scores (B, K)."""
+
+    def __init__(self, config: VerifierConfig, backbone_width: int, rngs: nnx.Rngs):
+        c = config
+        d = c.head_width
+        init = nnx.initializers.normal(0.02)
+        self.mem_in = nnx.Linear(backbone_width, d, rngs=rngs)
+        self.mem_norm = nnx.LayerNorm(d, rngs=rngs)
+        self.action_in = nnx.Linear(c.action_dim, d, rngs=rngs)
+        self.action_pos = nnx.Param(init(rngs.params(), (c.horizon, d)))
+        self.queries = nnx.Param(init(rngs.params(), (c.num_queries, d)))
+        self.blocks = nnx.List([HeadBlock(d, c.head_mlp_dim, c.head_heads, rngs) for _ in range(c.head_layers)])
+        self.out_norm = nnx.LayerNorm(d, rngs=rngs)
+        self.out = nnx.Linear(d, 1, rngs=rngs)
+
+    def __call__(self, features, mask, candidates):
+        b, k = candidates.shape[:2]
+        mem = self.mem_norm(self.mem_in(features.astype(jnp.float32)))
+        acts = self.action_in(candidates.astype(jnp.float32)) + self.action_pos[...]  # (B, K, H, d)
+        nq = self.queries.shape[0]
+        q = jnp.broadcast_to(self.queries[...], (b, k) + self.queries.shape)
+        x = jnp.concatenate([q, acts], axis=-2)
+        for blk in self.blocks:
+            x = blk(x, mem, mask)
+        per_step = self.out(self.out_norm(x[:, :, nq:, :]))[..., 0]  # (B, K, H)
+        return jnp.mean(per_step, axis=-1)
+
+
+class Verifier(nnx.Module):
+    def __init__(self, config: VerifierConfig, rngs: nnx.Rngs):
+        self.config = config
+        self.backbone = make_backbone(config.backbone, rngs)
+        self.head = ActionHead(config, self.backbone.width, rngs)
+
+    def features(self, obs, tokens):
+        """obs (B, O), tokens (B, L) -> features (B, T, d_b), mask (B, T)."""
+        return self.backbone(obs, tokens)
+
+    def score_features(self, features, mask, candidates):
+        """Scores candidates (B, K, H, A) against precomputed backbone features -> (B, K)."""
+        return self.head(features, mask, candidates)
+
+    def __call__(self, obs, tokens, candidates, mode: str = "shared"):
+        """obs (B, O), tokens (B, L), candidates (B, K, H, A) -> scores (B, K)."""
+        if mode == "shared":
+            features, mask = self.features(obs, tokens)
+            return self.score_features(features, mask, candidates)
+        if mode == "per_candidate":
+            b, k = candidates.shape[:2]
+            features, mask = self.features(jnp.repeat(obs, k, axis=0), jnp.repeat(tokens, k, axis=0))
+            flat = candidates.reshape((b * k, 1) + candidates.shape[2:])
+            return self.score_features(features, mask, flat).reshape(b, k)
+        raise ValueError(f"mode: expected 'shared' or 'per_candidate', got {mode!r}")
+
+
+def init(config: VerifierConfig, rngs: nnx.Rngs | jax.Array | int = 0) -> Verifier:
+    if not isinstance(rngs, nnx.Rngs):
+        rngs = nnx.Rngs(rngs)
+    return Verifier(config, rngs)
+
+
+def init_model(config: VerifierConfig, key: jax.Array | int = 0) -> Model:
+    """A freshly initialised verifier as a `Model`."""
+    return Model.from_module(init(config, key), config)
+
+
+def check(name: str, model: Model) -> None:
+    check_model(name, model, init, VerifierConfig)
+
+
+def check_inputs(config: VerifierConfig, obs, tokens, batch: int | None = None) -> None:
+    """obs (B, O) float and finite, tokens (B, L) int with L <= max_instruction_len."""
+    _checks.check_array("obs", obs, shape=(batch, config.obs_dim), finite=True)
+    b = obs.shape[0]
+    _checks.check_array("tokens", tokens, shape=(b, None), kind="int")
+    if tokens.shape[1] > config.max_instruction_len:
+        raise ValueError(
+            f"tokens: expected at most max_instruction_len={config.max_instruction_len} tokens, got {tokens.shape[1]}"
+        )
+    if _checks.is_concrete(tokens) and tokens.size:
+        lo, hi = int(jnp.min(tokens)), int(jnp.max(tokens))
+        if lo < 0 or hi >= config.backbone.vocab_size:
+            raise ValueError(f"tokens: ids must lie in [0, {config.backbone.vocab_size}), got range [{lo}, {hi}]")
+
+
+def score(model: Model, obs: jax.Array, tokens: jax.Array, candidates: jax.Array, mode: str = "shared") -> jax.Array:
+    """Predicted progress change of each candidate.
+
+    Args:
+      model: a verifier `Model`.
+      obs: (B, O) observations.
+      tokens: (B, L) instruction token ids.
+      candidates: (B, K, H, A) chunks.
+      mode: "shared" or "per_candidate" (same scores, different cost).
+    Returns:
+      (B, K) scores.
+    """
+    c = model.config
+    check_inputs(c, obs, tokens)
+    _checks.check_array("candidates", candidates, shape=(obs.shape[0], None, c.horizon, c.action_dim))
+    if mode not in ("shared", "per_candidate"):
+        raise ValueError(f"mode: expected 'shared' or 'per_candidate', got {mode!r}")
+    return _score(model, obs, tokens, candidates, mode)
+
+
+@functools.partial(jax.jit, static_argnames="mode")
+def _score(model: Model, obs, tokens, candidates, mode):
+    return model.module()(obs, tokens, candidates, mode)
+
+
+class ProgressBatch(NamedTuple):
+    """One verifier training batch: obs (B, O), tokens (B, L), actions (B, H, A), target (B,)."""
+
+    obs: jax.Array
+    tokens: jax.Array
+    actions: jax.Array
+    target: jax.Array
+
+
+def make_loss(graphdef: nnx.GraphDef) -> Callable:
+    """Returns `loss(params, batch: ProgressBatch, key) -> (L1 loss, per-sample predictions)`.
+
+    The verifier has no dropout, so `key` is unused; it is kept for a uniform trainer signature.
+    """
+
+    def loss(params, batch: ProgressBatch, key=None):
+        del key
+        pred = nnx.merge(graphdef, params)(batch.obs, batch.tokens, batch.actions[:, None])[:, 0]
+        return jnp.mean(jnp.abs(pred - batch.target)), pred
+
+    return loss
