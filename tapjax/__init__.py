@@ -1,0 +1,59 @@
+"""tapjax: TapSampling (inference-time sampling with a task-progress verifier) in JAX.
+
+The public API, flat:
+  models     ActionVAE (`tapjax.vae`), Verifier (`tapjax.verifier`), `Model`, `TapModels`
+  sampling   mixture_posterior_sample, gaussian_sample, sample_policy
+  selection  select
+  inference  sample_and_select, make_sample_and_select
+  data       progress_samples, ood_variants
+  metrics    mmd
+"""
+
+from tapjax import backbones, vae, verifier
+from tapjax.config import (
+    QwenBackboneConfig,
+    SamplerConfig,
+    StateBackboneConfig,
+    VAEConfig,
+    VerifierConfig,
+)
+from tapjax.inference import SampleSelectOutput, TapModels, make_sample_and_select, sample_and_select
+from tapjax.metrics import mmd
+from tapjax.model import Model
+from tapjax.progress import OODChunks, ProgressSamples, ood_variants, progress_samples
+from tapjax.sampling import PolicyFn, gaussian_sample, mixture_posterior_sample, sample_policy
+from tapjax.selection import Selection, select
+from tapjax.training import TrainState, ema_update, init_train_state, make_update
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Model",
+    "OODChunks",
+    "PolicyFn",
+    "ProgressSamples",
+    "QwenBackboneConfig",
+    "SampleSelectOutput",
+    "SamplerConfig",
+    "Selection",
+    "StateBackboneConfig",
+    "TapModels",
+    "TrainState",
+    "VAEConfig",
+    "VerifierConfig",
+    "backbones",
+    "ema_update",
+    "gaussian_sample",
+    "init_train_state",
+    "make_sample_and_select",
+    "make_update",
+    "mixture_posterior_sample",
+    "mmd",
+    "ood_variants",
+    "progress_samples",
+    "sample_and_select",
+    "sample_policy",
+    "select",
+    "vae",
+    "verifier",
+]
