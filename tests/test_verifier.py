@@ -1,0 +1,85 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import TINY_QWEN, TINY_VERIFIER
+from flax import nnx
+
+import tapjax
+from tapjax import verifier
+
+QWEN_VERIFIER = tapjax.VerifierConfig(backbone=TINY_QWEN, head_width=32, head_mlp_dim=64, head_heads=2, head_layers=1,
+                                      num_queries=2)
+
+
+@pytest.mark.parametrize("cfg", [TINY_VERIFIER, QWEN_VERIFIER], ids=["state", "qwen"])
+def test_shared_and_per_candidate_scoring_agree(cfg, batch):
+    obs, tokens, chunks = batch
+    model = verifier.init_model(cfg, 0)
+    cands = jnp.concatenate([chunks, -chunks], axis=1)  # K = 8
+    shared = verifier.score(model, obs, tokens, cands, mode="shared")
+    per = verifier.score(model, obs, tokens, cands, mode="per_candidate")
+    assert shared.shape == (3, 8)
+    np.testing.assert_allclose(shared, per, rtol=1e-4, atol=1e-5)
+    assert float(jnp.std(shared)) > 0  # scores depend on the candidate
+
+
+def test_per_candidate_really_reruns_the_backbone(batch):
+    """With K = 16 candidates, per_candidate must cost at least ~K backbone passes (no silent hoisting)."""
+    obs, tokens, chunks = batch
+    model = verifier.init_model(TINY_VERIFIER, 0)
+    cands = jnp.tile(chunks, (1, 4, 1, 1))
+    flops = lambda f: jax.jit(f).lower(model, obs, tokens, cands).compile().cost_analysis()["flops"]  # noqa: E731
+    shared = flops(lambda m, o, t, c: verifier.score(m, o, t, c, "shared"))
+    per = flops(lambda m, o, t, c: verifier.score(m, o, t, c, "per_candidate"))
+    backbone = jax.jit(lambda m, o, t: m.module().features(o, t)).lower(model, obs, tokens).compile()
+    backbone_flops = backbone.cost_analysis()["flops"]
+    assert per - shared >= 0.9 * 15 * backbone_flops
+
+
+def test_padding_tokens_do_not_change_scores(batch):
+    obs, tokens, chunks = batch
+    model = verifier.init_model(TINY_VERIFIER, 0)
+    short = jnp.array([[1, 2, 3, 0], [4, 5, 0, 0], [6, 7, 8, 9]], jnp.int32)
+    obs2, tokens2 = obs[:2], tokens[:2]  # the third row has no padding to drop
+    a = verifier.score(model, obs2, tokens2, chunks[:2])
+    b = verifier.score(model, obs2, short[:2], chunks[:2])
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_qwen_shaped_default_has_about_half_a_billion_parameters():
+    shapes = nnx.eval_shape(lambda: tapjax.backbones.QwenShapedBackbone(tapjax.QwenBackboneConfig(), nnx.Rngs(0)))
+    n = sum(x.size for x in jax.tree.leaves(nnx.state(shapes)))
+    assert 0.47e9 < n < 0.52e9, n  # Qwen2.5-0.5B: 494M
+    cfg = tapjax.QwenBackboneConfig()
+    assert (cfg.num_layers, cfg.width, cfg.num_heads, cfg.num_kv_heads) == (24, 896, 14, 2)
+    assert 580 <= cfg.num_obs_tokens + cfg.max_instruction_len <= 620
+
+
+def test_l1_loss_hand_checked(batch):
+    obs, tokens, chunks = batch
+    model = verifier.init_model(TINY_VERIFIER, 0)
+    pred = verifier.score(model, obs, tokens, chunks[:, :1])[:, 0]
+    target = pred + jnp.array([1.0, -2.0, 0.0])
+    loss, out = jax.jit(verifier.make_loss(model.graphdef))(model.params, verifier.ProgressBatch(obs, tokens, chunks[:, 0], target))
+    np.testing.assert_allclose(out, pred, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(loss, 1.0, rtol=1e-5)  # (1 + 2 + 0) / 3
+
+
+def test_bad_verifier_inputs_are_named(batch):
+    obs, tokens, chunks = batch
+    model = verifier.init_model(TINY_VERIFIER, 0)
+    with pytest.raises(ValueError, match=r"obs: expected shape \(\?, 10\)"):
+        verifier.score(model, obs[:, :9], tokens, chunks)
+    with pytest.raises(ValueError, match="tokens: expected an integer dtype"):
+        verifier.score(model, obs, tokens.astype(jnp.float32), chunks)
+    with pytest.raises(ValueError, match="max_instruction_len"):
+        verifier.score(model, obs, jnp.zeros((3, 7), jnp.int32), chunks)
+    with pytest.raises(ValueError, match="tokens: ids"):
+        verifier.score(model, obs, tokens.at[0, 0].set(99), chunks)
+    with pytest.raises(ValueError, match="candidates: expected shape"):
+        verifier.score(model, obs, tokens, chunks[..., :6])
+    with pytest.raises(ValueError, match="obs: contains 1 non-finite"):
+        verifier.score(model, obs.at[1, 2].set(jnp.nan), tokens, chunks)
+    with pytest.raises(ValueError, match="num_kv_heads"):
+        tapjax.QwenBackboneConfig(num_kv_heads=3)
