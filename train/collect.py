@@ -1,0 +1,98 @@
+"""Rolls out the scripted experts of the tabletop suite, many environments at once, and writes the
+episodes as a LeRobot v3.0 dataset.
+
+    python -m train.collect --out runs/demos --episodes-per-task 8          # small, CPU
+    python -m train.collect --out runs/demos --episodes-per-task 200 --batch 4096   # GPU
+
+Only successful episodes are kept unless --keep-failures; each episode's success flag is recorded.
+Prints the expert's measured success rate per task.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tyro
+from tqdm import tqdm
+
+import tapjax.envs as envs
+from tapjax.data import Episode, write_lerobot
+from tapjax.envs import language, scene
+
+
+@dataclasses.dataclass(frozen=True)
+class CollectConfig:
+    out: pathlib.Path = pathlib.Path("runs/demos")
+    episodes_per_task: int = 8
+    batch: int = 168  # environments per rollout call
+    seed: int = 0
+    expert_noise: float = 0.05
+    max_steps: int = 240
+    keep_failures: bool = False
+
+
+def make_rollout(env):
+    """A jitted rollout of the expert for B environments: (keys (B,), tasks (B,)) -> per-step arrays."""
+
+    @jax.jit
+    def rollout(keys, task_ids):
+        s0 = jax.vmap(env.reset)(keys, task_ids)
+
+        def body(s, k):
+            a = jax.vmap(env.expert)(s, jax.random.split(k, keys.shape[0]))
+            s2 = jax.vmap(env.step)(s, a)
+            keep = s.done
+            s2 = jax.tree.map(lambda old, new: jnp.where(keep.reshape((-1,) + (1,) * (new.ndim - 1)), old, new), s, s2)
+            return s2, (s.obs["state"], a, s.done)
+
+        last, (obs, act, was_done) = jax.lax.scan(body, s0, jax.random.split(keys[0], env.max_steps))
+        return obs, act, was_done, last.success, last.info["steps"], s0.obs["tokens"]
+
+    return rollout
+
+
+def decode(tokens: np.ndarray) -> str:
+    inv = {i: w for w, i in language.vocabulary().items()}
+    return " ".join(inv[int(t)] for t in tokens if t != language.PAD)
+
+
+def collect(cfg: CollectConfig) -> tuple[list[Episode], dict[str, float]]:
+    env = envs.make("tabletop", max_steps=cfg.max_steps, expert_noise=cfg.expert_noise)
+    rollout = make_rollout(env)
+    n_tasks = len(env.tasks)
+    task_ids = np.repeat(np.arange(n_tasks), cfg.episodes_per_task)
+    keys = jax.random.split(jax.random.key(cfg.seed), len(task_ids))
+    episodes, wins = [], np.zeros(n_tasks)
+    for lo in tqdm(range(0, len(task_ids), cfg.batch), desc="collect", unit="batch"):
+        ids = task_ids[lo : lo + cfg.batch]
+        pad = cfg.batch - len(ids)  # keep one compiled shape
+        k = jnp.concatenate([keys[lo : lo + len(ids)], keys[:pad]]) if pad else keys[lo : lo + cfg.batch]
+        t = np.concatenate([ids, ids[:pad] if pad <= len(ids) else np.zeros(pad, int)])
+        obs, act, was_done, success, steps, tokens = map(np.asarray, rollout(k, jnp.asarray(t, jnp.int32)))
+        for b in range(len(ids)):
+            n = int(steps[b])
+            ok = bool(success[b])
+            wins[ids[b]] += ok
+            if ok or cfg.keep_failures:
+                episodes.append(Episode(act[:n, b].astype(np.float32), obs[:n, b].astype(np.float32),
+                                        decode(tokens[b]), ok, int(ids[b])))
+    rates = {name: float(wins[i] / cfg.episodes_per_task) for i, name in enumerate(env.tasks)}
+    return episodes, rates
+
+
+def main(cfg: CollectConfig) -> None:
+    episodes, rates = collect(cfg)
+    for name, r in rates.items():
+        print(f"{name:32s} expert success {r:6.1%}")
+    print(f"mean expert success {np.mean(list(rates.values())):.1%}; writing {len(episodes)} episodes")
+    env_fps = 1.0 / (scene.mj_model().opt.timestep * envs.TabletopConfig().substeps)
+    write_lerobot(cfg.out, episodes, fps=env_fps)
+    print(f"wrote {cfg.out}")
+
+
+if __name__ == "__main__":
+    main(tyro.cli(CollectConfig))
