@@ -151,7 +151,12 @@ class Tabletop:
         near = jnp.linalg.norm(pos - target) < tol
         count = jnp.where(near, info["hold"] + 1, 0)
         advance = count >= hold
-        return dict(info, phase=info["phase"] + advance, hold=jnp.where(advance, 0, count))
+        # Every program starts by rising clear (and letting go of anything held); the scene is
+        # snapshotted again once that is done, so anchors never point at where a dropped block was.
+        resnap = advance & (info["phase"] == 0)
+        fresh = tasks.snapshot(d, info["led"], info["light"])
+        snap = jax.tree.map(lambda new, old: jnp.where(resnap, new, old), fresh, info["snap"])
+        return dict(info, phase=info["phase"] + advance, hold=jnp.where(advance, 0, count), snap=snap)
 
     def step(self, state: State, action: jax.Array) -> State:
         """One control step (pure). NaN/inf actions become zero and set info['nan_action']."""

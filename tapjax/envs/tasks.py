@@ -40,7 +40,7 @@ class Waypoint:
 
 def _up(grip=OPEN):
     """Rise straight up from wherever the task began (opening the hand: a held block is let go)."""
-    return Waypoint(GRIP_START, (0.0, 0.0, 0.18), grip, tol=0.03, abs_z=True)
+    return Waypoint(GRIP_START, (0.0, 0.0, 0.18), grip, tol=0.03, hold=8, abs_z=True)
 
 
 def _grasp(ref, yaw=YAW_BLOCK):
@@ -87,7 +87,7 @@ def _press_button():
 
 def _flip_lever(sign):
     """Push the lever tip through to the other side (sign +1: toward -y, turning the light on)."""
-    start, end = 0.045 * sign, -0.11 * sign
+    start, end = 0.045 * sign, -0.13 * sign
     return [
         _up(CLOSE),
         Waypoint(LEVER_TIP, (0.0, start, 0.08), CLOSE, YAW_SIDE, tol=0.012),
@@ -295,7 +295,9 @@ def apply(task: int, s: Symbolic) -> Symbolic:
     s = dataclasses.replace(s, block_y=s.block_y.copy(), free=s.free.copy())
     name = TASKS[task]
     color = next((c for c, n in enumerate(COLORS) if f"_{n}_" in f"_{name}_"), None)
-    if name.startswith("push_"):
+    if name.startswith("lift_"):
+        s.free[color] = False  # held, then dropped where the next task lets go of it
+    elif name.startswith("push_"):
         s.block_y[color] += PUSH_STEP if name.endswith("left") else -PUSH_STEP
     elif name in ("open_drawer", "close_drawer"):
         s.drawer_open = name == "open_drawer"

@@ -1,0 +1,135 @@
+"""MJX tabletop suite: physics and environment throughput vs batch size, and the experts' success.
+
+    python -m eval.env_speed --batches 1 64 --episodes-per-task 3 --chains 0 --out results/env_cpu   # CPU
+    python -m eval.env_speed --out results/env_gpu                                                   # GPU
+
+Physics steps/s: a 10-step `lax.scan` of `vmap(mjx.step)`; env steps/s: `vmap(env.step)` with the
+scripted expert choosing actions (each env step is `substeps` physics steps). Compile is outside the
+timed region; each number is the median of `repeats` timed calls after two warm-up calls. Expert
+success: `episodes_per_task` episodes of every task, and `chains` five-task chains of the
+evaluation set. Writes <out>.json and <out>.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from mujoco import mjx
+
+import tapjax.envs as envs
+
+
+@dataclasses.dataclass(frozen=True)
+class SpeedConfig:
+    batches: tuple[int, ...] = (1, 64, 1024, 4096, 16384)
+    episodes_per_task: int = 48
+    chains: int = 1000
+    repeats: int = 5
+    out: pathlib.Path = pathlib.Path("results/env_speed")
+
+
+def _median_time(fn, arg, repeats):
+    arg = fn(arg)
+    arg = fn(arg)  # two warm-ups: the first output can differ in weak types from the input
+    jax.block_until_ready(arg)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        arg = fn(arg)
+        jax.block_until_ready(arg)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def throughput(env, batch: int, repeats: int) -> dict:
+    m = env.mjx_model
+    keys = jax.random.split(jax.random.key(0), batch)
+    state = jax.jit(jax.vmap(env.reset))(keys)
+    physics = jax.jit(lambda d: jax.lax.scan(lambda x, _: (jax.vmap(lambda y: mjx.step(m, y))(x), None), d, None,
+                                             length=10)[0])
+    t_phys = _median_time(physics, state.data, repeats)
+
+    @jax.jit
+    def env_steps(s):
+        def body(s, k):
+            a = jax.vmap(env.expert)(s, jax.random.split(k, batch))
+            return jax.vmap(env.step)(s, a), None
+        return jax.lax.scan(body, s, jax.random.split(jax.random.key(1), 10))[0]
+
+    t_env = _median_time(env_steps, state, repeats)
+    return {"physics_steps_per_s": 10 * batch / t_phys, "env_steps_per_s": 10 * batch / t_env,
+            "physics_steps_per_s_in_env": 10 * batch * env.config.substeps / t_env}
+
+
+def _rollout(env, keys, task_arg, steps):
+    @jax.jit
+    def run(keys, task_arg):
+        s0 = jax.vmap(env.reset)(keys, task_arg)
+
+        def body(s, k):
+            a = jax.vmap(env.expert)(s, jax.random.split(k, keys.shape[0]))
+            s2 = jax.vmap(env.step)(s, a)
+            return jax.tree.map(lambda o, n: jnp.where(s.done.reshape((-1,) + (1,) * (n.ndim - 1)), o, n), s, s2), None
+
+        return jax.lax.scan(body, s0, jax.random.split(keys[0], steps))[0]
+
+    return run(keys, task_arg)
+
+
+def expert_success(episodes_per_task: int, chains: int) -> dict:
+    env = envs.make("tabletop")
+    ids = jnp.repeat(jnp.arange(len(env.tasks)), episodes_per_task)
+    last = _rollout(env, jax.random.split(jax.random.key(2), len(ids)), ids, env.max_steps)
+    ok = np.asarray(last.success).reshape(len(env.tasks), episodes_per_task)
+    out = {"per_task": {n: float(ok[i].mean()) for i, n in enumerate(env.tasks)},
+           "episodes_per_task": episodes_per_task, "mean": float(ok.mean())}
+    if chains:
+        cenv = envs.make("tabletop-chain")
+        last = _rollout(cenv, jax.random.split(jax.random.key(3), chains), jnp.arange(chains), 5 * cenv.max_steps)
+        done = np.asarray(last.metrics["completed"])
+        failed = [cenv.tasks[cenv.chains[i][c]] for i, c in enumerate(done) if c < 5]
+        out["chains"] = {"n": chains, "avg_len": float(done.mean()), "full_rate": float((done == 5).mean()),
+                         "success_at": [float((done >= i).mean()) for i in range(1, 6)],
+                         "failed_at_task": {t: failed.count(t) for t in sorted(set(failed))}}
+    return out
+
+
+def main(cfg: SpeedConfig) -> dict:
+    env = envs.make("tabletop")
+    result = {"device": str(jax.devices()[0].device_kind), "platform": jax.devices()[0].platform,
+              "jax": jax.__version__, "substeps": env.config.substeps, "throughput": {}}
+    for b in cfg.batches:
+        result["throughput"][b] = throughput(env, b, cfg.repeats)
+        print(b, result["throughput"][b], flush=True)
+    result["expert"] = expert_success(cfg.episodes_per_task, cfg.chains)
+    cfg.out.parent.mkdir(parents=True, exist_ok=True)
+    cfg.out.with_suffix(".json").write_text(json.dumps(result, indent=2))
+    lines = [f"# MJX tabletop: speed and expert success ({result['device']}, {result['platform']}, jax {result['jax']})", "",
+             "| environments | physics steps/s | env steps/s | physics steps/s inside env.step |", "|---|---|---|---|"]
+    for b, r in result["throughput"].items():
+        lines.append(f"| {b} | {r['physics_steps_per_s']:,.0f} | {r['env_steps_per_s']:,.0f} | "
+                     f"{r['physics_steps_per_s_in_env']:,.0f} |")
+    e = result["expert"]
+    lines += ["", f"Expert success, {e['episodes_per_task']} episodes per task (mean {e['mean']:.1%}):", "",
+              "| task | success |", "|---|---|"]
+    lines += [f"| {n} | {r:.1%} |" for n, r in e["per_task"].items()]
+    if "chains" in e:
+        c = e["chains"]
+        lines += ["", f"Expert on {c['n']} evaluation chains: average length {c['avg_len']:.2f}, all five "
+                  f"{c['full_rate']:.1%}, success at 1..5: " + ", ".join(f"{s:.1%}" for s in c["success_at"]),
+                  "", "Chains ended at: " + ", ".join(f"{t} {n}" for t, n in c["failed_at_task"].items())]
+    cfg.out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return result
+
+
+if __name__ == "__main__":
+    import tyro
+
+    main(tyro.cli(SpeedConfig))

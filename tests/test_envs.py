@@ -1,0 +1,214 @@
+"""The MJX tabletop suite. Few compiled functions (each costs tens of seconds on CPU), shared by tests."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+import tapjax.envs as envs
+from tapjax.data import Episode, read_lerobot, write_lerobot
+from tapjax.envs import chains, scene, tasks
+
+
+@pytest.fixture(scope="module")
+def env():
+    return envs.make("tabletop")
+
+
+@pytest.fixture(scope="module")
+def reset(env):
+    return jax.jit(env.reset, static_argnums=1)
+
+
+@pytest.fixture(scope="module")
+def chain_env():
+    return envs.make("tabletop-chain")
+
+
+def _rollout_fn(env, steps):
+    @jax.jit
+    def run(keys, task_arg, act_scale):
+        s0 = jax.vmap(env.reset)(keys, task_arg)
+
+        def body(s, k):
+            a = jax.vmap(env.expert)(s, jax.random.split(k, keys.shape[0]))
+            a = a.at[:, :6].multiply(act_scale)
+            s2 = jax.vmap(env.step)(s, a)
+            s2 = jax.tree.map(lambda o, n: jnp.where(s.done.reshape((-1,) + (1,) * (n.ndim - 1)), o, n), s, s2)
+            return s2, (s2.success, s2.info["subtask"] if "subtask" in s2.info else s2.info["steps"],
+                        s2.obs["tokens"], s2.done)
+
+        return jax.lax.scan(body, s0, jax.random.split(keys[0], steps))
+
+    return run
+
+
+def test_mjx_trajectories_agree_with_cpu_mujoco():
+    """300 physics steps (0.6 s) of the arm closing its hand over resting blocks, same controls:
+    joint angles agree within 2e-3 rad and block positions within 1 mm (float32 MJX vs float64 C)."""
+    m = scene.mj_model()
+    qpos = np.asarray(scene.random_qpos(jax.random.key(0)), np.float64)
+    ix = scene.ids()
+    ctrl = np.concatenate([scene.HOME_QPOS + np.array([0.2, 0.1, -0.1, 0.1, 0.0, -0.1, 0.2]), [0.0, 0.0]])
+    d = mujoco.MjData(m)
+    d.qpos[:], d.ctrl[:] = qpos, ctrl
+    mujoco.mj_forward(m, d)
+    cpu = []
+    for _ in range(300):
+        mujoco.mj_step(m, d)
+        cpu.append(d.qpos.copy())
+    mx = mjx.put_model(m, impl="jax")
+    dx = mjx.make_data(mx).replace(qpos=jnp.asarray(qpos, jnp.float32), ctrl=jnp.asarray(ctrl, jnp.float32))
+    run = jax.jit(lambda d: jax.lax.scan(lambda x, _: (mjx.step(mx, x), x.qpos), mjx.forward(mx, d), None, length=300))
+    _, traj = run(dx)
+    traj, cpu = np.asarray(traj), np.stack(cpu)
+    np.testing.assert_allclose(traj[-1, ix.arm_qpos], cpu[-2, ix.arm_qpos], atol=2e-3)
+    for a in ix.block_qpos:
+        np.testing.assert_allclose(traj[-1, a : a + 3], cpu[-2, a : a + 3], atol=1e-3)
+    assert abs(traj[-1, ix.arm_qpos[0]] - qpos[ix.arm_qpos[0]]) > 0.1  # the arm really moved
+
+
+def test_each_task_predicate_on_hand_made_states(env):
+    ix = scene.ids()
+    base = np.array(scene.random_qpos(jax.random.key(1)))
+    base[ix.drawer], base[ix.slider], base[ix.switch] = 0.0, 0.0, -scene.SWITCH_ANGLE
+    m = env.mjx_model
+
+    @jax.jit
+    def judge(qpos, led, light, task):
+        d0 = mjx.forward(m, mjx.make_data(m).replace(qpos=jnp.asarray(base)))
+        snap = tasks.snapshot(d0, jnp.float32(0.0), jnp.float32(0.0))
+        d = mjx.forward(m, mjx.make_data(m).replace(qpos=qpos))
+        return tasks.success(task, d, snap, led, light)
+
+    def case(task, edit=lambda q: q, led=0.0, light=0.0):
+        q = edit(base.copy())
+        return bool(judge(jnp.asarray(q), jnp.float32(led), jnp.float32(light), jnp.int32(tasks.task_index(task))))
+
+    red = ix.block_qpos[0]
+    blue = ix.block_qpos[1]
+
+    def lift(q):
+        q[red + 2] = 0.12
+        return q
+
+    def push_left(q):
+        q[red + 1] += 0.07
+        return q
+
+    def drawer_open(q):
+        q[ix.drawer] = 0.15
+        return q
+
+    def slider_left(q):
+        q[ix.slider] = 0.11
+        return q
+
+    def stacked(q):
+        q[red : red + 3] = q[blue : blue + 3] + np.array([0.0, 0.0, 0.05])
+        return q
+
+    def in_drawer(q):
+        q[ix.drawer] = 0.16
+        q[red : red + 3] = [0.56 - 0.16 + 0.08, 0.22, 0.055]
+        return q
+
+    assert case("lift_red_block", lift) and not case("lift_red_block") and not case("lift_blue_block", lift)
+    assert case("push_red_block_left", push_left) and not case("push_red_block_right", push_left)
+    assert not case("push_red_block_left")
+    assert case("open_drawer", drawer_open) and not case("open_drawer") and case("close_drawer")
+    assert case("move_slider_left", slider_left) and not case("move_slider_left") and case("move_slider_right")
+    assert case("turn_on_led", led=1.0) and not case("turn_on_led") and case("turn_off_led")
+    assert case("turn_on_light", light=1.0) and not case("turn_on_light") and case("turn_off_light")
+    assert case("stack_red_block_on_blue", stacked) and not case("stack_red_block_on_blue")
+    assert case("place_red_block_in_drawer", in_drawer) and not case("place_red_block_in_drawer", drawer_open)
+    assert not case("place_blue_block_in_drawer", in_drawer)
+
+
+def test_experts_succeed_on_every_task(env):
+    """One episode per task (21 episodes, CPU): the full per-task rates (>= 95%) come from
+    `python -m eval.env_speed` on a GPU; here every task's expert must succeed at least once."""
+    n = len(env.tasks)
+    last, _ = _rollout_fn(env, env.max_steps)(jax.random.split(jax.random.key(3), n), jnp.arange(n), 1.0)
+    ok = np.asarray(last.success)
+    assert ok.all(), [t for t, s in zip(env.tasks, ok) if not s]
+
+
+def test_chain_switches_instruction_on_success_and_stops_on_failure(chain_env):
+    run = _rollout_fn(chain_env, chain_env.max_steps)
+    keys = jnp.stack([jax.random.key(4), jax.random.key(5)])
+    idx = jnp.array([0, 0])
+    _, (succ, subtask, tokens, done) = run(keys, idx, jnp.array(1.0))
+    succ, subtask, tokens, done = map(np.asarray, (succ, subtask, tokens, done))
+    t = int(np.argmax(succ[:, 0]))
+    assert succ[t, 0] and subtask[t, 0] == 1 and not done[t, 0]  # the next instruction began
+    first, second = chain_env.chains[0][:2]
+    assert not np.array_equal(tokens[t - 1, 0], tokens[t, 0]) or first == second
+    # Frozen arm (zero motion): the first subtask times out and the chain ends with nothing done.
+    last, (succ0, _, _, done0) = run(keys, idx, jnp.array(0.0))
+    assert bool(np.asarray(done0)[-1].all()) and int(np.asarray(last.metrics["completed"]).max()) == 0
+
+
+def test_reset_is_deterministic_per_key(env, reset):
+    a, b, c = reset(jax.random.key(6), 3), reset(jax.random.key(6), 3), reset(jax.random.key(7), 3)
+    np.testing.assert_array_equal(a.obs["state"], b.obs["state"])
+    np.testing.assert_array_equal(a.obs["tokens"], b.obs["tokens"])
+    assert not np.allclose(a.obs["state"], c.obs["state"])
+    assert a.obs["state"].shape == (scene.OBS_DIM,) and env.obs_token_sizes == (15, 7, 7, 7, 6)
+
+
+def test_nan_action_is_an_error_outside_jit_and_zeroed_inside(env, reset):
+    s = reset(jax.random.key(8), 3)
+    with pytest.raises(ValueError, match="non-finite"):
+        env.step(s, jnp.full((7,), jnp.nan))
+    with pytest.raises(ValueError, match=r"action: expected shape \(7,\)"):
+        env.step(s, jnp.zeros((6,)))
+    s2 = jax.jit(env.step)(s, jnp.full((7,), jnp.nan))
+    assert bool(s2.info["nan_action"]) and bool(jnp.all(jnp.isfinite(s2.obs["state"])))
+
+
+def test_bad_names_and_infeasible_chains_are_named():
+    with pytest.raises(ValueError, match="unknown environment"):
+        envs.make("kitchen")
+    with pytest.raises(ValueError, match="unknown task 'fly'"):
+        tasks.task_index("fly")
+    with pytest.raises(ValueError, match="unknown config field"):
+        envs.make("tabletop", speed=3)
+    state = chains.initial_symbolic(np.array(scene.random_qpos(jax.random.key(0))), 0.0)
+    state.drawer_open = False
+    with pytest.raises(ValueError, match=r"task 2 \(close_drawer\) is not feasible"):
+        chains.check_chain([tasks.task_index("open_drawer"), tasks.task_index("close_drawer"),
+                            tasks.task_index("close_drawer")], state)
+
+
+def test_evaluation_chains_are_fixed_and_feasible():
+    c = chains.evaluation_chains(50)
+    np.testing.assert_array_equal(c, chains.evaluation_chains.__wrapped__(50))
+    keys = jax.vmap(chains.scene_key)(jnp.arange(50))
+    qpos = np.asarray(jax.vmap(scene.random_qpos)(keys))
+    led = np.asarray(jax.vmap(scene.random_led)(keys))
+    for i in range(50):
+        chains.check_chain(list(c[i]), chains.initial_symbolic(qpos[i], led[i]))
+    assert len({tuple(r) for r in c}) > 40  # varied
+
+
+def test_demonstrations_read_back_exactly(tmp_path):
+    rng = np.random.default_rng(0)
+    eps = [Episode(rng.normal(size=(n, 7)).astype(np.float32), rng.normal(size=(n, 42)).astype(np.float32),
+                   f"open the drawer {i % 2}", bool(i % 3), i) for i, n in enumerate([5, 9, 3])]
+    path = write_lerobot(tmp_path / "demos", eps, fps=50.0)
+    back = read_lerobot(path)
+    assert len(back) == 3
+    for a, b in zip(eps, back):
+        np.testing.assert_array_equal(a.actions, b.actions)
+        np.testing.assert_array_equal(a.states, b.states)
+        assert (a.instruction, a.success, a.task_index) == (b.instruction, b.success, b.task_index)
+    write_lerobot(path, eps[:1], fps=50.0)  # replaced as a whole
+    assert len(read_lerobot(path)) == 1
+    with pytest.raises(ValueError, match="non-finite"):
+        write_lerobot(path, [eps[0]._replace(actions=np.full((5, 7), np.nan, np.float32))], fps=50.0)
+    assert len(read_lerobot(path)) == 1 and [p.name for p in tmp_path.iterdir()] == ["demos"]
+    with pytest.raises(FileNotFoundError, match="info.json"):
+        read_lerobot(tmp_path / "missing")
