@@ -59,7 +59,7 @@ class StateBackboneConfig:
     proprioception, then each object's pose, then the articulation states); O = sum(obs_token_sizes).
     """
 
-    obs_token_sizes: tuple[int, ...] = (16, 7, 7, 7, 4)
+    obs_token_sizes: tuple[int, ...] = (15, 7, 7, 7, 6)  # the tabletop suite: proprio, 3 blocks, articulations
     vocab_size: int = 256
     max_instruction_len: int = 16
     width: int = 256
@@ -95,7 +95,7 @@ class QwenBackboneConfig:
     the 600 tokens VLA-Adapter feeds its Qwen backbone).
     """
 
-    obs_dim: int = 39
+    obs_dim: int = 42  # the tabletop suite's flat observation
     num_obs_tokens: int = 576
     vocab_size: int = 151_936
     max_instruction_len: int = 24
