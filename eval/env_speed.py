@@ -23,6 +23,7 @@ import numpy as np
 from mujoco import mjx
 
 import tapjax.envs as envs
+from tapjax.envs.tabletop import expert_rollout
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,18 +69,7 @@ def throughput(env, batch: int, repeats: int) -> dict:
 
 
 def _rollout(env, keys, task_arg, steps):
-    @jax.jit
-    def run(keys, task_arg):
-        s0 = jax.vmap(env.reset)(keys, task_arg)
-
-        def body(s, k):
-            a = jax.vmap(env.expert)(s, jax.random.split(k, keys.shape[0]))
-            s2 = jax.vmap(env.step)(s, a)
-            return jax.tree.map(lambda o, n: jnp.where(s.done.reshape((-1,) + (1,) * (n.ndim - 1)), o, n), s, s2), None
-
-        return jax.lax.scan(body, s0, jax.random.split(keys[0], steps))[0]
-
-    return run(keys, task_arg)
+    return jax.jit(lambda k, t: expert_rollout(env, k, t, steps)[0])(keys, task_arg)
 
 
 def expert_success(episodes_per_task: int, chains: int) -> dict:

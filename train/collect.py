@@ -22,6 +22,7 @@ from tqdm import tqdm
 import tapjax.envs as envs
 from tapjax.data import Episode, write_lerobot
 from tapjax.envs import language, scene
+from tapjax.envs.tabletop import expert_rollout
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,21 +37,12 @@ class CollectConfig:
 
 
 def make_rollout(env):
-    """A jitted rollout of the expert for B environments: (keys (B,), tasks (B,)) -> per-step arrays."""
+    """A jitted expert rollout for B environments: (keys (B,), tasks (B,)) -> per-step arrays."""
 
     @jax.jit
     def rollout(keys, task_ids):
-        s0 = jax.vmap(env.reset)(keys, task_ids)
-
-        def body(s, k):
-            a = jax.vmap(env.expert)(s, jax.random.split(k, keys.shape[0]))
-            s2 = jax.vmap(env.step)(s, a)
-            keep = s.done
-            s2 = jax.tree.map(lambda old, new: jnp.where(keep.reshape((-1,) + (1,) * (new.ndim - 1)), old, new), s, s2)
-            return s2, (s.obs["state"], a, s.done)
-
-        last, (obs, act, was_done) = jax.lax.scan(body, s0, jax.random.split(keys[0], env.max_steps))
-        return obs, act, was_done, last.success, last.info["steps"], s0.obs["tokens"]
+        last, (obs, act, was_done) = expert_rollout(env, keys, task_ids, env.max_steps)
+        return obs, act, was_done, last.success, last.info["steps"], last.info["tokens"]
 
     return rollout
 

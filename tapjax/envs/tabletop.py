@@ -244,3 +244,20 @@ class TabletopChain(Tabletop):
         info = jax.tree.map(lambda a, b: jnp.where(switch, a, b), begun, info)
         metrics = dict(state.metrics, completed=completed)
         return State(d, self._obs(d, info), success.astype(jnp.float32), done, success, metrics, info)
+
+
+def expert_rollout(env: Tabletop, keys: jax.Array, task_arg: jax.Array, steps: int):
+    """The scripted expert in B environments for `steps` control steps (not jitted; jit the caller).
+
+    Environments that are done stay frozen. Returns (last state, (obs["state"] (steps, B, O), actions
+    (steps, B, 7), done-before-the-step (steps, B))).
+    """
+    s0 = jax.vmap(env.reset)(keys, task_arg)
+
+    def body(s, k):
+        a = jax.vmap(env.expert)(s, jax.random.split(k, keys.shape[0]))
+        s2 = jax.vmap(env.step)(s, a)
+        s2 = jax.tree.map(lambda old, new: jnp.where(s.done.reshape((-1,) + (1,) * (new.ndim - 1)), old, new), s, s2)
+        return s2, (s.obs["state"], a, s.done)
+
+    return jax.lax.scan(body, s0, jax.random.split(keys[0], steps))
