@@ -36,7 +36,7 @@
 
     <!-- 7-joint Franka-like arm: z, y, z, y, z, y, z. Joints that share a pivot share a body (a body
          may hold several joints, applied in order): the tree is 5 bodies deep, since MJX's kinematics
-         on CPU slows exponentially with depth (7 levels: ~150x slower than 5, measured here). -->
+         on CPU slows steeply with the depth of the body tree. -->
     <body name="link1" pos="0 0 0.06" gravcomp="1">
       <joint name="j1" axis="0 0 1" range="-2.9 2.9"/>
       <inertial pos="0 0 0.12" mass="2" diaginertia="0.02 0.02 0.01"/>
