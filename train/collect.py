@@ -61,10 +61,9 @@ def collect(cfg: CollectConfig) -> tuple[list[Episode], dict[str, float]]:
     episodes, wins = [], np.zeros(n_tasks)
     for lo in tqdm(range(0, len(task_ids), cfg.batch), desc="collect", unit="batch"):
         ids = task_ids[lo : lo + cfg.batch]
-        pad = cfg.batch - len(ids)  # keep one compiled shape
-        k = jnp.concatenate([keys[lo : lo + len(ids)], keys[:pad]]) if pad else keys[lo : lo + cfg.batch]
-        t = np.concatenate([ids, ids[:pad] if pad <= len(ids) else np.zeros(pad, int)])
-        obs, act, was_done, success, steps, tokens = map(np.asarray, rollout(k, jnp.asarray(t, jnp.int32)))
+        rows = np.resize(np.arange(lo, lo + len(ids)), cfg.batch)  # a short last batch repeats rows: one shape
+        k, t = keys[rows], jnp.asarray(task_ids[rows], jnp.int32)
+        obs, act, was_done, success, steps, tokens = map(np.asarray, rollout(k, t))
         for b in range(len(ids)):
             n = int(steps[b])
             ok = bool(success[b])
