@@ -1,7 +1,8 @@
 """tapjax: TapSampling (inference-time sampling with a task-progress verifier) in JAX.
 
 The public API, flat:
-  models     ActionVAE (`tapjax.vae`), Verifier (`tapjax.verifier`), `Model`, `TapModels`
+  models     ActionVAE (`tapjax.vae`), Verifier (`tapjax.verifier`), base policies (`tapjax.policies`),
+             `Model`, `TapModels`; checkpoints (`tapjax.checkpoint`)
   sampling   mixture_posterior_sample, gaussian_sample, sample_policy
   selection  select
   inference  sample_and_select, make_sample_and_select
@@ -9,8 +10,9 @@ The public API, flat:
   metrics    mmd
 """
 
-from tapjax import backbones, vae, verifier
+from tapjax import backbones, checkpoint, policies, vae, verifier
 from tapjax.config import (
+    PolicyConfig,
     QwenBackboneConfig,
     SamplerConfig,
     StateBackboneConfig,
@@ -30,6 +32,7 @@ __version__ = "0.1.0"
 __all__ = [
     "Model",
     "OODChunks",
+    "PolicyConfig",
     "PolicyFn",
     "ProgressSamples",
     "QwenBackboneConfig",
@@ -42,6 +45,7 @@ __all__ = [
     "VAEConfig",
     "VerifierConfig",
     "backbones",
+    "checkpoint",
     "ema_update",
     "gaussian_sample",
     "init_train_state",
@@ -50,6 +54,7 @@ __all__ = [
     "mixture_posterior_sample",
     "mmd",
     "ood_variants",
+    "policies",
     "progress_samples",
     "sample_and_select",
     "sample_policy",

@@ -43,6 +43,8 @@ class StateTokenBackbone(nnx.Module):
 
     def __call__(self, obs: jax.Array, tokens: jax.Array) -> tuple[jax.Array, jax.Array]:
         c = self.config
+        if c.obs_mean is not None:
+            obs = (obs - jnp.asarray(c.obs_mean, obs.dtype)) / jnp.asarray(c.obs_std, obs.dtype)
         smax = max(c.obs_token_sizes)
         groups, start = [], 0
         for s in c.obs_token_sizes:

@@ -68,6 +68,10 @@ class StateBackboneConfig:
     num_layers: int = 4
     pad_id: int = 0
     dtype: DType = "float32"
+    # A fixed input normalisation (obs - mean) / std, set by the trainers from the data's statistics
+    # so that it travels with the model in its config; None = the identity.
+    obs_mean: tuple[float, ...] | None = None
+    obs_std: tuple[float, ...] | None = None
 
     @property
     def obs_dim(self) -> int:
@@ -84,6 +88,14 @@ class StateBackboneConfig:
             _check(isinstance(v, int) and v >= 1, n, f, "a positive int", v)
         _check(self.width % self.num_heads == 0, n, "width", f"a multiple of num_heads={self.num_heads}", self.width)
         _check(0 <= self.pad_id < self.vocab_size, n, "pad_id", f"in [0, vocab_size={self.vocab_size})", self.pad_id)
+        for f in ("obs_mean", "obs_std"):
+            v = getattr(self, f)
+            _check(v is None or (isinstance(v, tuple) and len(v) == self.obs_dim
+                                 and all(isinstance(x, float) and math.isfinite(x) for x in v)),
+                   n, f, f"None or a tuple of {self.obs_dim} finite floats", v)
+        _check((self.obs_mean is None) == (self.obs_std is None), n, "obs_std", "set together with obs_mean",
+               self.obs_std)
+        _check(self.obs_std is None or min(self.obs_std) > 0, n, "obs_std", "entries > 0", self.obs_std)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,6 +166,53 @@ class VerifierConfig:
                "a StateBackboneConfig or QwenBackboneConfig", type(self.backbone).__name__)
         _check(self.head_width % self.head_heads == 0, n, "head_width",
                f"a multiple of head_heads={self.head_heads}", self.head_width)
+
+
+PolicyKind = Literal["flow", "token"]
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyConfig:
+    """A stochastic base policy: a state-token backbone reads (observation, instruction) once and a
+    decoder of action tokens attends to it.
+
+    kind "flow": flow matching (rectified flow) on the (H, A) chunk, `flow_steps` Euler steps from
+    Gaussian noise (the Diffusion Policy analogue). kind "token": each action dimension quantised into
+    `num_bins` bins over [action_low, action_high], the H * A tokens sampled autoregressively with
+    `temperature` (the OpenVLA analogue; temperature 0 = greedy).
+    """
+
+    kind: PolicyKind = "flow"
+    horizon: int = 10
+    action_dim: int = 7
+    backbone: StateBackboneConfig = StateBackboneConfig()
+    width: int = 256
+    mlp_dim: int = 512
+    num_heads: int = 4
+    num_layers: int = 4
+    flow_steps: int = 10
+    num_bins: int = 256
+    action_low: float = -1.0
+    action_high: float = 1.0
+    temperature: float = 1.0
+
+    @property
+    def obs_dim(self) -> int:
+        return self.backbone.obs_dim
+
+    def __post_init__(self):
+        n = type(self).__name__
+        _check(self.kind in ("flow", "token"), n, "kind", "'flow' or 'token'", self.kind)
+        for f in ("horizon", "action_dim", "width", "mlp_dim", "num_heads", "num_layers", "flow_steps", "num_bins"):
+            v = getattr(self, f)
+            _check(isinstance(v, int) and v >= 1, n, f, "a positive int", v)
+        _check(isinstance(self.backbone, StateBackboneConfig), n, "backbone", "a StateBackboneConfig",
+               type(self.backbone).__name__)
+        _check(self.width % self.num_heads == 0, n, "width", f"a multiple of num_heads={self.num_heads}", self.width)
+        _check(self.action_high > self.action_low, n, "action_high", f"> action_low={self.action_low}",
+               self.action_high)
+        _check(self.temperature >= 0 and math.isfinite(self.temperature), n, "temperature", "a finite number >= 0",
+               self.temperature)
 
 
 Strategy = Literal["posterior", "gaussian", "policy"]

@@ -27,7 +27,7 @@ def init_train_state(params, optimizer: optax.GradientTransformation, *, ema: bo
         step=jax.numpy.zeros((), jax.numpy.int32),
         params=params,
         opt_state=optimizer.init(params),
-        ema=jax.tree.map(lambda x: x, params) if ema else None,
+        ema=jax.tree.map(jax.numpy.copy, params) if ema else None,  # own buffers: the state can be donated
     )
 
 

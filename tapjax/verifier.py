@@ -25,43 +25,7 @@ from tapjax import _checks
 from tapjax.backbones import make_backbone
 from tapjax.config import VerifierConfig
 from tapjax.model import Model, check_model
-from tapjax.nn import MLP
-
-
-class HeadBlock(nnx.Module):
-    """Candidate tokens x attend to themselves and to the shared memory tokens, then an MLP.
-
-    x: (B, K, S, d); mem: (B, T, d); mem_mask: (B, T) -> (B, K, S, d).
-    Keys/values of the memory are computed once per observation, not per candidate.
-    """
-
-    def __init__(self, width: int, mlp_dim: int, num_heads: int, rngs: nnx.Rngs):
-        self.num_heads = num_heads
-        self.norm1 = nnx.LayerNorm(width, rngs=rngs)
-        self.q = nnx.Linear(width, width, rngs=rngs)
-        self.k = nnx.Linear(width, width, rngs=rngs)
-        self.v = nnx.Linear(width, width, rngs=rngs)
-        self.o = nnx.Linear(width, width, rngs=rngs)
-        self.norm2 = nnx.LayerNorm(width, rngs=rngs)
-        self.mlp = MLP(width, mlp_dim, rngs=rngs)
-
-    def __call__(self, x, mem, mem_mask):
-        b, k, s, d = x.shape
-        nh, dh = self.num_heads, d // self.num_heads
-        h = self.norm1(x)
-        q = self.q(h).reshape(b, k, s, nh, dh) * dh**-0.5
-        ks = self.k(h).reshape(b, k, s, nh, dh)
-        vs = self.v(h).reshape(b, k, s, nh, dh)
-        km = self.k(mem).reshape(b, -1, nh, dh)  # once per observation
-        vm = self.v(mem).reshape(b, -1, nh, dh)
-        logits_self = jnp.einsum("bksnh,bkjnh->bknsj", q, ks)
-        logits_mem = jnp.einsum("bksnh,btnh->bknst", q, km)
-        neg = jnp.finfo(logits_mem.dtype).min
-        logits_mem = jnp.where(mem_mask[:, None, None, None, :], logits_mem, neg)
-        w = jax.nn.softmax(jnp.concatenate([logits_self, logits_mem], axis=-1), axis=-1)
-        out = jnp.einsum("bknsj,bkjnh->bksnh", w[..., :s], vs) + jnp.einsum("bknst,btnh->bksnh", w[..., s:], vm)
-        x = x + self.o(out.reshape(b, k, s, d))
-        return x + self.mlp(self.norm2(x))
+from tapjax.nn import HeadBlock
 
 
 class ActionHead(nnx.Module):

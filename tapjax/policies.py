@@ -1,0 +1,230 @@
+"""Two stochastic base policies, the things TapSampling wraps: flow matching and autoregressive tokens.
+
+Both read (observation, instruction) once with a state-token backbone and decode an action chunk
+(H, A) with cross-attending blocks (`tapjax.nn.HeadBlock`), so N samples for one observation share
+one backbone pass:
+
+  "flow"   x_0 ~ N(0, I) (H, A); x_{t + 1/S} = x_t + v(x_t, t) / S for S = flow_steps Euler steps;
+           trained by flow matching: x_t = (1 - t) x_0 + t x_1, v* = x_1 - x_0, t ~ U(0, 1).
+  "token"  every action dimension quantised into num_bins bins; the H * A tokens (step-major)
+           sampled one at a time with temperature; trained by next-token cross-entropy.
+
+    model = policies.init_model(PolicyConfig(kind="flow"), key)
+    chunks = policies.sample(model, obs, tokens, key, num_samples=4)       # (B, 4, H, A)
+    fn = policies.policy_fn(model.config)   # a tapjax PolicyFn: fn(model, obs, tokens, key) -> (B, H, A)
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from tapjax import _checks
+from tapjax.backbones import StateTokenBackbone
+from tapjax.config import PolicyConfig
+from tapjax.model import Model, check_model
+from tapjax.nn import MLP, HeadBlock
+
+
+class _Encoder(nnx.Module):
+    """Backbone tokens projected to the decoder width: obs (B, O), tokens (B, L) -> (B, T, d), (B, T)."""
+
+    def __init__(self, c: PolicyConfig, rngs: nnx.Rngs):
+        self.backbone = StateTokenBackbone(c.backbone, rngs)
+        self.proj = nnx.Linear(c.backbone.width, c.width, rngs=rngs)
+        self.norm = nnx.LayerNorm(c.width, rngs=rngs)
+
+    def __call__(self, obs, tokens):
+        feats, mask = self.backbone(obs, tokens)
+        return self.norm(self.proj(feats.astype(jnp.float32))), mask
+
+
+def _time_embedding(t: jax.Array, dim: int) -> jax.Array:
+    """Sinusoidal embedding of t in [0, 1]: (...,) -> (..., dim)."""
+    freqs = jnp.exp(-jnp.log(1000.0) * jnp.arange(dim // 2) / (dim // 2))
+    ang = 1000.0 * t[..., None] * freqs
+    return jnp.concatenate([jnp.sin(ang), jnp.cos(ang)], axis=-1)
+
+
+class FlowPolicy(nnx.Module):
+    def __init__(self, config: PolicyConfig, rngs: nnx.Rngs):
+        c = self.config = config
+        d = c.width
+        self.encoder = _Encoder(c, rngs)
+        self.action_in = nnx.Linear(c.action_dim, d, rngs=rngs)
+        self.pos = nnx.Param(nnx.initializers.normal(0.02)(rngs.params(), (c.horizon, d)))
+        self.time_in = nnx.Linear(d, d, rngs=rngs)
+        self.time_mlp = MLP(d, d, rngs=rngs)
+        self.blocks = nnx.List([HeadBlock(d, c.mlp_dim, c.num_heads, rngs) for _ in range(c.num_layers)])
+        self.out_norm = nnx.LayerNorm(d, rngs=rngs)
+        self.out = nnx.Linear(d, c.action_dim, kernel_init=nnx.initializers.zeros_init(), rngs=rngs)
+
+    def velocity(self, mem, mask, x, t):
+        """mem (B, T, d), mask (B, T), x (B, K, H, A), t (B, K) -> v (B, K, H, A)."""
+        temb = self.time_in(_time_embedding(t, self.config.width))
+        temb = temb + self.time_mlp(temb)  # (B, K, d)
+        h = self.action_in(x) + self.pos[...] + temb[:, :, None, :]
+        h = jnp.concatenate([temb[:, :, None, :], h], axis=-2)  # a time token, then the H action tokens
+        for blk in self.blocks:
+            h = blk(h, mem, mask)
+        return self.out(self.out_norm(h[:, :, 1:]))
+
+    def sample(self, obs, tokens, key, num_samples: int):
+        c = self.config
+        mem, mask = self.encoder(obs, tokens)
+        b = obs.shape[0]
+        x = jax.random.normal(key, (b, num_samples, c.horizon, c.action_dim))
+        dt = 1.0 / c.flow_steps
+
+        def euler(i, x):
+            t = jnp.full((b, num_samples), i * dt)
+            return x + dt * self.velocity(mem, mask, x, t)
+
+        x = jax.lax.fori_loop(0, c.flow_steps, euler, x)
+        return jnp.clip(x, c.action_low, c.action_high)
+
+    def loss(self, obs, tokens, actions, key):
+        k_noise, k_t = jax.random.split(key)
+        mem, mask = self.encoder(obs, tokens)
+        x1 = actions[:, None]  # (B, 1, H, A)
+        x0 = jax.random.normal(k_noise, x1.shape)
+        t = jax.random.uniform(k_t, x1.shape[:2])
+        xt = (1 - t)[..., None, None] * x0 + t[..., None, None] * x1
+        err = self.velocity(mem, mask, xt, t) - (x1 - x0)
+        return jnp.mean(jnp.square(err))
+
+
+def to_bins(actions: jax.Array, c: PolicyConfig) -> jax.Array:
+    """Actions (..., H, A) -> bin ids (..., H, A) int32 in [0, num_bins)."""
+    u = (actions - c.action_low) / (c.action_high - c.action_low)
+    return jnp.clip(jnp.floor(u * c.num_bins), 0, c.num_bins - 1).astype(jnp.int32)
+
+
+def from_bins(bins: jax.Array, c: PolicyConfig) -> jax.Array:
+    """Bin ids -> the bin centres."""
+    return c.action_low + (bins.astype(jnp.float32) + 0.5) * (c.action_high - c.action_low) / c.num_bins
+
+
+class TokenPolicy(nnx.Module):
+    def __init__(self, config: PolicyConfig, rngs: nnx.Rngs):
+        c = self.config = config
+        d = c.width
+        self.encoder = _Encoder(c, rngs)
+        self.embed = nnx.Embed(c.num_bins + 1, d, rngs=rngs)  # id num_bins = begin-of-chunk
+        self.pos = nnx.Param(nnx.initializers.normal(0.02)(rngs.params(), (c.horizon * c.action_dim, d)))
+        self.blocks = nnx.List([HeadBlock(d, c.mlp_dim, c.num_heads, rngs) for _ in range(c.num_layers)])
+        self.out_norm = nnx.LayerNorm(d, rngs=rngs)
+        self.out = nnx.Linear(d, c.num_bins, rngs=rngs)
+
+    def logits(self, mem, mask, inputs):
+        """inputs (B, K, S) ids, begin-of-chunk first -> next-token logits (B, K, S, num_bins)."""
+        h = self.embed(inputs) + self.pos[...][: inputs.shape[-1]]
+        for blk in self.blocks:
+            h = blk(h, mem, mask, causal=True)
+        return self.out(self.out_norm(h))
+
+    def sample(self, obs, tokens, key, num_samples: int):
+        c = self.config
+        mem, mask = self.encoder(obs, tokens)
+        b, s = obs.shape[0], c.horizon * c.action_dim
+        seq = jnp.full((b, num_samples, s), c.num_bins, jnp.int32)  # position 0 stays begin-of-chunk
+
+        def step(i, carry):
+            seq, out = carry
+            logit = self.logits(mem, mask, seq)[:, :, i]  # (B, K, num_bins): the distribution of token i
+            if c.temperature == 0:
+                tok = jnp.argmax(logit, axis=-1)
+            else:
+                tok = jax.random.categorical(jax.random.fold_in(key, i), logit / c.temperature)
+            out = out.at[:, :, i].set(tok)
+            seq = jnp.where(i + 1 < s, seq.at[:, :, jnp.minimum(i + 1, s - 1)].set(tok), seq)
+            return seq, out
+
+        _, out = jax.lax.fori_loop(0, s, step, (seq, jnp.zeros((b, num_samples, s), jnp.int32)))
+        return from_bins(out.reshape(b, num_samples, c.horizon, c.action_dim), c)
+
+    def loss(self, obs, tokens, actions, key):
+        del key
+        c = self.config
+        mem, mask = self.encoder(obs, tokens)
+        target = to_bins(actions, c).reshape(actions.shape[0], 1, -1)  # (B, 1, S)
+        inputs = jnp.concatenate([jnp.full(target.shape[:2] + (1,), c.num_bins), target[..., :-1]], axis=-1)
+        logp = jax.nn.log_softmax(self.logits(mem, mask, inputs), axis=-1)
+        return -jnp.mean(jnp.take_along_axis(logp, target[..., None], axis=-1))
+
+
+def init(config: PolicyConfig, rngs: nnx.Rngs | jax.Array | int = 0) -> nnx.Module:
+    if not isinstance(rngs, nnx.Rngs):
+        rngs = nnx.Rngs(rngs)
+    return (FlowPolicy if config.kind == "flow" else TokenPolicy)(config, rngs)
+
+
+def init_model(config: PolicyConfig, key: jax.Array | int = 0) -> Model:
+    return Model.from_module(init(config, key), config)
+
+
+def check(name: str, model: Model) -> None:
+    check_model(name, model, init, PolicyConfig)
+
+
+@functools.partial(jax.jit, static_argnames="num_samples")
+def _sample(model: Model, obs, tokens, key, num_samples):
+    return model.module().sample(obs, tokens, key, num_samples)
+
+
+def sample(model: Model, obs: jax.Array, tokens: jax.Array, key: jax.Array, num_samples: int = 1) -> jax.Array:
+    """`num_samples` chunks per observation, one backbone pass.
+
+    Args:
+      model: a policy `Model`.
+      obs: (B, O) observations; tokens: (B, L) instruction ids.
+      key: PRNG key.
+    Returns:
+      (B, num_samples, H, A) chunks in [action_low, action_high].
+    """
+    check(name="model", model=model)
+    c = model.config
+    _checks.check_array("obs", obs, shape=(None, c.obs_dim), finite=True)
+    _checks.check_array("tokens", tokens, shape=(obs.shape[0], None), kind="int")
+    _checks.check_int("num_samples", num_samples, minimum=1)
+    return _sample(model, obs, tokens, key, num_samples)
+
+
+def policy_fn(config: PolicyConfig) -> Callable:
+    """The `tapjax.PolicyFn` of a policy: fn(model, obs (B, O), tokens (B, L), key) -> (B, H, A).
+
+    `sample_policy` vmaps it over keys; the backbone does not depend on the key, so under that vmap
+    it still runs once per observation. The function is cached per config (a stable static argument).
+    """
+    return _policy_fn(config)
+
+
+@functools.lru_cache(maxsize=None)
+def _policy_fn(config: PolicyConfig) -> Callable:
+    def fn(model: Model, obs, tokens, key):
+        return model.module().sample(obs, tokens, key, 1)[:, 0]
+
+    fn.__name__ = f"{config.kind}_policy"
+    return fn
+
+
+class PolicyBatch(NamedTuple):
+    """obs (B, O), tokens (B, L), actions (B, H, A): the chunk that starts at the observation."""
+
+    obs: jax.Array
+    tokens: jax.Array
+    actions: jax.Array
+
+
+def make_loss(graphdef: nnx.GraphDef) -> Callable:
+    """`loss(params, batch: PolicyBatch, key) -> (loss, loss)`: flow matching MSE or token cross-entropy."""
+
+    def loss(params, batch: PolicyBatch, key):
+        value = nnx.merge(graphdef, params).loss(batch.obs, batch.tokens, batch.actions, key)
+        return value, value
+
+    return loss
