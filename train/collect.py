@@ -75,14 +75,20 @@ def collect(cfg: CollectConfig) -> tuple[list[Episode], dict[str, float]]:
     return episodes, rates
 
 
-def main(cfg: CollectConfig) -> None:
+def main(cfg: CollectConfig) -> tuple[dict[str, float], int]:
+    """Collects and writes the dataset; returns (expert success per task, episodes written)."""
+    if cfg.episodes_per_task < 1 or cfg.batch < 1:
+        raise ValueError(f"episodes_per_task and batch must be >= 1, got {cfg.episodes_per_task}, {cfg.batch}")
     episodes, rates = collect(cfg)
     for name, r in rates.items():
         print(f"{name:32s} expert success {r:6.1%}")
     print(f"mean expert success {np.mean(list(rates.values())):.1%}; writing {len(episodes)} episodes")
+    if not episodes:
+        raise RuntimeError("collect: no successful episode to write")
     env_fps = 1.0 / (scene.mj_model().opt.timestep * envs.TabletopConfig().substeps)
     write_lerobot(cfg.out, episodes, fps=env_fps)
     print(f"wrote {cfg.out}")
+    return rates, len(episodes)
 
 
 if __name__ == "__main__":

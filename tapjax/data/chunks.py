@@ -1,0 +1,109 @@
+"""From episodes to training arrays: checks, episode splits, action chunks and statistics.
+
+    check_episodes(episodes, horizon)           # clear errors for empty / short / NaN / ragged data
+    train, val = split_episodes(episodes, 0.1, seed=0)
+    chunks = chunk_arrays(train, horizon=10)     # per frame: obs (N, O), tokens (N, L), actions (N, H, A)
+    padded = episode_arrays(train)               # obs (E, T, O), actions (E, T, A), length (E,), tokens (E, L)
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from tapjax.data.episode import Episode
+
+
+def check_episodes(episodes: Sequence[Episode], horizon: int, name: str = "data") -> None:
+    """Raises ValueError naming the first problem: no episodes, mismatched dims, an episode shorter
+    than one chunk, or a non-finite action / state."""
+    if len(episodes) == 0:
+        raise ValueError(f"{name}: no episodes (empty dataset)")
+    a_dim, s_dim = episodes[0].actions.shape[-1], episodes[0].states.shape[-1]
+    for i, e in enumerate(episodes):
+        a, s = np.asarray(e.actions), np.asarray(e.states)
+        if a.ndim != 2 or s.ndim != 2 or a.shape[1] != a_dim or s.shape[1] != s_dim:
+            raise ValueError(f"{name}: episode {i} has actions {a.shape} and states {s.shape}; expected "
+                             f"(T, {a_dim}) and (T, {s_dim}) like episode 0")
+        if a.shape[0] != s.shape[0]:
+            raise ValueError(f"{name}: episode {i} has {a.shape[0]} actions but {s.shape[0]} states")
+        if a.shape[0] < horizon:
+            raise ValueError(f"{name}: episode {i} has {a.shape[0]} steps, shorter than one chunk (horizon={horizon})")
+        for what, x in (("actions", a), ("states", s)):
+            if not np.all(np.isfinite(x)):
+                row = int(np.argwhere(~np.isfinite(x))[0, 0])
+                raise ValueError(f"{name}: episode {i} has a non-finite value in {what} at step {row}")
+
+
+def split_episodes(episodes: Sequence[Episode], val_fraction: float, seed: int = 0):
+    """A seeded split by episode (never within one); at least one validation episode when 0 < fraction."""
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction: expected a fraction in [0, 1), got {val_fraction!r}")
+    order = np.random.default_rng(seed).permutation(len(episodes))
+    n_val = 0 if val_fraction == 0 else max(1, int(round(val_fraction * len(episodes))))
+    if n_val >= len(episodes):
+        raise ValueError(f"val_fraction: {len(episodes)} episode(s) cannot give both a train and a validation split")
+    val = [episodes[i] for i in sorted(order[:n_val])]
+    train = [episodes[i] for i in sorted(order[n_val:])]
+    return train, val
+
+
+def tokenize(instructions: Sequence[str], max_len: int) -> np.ndarray:
+    """Instructions -> (E, max_len) int32 ids with the suite's word vocabulary (unknown words -> <unk>)."""
+    from tapjax.envs import language
+
+    return np.stack([language.tokenize(t, max_len) for t in instructions]).astype(np.int32)
+
+
+def chunk_arrays(episodes: Sequence[Episode], horizon: int, gripper_dims: Sequence[int] = (-1,),
+                 max_tokens: int = 16) -> dict[str, np.ndarray]:
+    """One sample per frame t: the state at t and the chunk a[t : t + H].
+
+    Chunks that run past the episode's end are padded with "hold still": zero for the motion dims
+    and the last gripper command for `gripper_dims` (the episode ends at success, so this is what a
+    policy should do there). `valid` (N, H) marks the real steps.
+    """
+    obs, tok, act, valid = [], [], [], []
+    tokens = tokenize([e.instruction for e in episodes], max_tokens)
+    for e, t in zip(episodes, tokens):
+        a = np.asarray(e.actions, np.float32)
+        n, a_dim = a.shape
+        pad = np.zeros((horizon - 1, a_dim), np.float32)
+        g = [d % a_dim for d in gripper_dims]
+        pad[:, g] = a[-1, g]
+        ap = np.concatenate([a, pad])
+        idx = np.arange(n)[:, None] + np.arange(horizon)[None, :]
+        act.append(ap[idx])
+        valid.append(idx < n)
+        obs.append(np.asarray(e.states, np.float32))
+        tok.append(np.repeat(t[None], n, axis=0))
+    return {"obs": np.concatenate(obs), "tokens": np.concatenate(tok), "actions": np.concatenate(act),
+            "valid": np.concatenate(valid)}
+
+
+def episode_arrays(episodes: Sequence[Episode], max_tokens: int = 16) -> dict[str, np.ndarray]:
+    """Episodes padded to the longest: obs (E, T, O), actions (E, T, A) (padding repeats the last
+    row), length (E,) int32, tokens (E, L)."""
+    t_max = max(len(e.actions) for e in episodes)
+
+    def pad(x):
+        x = np.asarray(x, np.float32)
+        return np.concatenate([x, np.repeat(x[-1:], t_max - len(x), axis=0)])
+
+    return {"obs": np.stack([pad(e.states) for e in episodes]), "actions": np.stack([pad(e.actions) for e in episodes]),
+            "length": np.array([len(e.actions) for e in episodes], np.int32),
+            "tokens": tokenize([e.instruction for e in episodes], max_tokens)}
+
+
+def obs_stats(episodes: Sequence[Episode], min_std: float = 1e-2) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Per-dimension mean and std of the states (std floored at `min_std`), as float tuples for a config."""
+    s = np.concatenate([np.asarray(e.states, np.float64) for e in episodes])
+    mean, std = s.mean(0), np.maximum(s.std(0), min_std)
+    return tuple(float(np.float32(x)) for x in mean), tuple(float(np.float32(x)) for x in std)
+
+
+def action_stats(episodes: Sequence[Episode]) -> dict[str, list[float]]:
+    """Per-dimension action mean / std / min / max, stored with every checkpoint."""
+    a = np.concatenate([np.asarray(e.actions, np.float64) for e in episodes])
+    return {"mean": a.mean(0).tolist(), "std": a.std(0).tolist(), "min": a.min(0).tolist(), "max": a.max(0).tolist()}

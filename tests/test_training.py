@@ -1,0 +1,241 @@
+"""The trainers: loss goes down, the verifier ranks forward above reversed, resume is exact, 1 and 8
+devices agree, checkpoints survive a kill mid-save, and bad input is refused before training.
+
+Unit tests use a synthetic LeRobot dataset (a point reaching a goal: the action is a function of
+the state), written in milliseconds; the end-to-end test collects real demonstrations.
+"""
+
+import dataclasses
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import jax
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+import configs
+from tapjax import checkpoint
+from tapjax.data import Episode, write_lerobot
+from tapjax.data.chunks import check_episodes, chunk_arrays
+from train import policy, vae, verifier
+from train.loop import OptimConfig
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def synthetic_episodes(n=40, seed=0):
+    """A point p heads for a goal g: a_t = clip((g - p_t) / 0.05, -1, 1) (3 dims; rotation dims 0),
+    gripper closes halfway. The goal lies 0.5 m away, beyond the 0.3 m an episode covers, so every
+    step moves. State (42,): p, g, then zeros. 20 to 30 steps."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        t_len = int(rng.integers(20, 31))
+        p = rng.uniform(-0.2, 0.2, 3)
+        u = rng.normal(size=3)
+        g = p + 0.5 * u / np.linalg.norm(u)
+        states, actions = [], []
+        for t in range(t_len):
+            a = np.zeros(7, np.float32)
+            a[:3] = np.clip((g - p) / 0.05, -1, 1)
+            a[6] = 1.0 if t < t_len // 2 else -1.0
+            s = np.zeros(42, np.float32)
+            s[:3], s[3:6] = p, g
+            states.append(s)
+            actions.append(a)
+            p = p + 0.01 * a[:3]
+        out.append(Episode(np.stack(actions), np.stack(states), "lift the red block", True, i % 3))
+    return out
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    path = tmp_path_factory.mktemp("synthetic") / "demos"
+    write_lerobot(path, synthetic_episodes(), fps=50.0)
+    return path
+
+
+QUICK = OptimConfig(steps=200, batch_size=32, lr=2e-3, schedule="cosine", warmup_steps=10, steps_per_call=50,
+                    eval_every=100, checkpoint_every=100, ema_decay=None)
+
+
+def _cfg(kind, dataset, out, **kw):
+    c = configs.training(kind, "tiny")
+    return dataclasses.replace(c, data=dataset, out=out, **kw)
+
+
+def _losses(out):
+    return [json.loads(ln)["loss"] for ln in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.parametrize("kind", ["policy-flow", "policy-token", "vae", "verifier"])
+def test_each_trainer_lowers_its_loss(kind, dataset, tmp_path):
+    """From the first 50 steps to the last 50, the mean training loss drops by a third or more;
+    the run writes its metrics, a loss plot and a loadable checkpoint."""
+    trainer = {"policy-flow": policy.train, "policy-token": policy.train, "vae": vae.train, "verifier": verifier.train}
+    extra = {"eval_episodes_per_task": 0} if kind.startswith("policy") else {}
+    summary = trainer[kind](_cfg(kind, dataset, tmp_path, optim=QUICK, **extra))
+    losses = _losses(tmp_path)
+    assert len(losses) == 4 and losses[-1] < 0.67 * losses[0], losses
+    assert (tmp_path / "loss.png").stat().st_size > 1000
+    model, meta = checkpoint.load_model(tmp_path / "checkpoints")
+    assert meta["model_config"]["__type__"] == type(model.config).__name__
+    assert summary["steps_per_s"] > 0
+
+
+def test_verifier_ranks_forward_above_reversed_on_held_out(dataset, tmp_path):
+    cfg = _cfg("verifier", dataset, tmp_path, optim=dataclasses.replace(QUICK, steps=400, eval_every=200,
+                                                                         checkpoint_every=200))
+    s = verifier.train(cfg)
+    assert s["val_forward_above_reversed"] > 0.9
+    assert s["val_forward_mean"] > 0 > s["val_reversed_mean"]
+
+
+def test_resume_equals_uninterrupted_training(dataset, tmp_path):
+    """200 steps in one run vs 100 steps, stop, --resume to 200: the same parameters and EMA."""
+    optim = dataclasses.replace(QUICK, ema_decay=0.9)
+    vae.train(_cfg("vae", dataset, tmp_path / "a", optim=optim))
+    vae.train(_cfg("vae", dataset, tmp_path / "b", optim=optim, stop_at=100))
+    assert checkpoint.latest_step(tmp_path / "b" / "checkpoints") == 100
+    vae.train(_cfg("vae", dataset, tmp_path / "b", optim=optim, resume=True))
+    a, _ = checkpoint.load_model(tmp_path / "a" / "checkpoints")
+    b, _ = checkpoint.load_model(tmp_path / "b" / "checkpoints")
+    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=0, atol=1e-6)
+    assert [r["step"] for r in map(json.loads, (tmp_path / "b" / "metrics.jsonl").read_text().splitlines())] == \
+        [50, 100, 150, 200]
+
+
+def test_resume_refuses_a_checkpoint_of_another_config(dataset, tmp_path):
+    vae.train(_cfg("vae", dataset, tmp_path, optim=QUICK, stop_at=100))
+    with pytest.raises(ValueError, match=r"another config.*lr"):
+        vae.train(_cfg("vae", dataset, tmp_path, optim=dataclasses.replace(QUICK, lr=1e-4), resume=True))
+    other = dataclasses.replace(configs.training("vae", "tiny").model, latent_dim=4)
+    with pytest.raises(ValueError, match="latent_dim"):
+        vae.train(_cfg("vae", dataset, tmp_path, optim=QUICK, model=other, resume=True))
+
+
+def _run_child(code, env_extra=None):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), **(env_extra or {}))
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env=env, capture_output=True, text=True,
+                          timeout=600, cwd=ROOT)
+
+
+def test_one_and_eight_devices_give_the_same_losses(dataset, tmp_path):
+    code = f"""
+        import dataclasses, json, jax, configs
+        from train import verifier
+        from train.loop import OptimConfig
+        o = OptimConfig(steps=100, batch_size=32, lr=2e-3, steps_per_call=50, eval_every=50, checkpoint_every=50,
+                        ema_decay=None)
+        c = dataclasses.replace(configs.training("verifier", "tiny"), data="{dataset}", out="{tmp_path}/" + str(len(jax.devices())), optim=o)
+        s = verifier.train(c)
+        print("RESULT", json.dumps([len(jax.devices()), s["val_l1"]]))
+    """
+    results = {}
+    for n in (1, 8):
+        r = _run_child(code, {"XLA_FLAGS": f"--xla_force_host_platform_device_count={n}"})
+        assert r.returncode == 0, r.stderr[-3000:]
+        ndev, val = json.loads(r.stdout.split("RESULT", 1)[1])
+        assert ndev == n
+        results[n] = (_losses(tmp_path / str(n)), val)
+    np.testing.assert_allclose(results[8][0], results[1][0], rtol=2e-4)
+    np.testing.assert_allclose(results[8][1], results[1][1], rtol=2e-4)
+
+
+def test_a_kill_during_save_leaves_the_previous_checkpoint_loadable(tmp_path):
+    """A child saves step 1, then starts saving a large step 2 and is SIGKILLed while Orbax writes it."""
+    code = f"""
+        import jax, jax.numpy as jnp, optax, sys
+        from tapjax import checkpoint, vae, VAEConfig
+        from tapjax.training import init_train_state
+        cfg = VAEConfig(width=32, mlp_dim=32, num_heads=2, num_layers=3, latent_dim=4)
+        m = vae.init_model(cfg, 0)
+        st = init_train_state(m.params, optax.adam(1e-3))
+        meta = {{"model_config": checkpoint.config_to_dict(cfg), "extra": {{"has_ema": True}}}}
+        checkpoint.save("{tmp_path}/ck", 1, st, jax.random.key(0), meta)
+        print("SAVED1", flush=True)
+        big = st.replace(ema=jax.tree.map(lambda x: x, st.ema), opt_state=(st.opt_state, jnp.ones((64, 1024, 1024))))
+        checkpoint.save("{tmp_path}/ck", 2, big, jax.random.key(0), meta)
+        print("SAVED2", flush=True)
+    """
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    child = subprocess.Popen([sys.executable, "-c", textwrap.dedent(code)], env=env, stdout=subprocess.PIPE,
+                             stderr=subprocess.DEVNULL, text=True, cwd=ROOT)
+    assert child.stdout.readline().strip() == "SAVED1"
+    ck = tmp_path / "ck"
+    deadline = time.time() + 120
+    while time.time() < deadline and not any("tmp" in p.name for p in ck.iterdir()):
+        time.sleep(0.005)
+    assert any("tmp" in p.name for p in ck.iterdir()), "the second save never started"
+    child.send_signal(signal.SIGKILL)
+    child.wait()
+    assert checkpoint.latest_step(ck) == 1
+    model, meta = checkpoint.load_model(ck)
+    assert model.config.latent_dim == 4
+
+
+def test_bad_input_is_refused_before_training(dataset, tmp_path):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        vae.train(_cfg("vae", tmp_path / "nowhere", tmp_path / "o"))
+    with pytest.raises(ValueError, match="no episodes"):
+        check_episodes([], 10)
+    short = [e._replace(actions=e.actions[:5], states=e.states[:5]) for e in synthetic_episodes(3)]
+    write_lerobot(tmp_path / "short", short, fps=50.0)
+    with pytest.raises(ValueError, match="shorter than one chunk"):
+        vae.train(_cfg("vae", tmp_path / "short", tmp_path / "o"))
+    # A dataset from elsewhere with a NaN (our writer refuses one): edit the parquet file directly.
+    eps = synthetic_episodes(3)
+    write_lerobot(tmp_path / "nan", eps, fps=50.0)
+    (f,) = (tmp_path / "nan" / "data").glob("chunk-*/file-*.parquet")
+    table = pq.read_table(f)
+    acts = np.stack(table["action"].to_numpy(zero_copy_only=False)).astype(np.float32)
+    acts[len(eps[0].actions) + 4, 2] = np.nan  # episode 1, step 4
+    col = pa.FixedSizeListArray.from_arrays(pa.array(acts.ravel()), acts.shape[1])
+    pq.write_table(table.set_column(table.column_names.index("action"), "action", col), f)
+    with pytest.raises(ValueError, match="episode 1 has a non-finite value in actions at step 4"):
+        verifier.train(_cfg("verifier", tmp_path / "nan", tmp_path / "o"))
+    with pytest.raises(ValueError, match="OptimConfig.lr"):
+        OptimConfig(lr=-1.0)
+    with pytest.raises(ValueError, match="multiple of steps_per_call"):
+        OptimConfig(steps=120, steps_per_call=50)
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    with pytest.raises(ValueError, match="cannot write"):
+        vae.train(_cfg("vae", dataset, blocker / "out", optim=QUICK))
+    with pytest.raises(ValueError, match="action_dim"):
+        vae.train(_cfg("vae", dataset, tmp_path / "o", model=dataclasses.replace(configs.get("tiny").vae, action_dim=6)))
+
+
+def test_chunks_pad_with_hold_still():
+    (e,) = synthetic_episodes(1)
+    c = chunk_arrays([e], horizon=10)
+    n = len(e.actions)
+    assert c["actions"].shape == (n, 10, 7) and c["obs"].shape == (n, 42)
+    np.testing.assert_array_equal(c["actions"][0], e.actions[:10])
+    last = c["actions"][n - 1]
+    np.testing.assert_array_equal(last[0], e.actions[-1])
+    assert np.all(last[1:, :6] == 0) and np.all(last[1:, 6] == e.actions[-1, 6])
+    assert c["valid"][n - 1].sum() == 1
+
+
+def test_the_tiny_chain_runs_end_to_end(tmp_path):
+    """python -m train.all tiny: collect demonstrations in the suite, train both policies, the VAE
+    and the verifier; every stage leaves a loadable checkpoint and the report names them all."""
+    from train import all as train_all
+
+    r = train_all.run(train_all.AllConfig(preset="tiny", root=tmp_path, episodes_per_task=1, closed_loop=False))
+    assert r["stages"]["collect"]["episodes"] >= 18
+    for stage in ("policy-flow", "policy-token", "vae", "verifier"):
+        model, _ = checkpoint.load_model(tmp_path / stage / "checkpoints")
+        assert np.isfinite(r["stages"][stage]["train_loss"])
+    md = (tmp_path / "training.md").read_text()
+    assert all(s in md for s in ("policy-flow", "policy-token", "vae", "verifier"))

@@ -1,0 +1,48 @@
+"""What the trainers share: loading and checking a dataset, the run directory, and the report line."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import numpy as np
+
+from tapjax.data import Episode, read_lerobot
+from tapjax.data.chunks import check_episodes
+
+
+def load_episodes(path: str | pathlib.Path, horizon: int, max_per_task: int | None = None) -> list[Episode]:
+    """A dataset folder -> its episodes, checked (missing folder, empty, too short, NaN: clear errors).
+
+    `max_per_task` keeps the first n episodes of every task (fewer demonstrations, a weaker policy).
+    """
+    path = pathlib.Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"data: {path} does not exist (make one with `python -m train.collect --out {path}`)")
+    episodes = read_lerobot(path)
+    if max_per_task is not None:
+        if max_per_task < 1:
+            raise ValueError(f"max_episodes_per_task: expected None or >= 1, got {max_per_task}")
+        seen: dict[int, int] = {}
+        kept = []
+        for e in episodes:
+            seen[e.task_index] = seen.get(e.task_index, 0) + 1
+            if seen[e.task_index] <= max_per_task:
+                kept.append(e)
+        episodes = kept
+    check_episodes(episodes, horizon, name=f"data {path}")
+    return episodes
+
+
+def write_summary(out: pathlib.Path, summary: dict) -> None:
+    (pathlib.Path(out) / "summary.json").write_text(json.dumps(summary, indent=2, default=lambda o: float(np.asarray(o))))
+
+
+def run_dict(cfg) -> dict:
+    """The fields of a trainer config that define the run, for the checkpoint's resume check
+    (paths, resume, sweeps and the nested model / optimizer configs, saved separately, excluded)."""
+    import dataclasses
+
+    skip = {"out", "resume", "stop_at", "model", "optim", "data", "latent_sweep"}
+    d = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name not in skip}
+    return json.loads(json.dumps(d, default=str))
