@@ -1,13 +1,14 @@
 """MJX tabletop suite: physics and environment throughput vs batch size, and the experts' success.
 
-    python -m eval.env_speed --batches 1 64 --episodes-per-task 3 --chains 0 --out results/env_cpu   # CPU
-    python -m eval.env_speed --out results/env_gpu                                                   # GPU
+    python -m eval.env_speed --batches 1 16 64 --episodes-per-task 0 --chains 0 --out results/env_speed_cpu   # CPU
+    python -m eval.env_speed --out results/env_speed_gpu                                                     # GPU
 
 Physics steps/s: a 10-step `lax.scan` of `vmap(mjx.step)`; env steps/s: `vmap(env.step)` with the
 scripted expert choosing actions (each env step is `substeps` physics steps). Compile is outside the
 timed region; each number is the median of `repeats` timed calls after two warm-up calls. Expert
 success: `episodes_per_task` episodes of every task, and `chains` five-task chains of the
-evaluation set. Writes <out>.json and <out>.md.
+evaluation set (0: skip), and `joint_episodes_per_task` episodes per task of the expert in the
+8-D joint-target action mode. Writes <out>.json and <out>.md.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ class SpeedConfig:
     batches: tuple[int, ...] = (1, 64, 1024, 4096, 16384)
     episodes_per_task: int = 48
     chains: int = 1000
+    joint_episodes_per_task: int = 16
     repeats: int = 5
     out: pathlib.Path = pathlib.Path("results/env_speed")
 
@@ -72,13 +74,18 @@ def _rollout(env, keys, task_arg, steps):
     return jax.jit(lambda k, t: expert_rollout(env, k, t, steps)[0])(keys, task_arg)
 
 
-def expert_success(episodes_per_task: int, chains: int) -> dict:
-    env = envs.make("tabletop")
+def _per_task(env, episodes_per_task, seed):
     ids = jnp.repeat(jnp.arange(len(env.tasks)), episodes_per_task)
-    last = _rollout(env, jax.random.split(jax.random.key(2), len(ids)), ids, env.max_steps)
+    last = _rollout(env, jax.random.split(jax.random.key(seed), len(ids)), ids, env.max_steps)
     ok = np.asarray(last.success).reshape(len(env.tasks), episodes_per_task)
-    out = {"per_task": {n: float(ok[i].mean()) for i, n in enumerate(env.tasks)},
-           "episodes_per_task": episodes_per_task, "mean": float(ok.mean())}
+    return {"per_task": {n: float(ok[i].mean()) for i, n in enumerate(env.tasks)},
+            "episodes_per_task": episodes_per_task, "mean": float(ok.mean())}
+
+
+def expert_success(episodes_per_task: int, chains: int, joint_episodes_per_task: int = 0) -> dict:
+    out = _per_task(envs.make("tabletop"), episodes_per_task, 2) if episodes_per_task else {}
+    if joint_episodes_per_task:
+        out["joint_mode"] = _per_task(envs.make("tabletop", action_mode="joint"), joint_episodes_per_task, 4)
     if chains:
         cenv = envs.make("tabletop-chain")
         last = _rollout(cenv, jax.random.split(jax.random.key(3), chains), jnp.arange(chains), 5 * cenv.max_steps)
@@ -97,7 +104,7 @@ def main(cfg: SpeedConfig) -> dict:
     for b in cfg.batches:
         result["throughput"][b] = throughput(env, b, cfg.repeats)
         print(b, result["throughput"][b], flush=True)
-    result["expert"] = expert_success(cfg.episodes_per_task, cfg.chains)
+    result["expert"] = expert_success(cfg.episodes_per_task, cfg.chains, cfg.joint_episodes_per_task)
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
     cfg.out.with_suffix(".json").write_text(json.dumps(result, indent=2))
     lines = [f"# MJX tabletop: speed and expert success ({result['device']}, {result['platform']}, jax {result['jax']})", "",
@@ -106,9 +113,13 @@ def main(cfg: SpeedConfig) -> dict:
         lines.append(f"| {b} | {r['physics_steps_per_s']:,.0f} | {r['env_steps_per_s']:,.0f} | "
                      f"{r['physics_steps_per_s_in_env']:,.0f} |")
     e = result["expert"]
-    lines += ["", f"Expert success, {e['episodes_per_task']} episodes per task (mean {e['mean']:.1%}):", "",
-              "| task | success |", "|---|---|"]
-    lines += [f"| {n} | {r:.1%} |" for n, r in e["per_task"].items()]
+    if "per_task" in e:
+        j = e.get("joint_mode")
+        lines += ["", f"Expert success, {e['episodes_per_task']} episodes per task (mean {e['mean']:.1%})"
+                  + (f"; joint-target action mode, {j['episodes_per_task']} per task (mean {j['mean']:.1%})" if j else "")
+                  + ":", "", "| task | success | joint mode |" if j else "| task | success |",
+                  "|---|---|---|" if j else "|---|---|"]
+        lines += [f"| {n} | {r:.1%} |" + (f" {j['per_task'][n]:.1%} |" if j else "") for n, r in e["per_task"].items()]
     if "chains" in e:
         c = e["chains"]
         lines += ["", f"Expert on {c['n']} evaluation chains: average length {c['avg_len']:.2f}, all five "

@@ -212,3 +212,36 @@ def test_demonstrations_read_back_exactly(tmp_path):
     assert len(read_lerobot(path)) == 1 and [p.name for p in tmp_path.iterdir()] == ["demos"]
     with pytest.raises(FileNotFoundError, match="info.json"):
         read_lerobot(tmp_path / "missing")
+
+
+def test_joint_action_mode_maps_actions_to_joint_targets():
+    """action_mode="joint": 8-D actions, a[:7] spanning each arm joint's range, a[7] the gripper."""
+    from tapjax.envs import control
+
+    env = envs.make("tabletop", action_mode="joint")
+    assert env.action_dim == 8
+    ix = scene.ids()
+    lo, hi = ix.arm_range[:, 0], ix.arm_range[:, 1]
+    ctrl = np.asarray(control.joint_action_to_ctrl(jnp.array([-1, 1, 0, 0, 0, 0, 0, 1.0])))
+    np.testing.assert_allclose(ctrl[:2], [lo[0], hi[1]], rtol=1e-6)
+    np.testing.assert_allclose(ctrl[2:7], (lo[2:] + hi[2:]) / 2, atol=1e-6)
+    assert ctrl[7] == ctrl[8] == scene.FINGER_OPEN
+    home = np.concatenate([scene.HOME_QPOS, [scene.FINGER_SQUEEZE] * 2])
+    back = np.asarray(control.joint_action_to_ctrl(control.ctrl_to_joint_action(jnp.asarray(home), -1.0)))
+    np.testing.assert_allclose(back, home, atol=1e-6)
+    with pytest.raises(ValueError, match=r"action: expected shape \(8,\)"):
+        env.check_action(jnp.zeros((7,)))
+    with pytest.raises(ValueError, match="action_mode"):
+        envs.make("tabletop", action_mode="torque")
+
+
+def test_episodes_render_to_gif_and_mp4(tmp_path):
+    """The video writer (frames from MuJoCo's renderer, checked by eye elsewhere): GIF and MP4 read back."""
+    import imageio.v3 as iio
+
+    from tapjax.envs.render import save_video
+
+    frames = [np.full((48, 64, 3), 20 * i, np.uint8) for i in range(6)]
+    for name in ("ep.gif", "ep.mp4"):
+        back = iio.imread(save_video(frames, tmp_path / name))
+        assert back.shape[0] == 6 and back.shape[1:3] == (48, 64)

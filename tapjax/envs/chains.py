@@ -30,6 +30,8 @@ def initial_symbolic(qpos: np.ndarray, led: float) -> tasks.Symbolic:
     return tasks.Symbolic(
         block_y=np.array([qpos[a + 1] for a in ix.block_qpos], np.float64),
         free=np.ones(3, bool),
+        block_x=np.array([qpos[a] for a in ix.block_qpos], np.float64),
+        on_table=np.ones(3, bool),
         drawer_open=bool(qpos[ix.drawer] > 0.08),
         slider_left=bool(qpos[ix.slider] > 0.06),
         led=bool(led > 0.5),

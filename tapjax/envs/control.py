@@ -24,8 +24,10 @@ DAMPING = 0.05
 NULL_GAIN = 0.05
 POS_LEAD = 0.03  # the target never leads the grip by more than this (m) ...
 ROT_LEAD = 0.3  # ... or this (rad)
+JOINT_LEAD = 0.05  # joint mode's expert: a joint target never leads its joint by more than this (rad)
 GAIN = 1.5
-ACTION_DIM = 7
+ACTION_DIM = 7  # the end-effector mode
+JOINT_ACTION_DIM = 8  # the joint mode: 7 arm joint targets, normalised to their ranges, and the gripper
 
 
 def grip_pose(m: mjx.Model, d: mjx.Data):
@@ -69,6 +71,18 @@ def joint_targets(m: mjx.Model, d: mjx.Data, target_pos, target_rot, gripper) ->
     return jnp.concatenate([arm, jnp.stack([finger, finger])])
 
 
+def integrated_joint_targets(m: mjx.Model, d: mjx.Data, target_pos, target_rot, gripper) -> jax.Array:
+    """ctrl (nu,) like `joint_targets`, but the IK step is added to the previous joint targets
+    (d.ctrl) instead of to the joints: an integrator that takes out the servos' steady-state error
+    under load (the end-effector mode gets the same from its stored Cartesian target), kept within
+    JOINT_LEAD of the joints so that a blocked arm cannot wind up."""
+    ix = scene.ids()
+    q = d.qpos[ix.arm_qpos]
+    ctrl = joint_targets(m, d, target_pos, target_rot, gripper)
+    arm = jnp.clip(d.ctrl[:7] + ctrl[:7] - q, q - JOINT_LEAD, q + JOINT_LEAD)
+    return ctrl.at[:7].set(jnp.clip(arm, ix.arm_range[:, 0], ix.arm_range[:, 1]))
+
+
 def rotation_error(rot: jax.Array, target: jax.Array) -> jax.Array:
     """World-frame rotation vector taking `rot` to `target` (both (3, 3))."""
     return Rotation.from_matrix(target @ rot.T).as_rotvec()
@@ -79,3 +93,18 @@ def down_rotation(yaw: jax.Array) -> jax.Array:
     c, s = jnp.cos(yaw), jnp.sin(yaw)
     rz = jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     return rz @ jnp.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+def joint_action_to_ctrl(action: jax.Array) -> jax.Array:
+    """Joint mode: ctrl (nu,) from an 8-D action, a[:7] in [-1, 1] spanning each arm joint's range
+    (0 = the middle of the range) and a[7] the gripper (>= 0: open)."""
+    lo, hi = scene.ids().arm_range[:, 0], scene.ids().arm_range[:, 1]
+    arm = lo + (action[:7] + 1.0) * 0.5 * (hi - lo)
+    finger = jnp.where(action[7] >= 0, scene.FINGER_OPEN, scene.FINGER_SQUEEZE)
+    return jnp.concatenate([arm, jnp.stack([finger, finger])])
+
+
+def ctrl_to_joint_action(ctrl: jax.Array, gripper: jax.Array) -> jax.Array:
+    """The inverse of `joint_action_to_ctrl` for the arm: (8,) from ctrl (nu,) and the gripper command."""
+    lo, hi = scene.ids().arm_range[:, 0], scene.ids().arm_range[:, 1]
+    return jnp.concatenate([2.0 * (ctrl[:7] - lo) / (hi - lo) - 1.0, jnp.reshape(gripper, (1,))])

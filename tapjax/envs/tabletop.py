@@ -2,7 +2,7 @@
 
     env = tapjax.envs.make("tabletop")          # one task an episode
     state = env.reset(key, task="open_drawer")  # a task name or index; random when None
-    state = env.step(state, action)             # action (7,) in [-1, 1]
+    state = env.step(state, action)             # action (7,) in [-1, 1]; (8,) with action_mode="joint"
     action = env.expert(state, key)
 
 `State` is a pytree (mujoco_playground style): `data` (mjx.Data), `obs` ({"state": (42,),
@@ -42,6 +42,7 @@ class TabletopConfig:
     instructions: str = "train"  # "train" or "eval" paraphrases
     expert_noise: float = 0.05  # std of the Gaussian noise on the expert's motion commands
     waypoint_jitter: float = 0.004  # metres, uniform, per waypoint and episode
+    action_mode: str = "ee"  # "ee": 7-D relative end-effector command; "joint": 8-D joint targets + gripper
 
     def __post_init__(self):
         if self.max_steps < 1 or self.substeps < 1:
@@ -50,6 +51,8 @@ class TabletopConfig:
             raise ValueError(f"TabletopConfig.instructions: expected 'train' or 'eval', got {self.instructions!r}")
         if self.expert_noise < 0 or self.waypoint_jitter < 0:
             raise ValueError("TabletopConfig: expert_noise and waypoint_jitter must be >= 0")
+        if self.action_mode not in ("ee", "joint"):
+            raise ValueError(f"TabletopConfig.action_mode: expected 'ee' or 'joint', got {self.action_mode!r}")
 
 
 class Tabletop:
@@ -61,7 +64,7 @@ class Tabletop:
         self.mjx_model: mjx.Model = mjx.put_model(self.mj_model, impl="jax")
         self.tasks = tasks.TASKS
         self.max_steps = config.max_steps
-        self.action_dim = control.ACTION_DIM
+        self.action_dim = control.ACTION_DIM if config.action_mode == "ee" else control.JOINT_ACTION_DIM
         self.obs_dim = scene.OBS_DIM
         self.obs_token_sizes = scene.OBS_TOKEN_SIZES
         self.num_tokens = language.MAX_TOKENS
@@ -135,8 +138,12 @@ class Tabletop:
         action = jnp.where(finite, jnp.clip(action, -1.0, 1.0), 0.0)
         d = state.data
         pos, rot = control.grip_pose(m, d)
-        tpos, trot = control.step_target(pos, rot, info["target_pos"], info["target_rot"], action)
-        d = d.replace(ctrl=control.joint_targets(m, d, tpos, trot, action[6]))
+        if self.config.action_mode == "joint":
+            tpos, trot = pos, rot  # the Cartesian target follows the arm, ready for a switch of mode
+            d = d.replace(ctrl=control.joint_action_to_ctrl(action))
+        else:
+            tpos, trot = control.step_target(pos, rot, info["target_pos"], info["target_rot"], action)
+            d = d.replace(ctrl=control.joint_targets(m, d, tpos, trot, action[6]))
         d = jax.lax.scan(lambda x, _: (mjx.step(m, x), None), d, None, length=self.config.substeps)[0]
         down = d.qpos[ix.button] < scene.BUTTON_PRESSED
         led = jnp.where(down & ~info["button_down"], 1.0 - info["led"], info["led"])
@@ -151,9 +158,10 @@ class Tabletop:
         near = jnp.linalg.norm(pos - target) < tol
         count = jnp.where(near, info["hold"] + 1, 0)
         advance = count >= hold
-        # Every program starts by rising clear (and letting go of anything held); the scene is
-        # snapshotted again once that is done, so anchors never point at where a dropped block was.
-        resnap = advance & (info["phase"] == 0)
+        # Every program starts by rising clear (letting go of anything held) and going to the ready
+        # pose; the scene is snapshotted again once that is done, so anchors never point at where a
+        # dropped block was.
+        resnap = advance & (info["phase"] == tasks.SETUP_PHASES - 1)
         fresh = tasks.snapshot(d, info["led"], info["light"])
         snap = jax.tree.map(lambda new, old: jnp.where(resnap, new, old), fresh, info["snap"])
         return dict(info, phase=info["phase"] + advance, hold=jnp.where(advance, 0, count), snap=snap)
@@ -180,18 +188,40 @@ class Tabletop:
         base = snap.anchor_yaw[ref]
         block_yaw = jnp.mod(base + jnp.pi / 4, jnp.pi / 2) - jnp.pi / 4  # the nearest face-aligned yaw
         yaw = jnp.select([p.yaw[t, i] == tasks.YAW_BLOCK, p.yaw[t, i] == tasks.YAW_BLOCK_SIDE,
-                          p.yaw[t, i] == tasks.YAW_SIDE], [block_yaw, block_yaw + jnp.pi / 2, jnp.pi / 2], 0.0)
+                          p.yaw[t, i] == tasks.YAW_SIDE],
+                         [_clear_grasp_yaw(snap, ref, block_yaw), block_yaw + jnp.pi / 2, jnp.pi / 2], 0.0)
         return target, yaw, p.grip[t, i], p.tol[t, i], p.hold[t, i], p.speed[t, i]
 
     def expert(self, state: State, key: jax.Array) -> jax.Array:
-        """The scripted expert's action (7,) for the current task: a waypoint follower on privileged state."""
-        m = self.mjx_model
-        target, yaw, grip, _, _, speed = self._waypoint(state.data, state.info)
-        pos, rot = control.grip_pose(m, state.data)
+        """The scripted expert's action (action_dim,) for the current task: a waypoint follower on
+        privileged state. In joint mode it is the end-effector command turned into joint targets by
+        the same differential IK that the end-effector mode runs inside `step`."""
+        m, d = self.mjx_model, state.data
+        target, yaw, grip, _, _, speed = self._waypoint(d, state.info)
+        pos, rot = control.grip_pose(m, d)
         move = jnp.clip((target - pos) / control.POS_SCALE, -speed, speed)
         turn = jnp.clip(control.rotation_error(rot, control.down_rotation(yaw)) / control.ROT_SCALE, -1.0, 1.0)
         noise = self.config.expert_noise * jax.random.normal(key, (6,))
-        return jnp.concatenate([jnp.clip(jnp.concatenate([move, turn]) + noise, -1.0, 1.0), grip[None]])
+        action = jnp.concatenate([jnp.clip(jnp.concatenate([move, turn]) + noise, -1.0, 1.0), grip[None]])
+        if self.config.action_mode == "ee":
+            return action
+        tpos, trot = control.step_target(pos, rot, pos, rot, action)  # no stored target: start from the pose
+        return control.ctrl_to_joint_action(control.integrated_joint_targets(m, d, tpos, trot, grip), grip)
+
+
+def _clear_grasp_yaw(snap, ref, yaw):
+    """Of the two face-aligned grasp yaws (yaw, yaw + pi/2), the one whose open fingers come down
+    farther from the other blocks on the table (the fingers spread along the hand's y axis)."""
+    rel = snap.block_pos[:, :2] - snap.anchors[ref, :2]  # (3, 2)
+    other = (jnp.linalg.norm(rel, axis=-1) > 1e-3) & (snap.block_pos[:, 2] < scene.BLOCK_HALF + 0.01)
+
+    def room(y):
+        f = jnp.stack([-jnp.sin(y), jnp.cos(y)])  # the finger axis in the world
+        along = jnp.abs(rel @ f)
+        across = jnp.abs(rel[:, 0] * f[1] - rel[:, 1] * f[0])
+        return jnp.min(jnp.where(other & (across < 0.065), along, 1.0))
+
+    return jnp.where(room(yaw + jnp.pi / 2) > room(yaw), yaw + jnp.pi / 2, yaw)
 
 
 class TabletopChain(Tabletop):

@@ -19,10 +19,13 @@ from tapjax.envs import scene
 
 COLORS = scene.BLOCKS
 # Anchor indices: the three blocks, then fixtures, then the grip pose when the task began.
-RED, BLUE, PINK, DRAWER_KNOB, SLIDER_KNOB, BUTTON_TOP, LEVER_TIP, GRIP_START, DRAWER_SLOT = range(9)
-NUM_ANCHORS = 9
+RED, BLUE, PINK, DRAWER_KNOB, SLIDER_KNOB, BUTTON_TOP, LEVER_TIP, GRIP_START, DRAWER_SLOT, READY = range(10)
+NUM_ANCHORS = 10
+READY_POS = (0.45, 0.0, 0.20)  # the grip at the home posture: every program passes through it first
+SETUP_PHASES = 2  # rise, then the ready pose; the scene is snapshotted again when they are done
 
 OPEN, CLOSE = 1.0, -1.0
+PUSH_SIDE = 0.065  # a push puts the closed hand down this far beside the block (metres)
 YAW_ZERO, YAW_BLOCK, YAW_BLOCK_SIDE, YAW_SIDE = 0, 1, 2, 3  # yaw rules: 0, block-aligned, +pi/2 of those
 
 
@@ -39,8 +42,12 @@ class Waypoint:
 
 
 def _up(grip=OPEN):
-    """Rise straight up from wherever the task began (opening the hand: a held block is let go)."""
-    return Waypoint(GRIP_START, (0.0, 0.0, 0.18), grip, tol=0.03, hold=8, abs_z=True)
+    """The setup every program starts with (SETUP_PHASES waypoints): rise straight up from wherever
+    the task began with the hand open (a block still held is let go), then go to the ready pose
+    above the table centre with the task's gripper command, so that every task starts from the
+    posture the arm has at reset, whatever the previous task of a chain left."""
+    return [Waypoint(GRIP_START, (0.0, 0.0, 0.18), OPEN, tol=0.03, hold=12, abs_z=True),
+            Waypoint(READY, (0.0, 0.0, 0.0), grip, tol=0.02, hold=6)]
 
 
 def _grasp(ref, yaw=YAW_BLOCK):
@@ -52,13 +59,13 @@ def _grasp(ref, yaw=YAW_BLOCK):
 
 
 def _lift(c):
-    return [_up(), *_grasp(c), Waypoint(c, (0.0, 0.0, 0.12), CLOSE, YAW_BLOCK, tol=0.015, hold=30)]
+    return [*_up(), *_grasp(c), Waypoint(c, (0.0, 0.0, 0.12), CLOSE, YAW_BLOCK, tol=0.015, hold=30)]
 
 
 def _push(c, sign):
-    side = -0.065 * sign
+    side = -PUSH_SIDE * sign
     return [
-        _up(CLOSE),
+        *_up(CLOSE),
         Waypoint(c, (0.0, side, 0.10), CLOSE, YAW_BLOCK_SIDE, tol=0.015),
         Waypoint(c, (0.0, side, 0.0), CLOSE, YAW_BLOCK_SIDE, tol=0.008),
         Waypoint(c, (0.0, 0.065 * sign, 0.0), CLOSE, YAW_BLOCK_SIDE, tol=0.01),
@@ -68,7 +75,7 @@ def _push(c, sign):
 
 def _pull_knob(ref, delta):
     return [
-        _up(),
+        *_up(),
         *_grasp(ref, YAW_ZERO),
         Waypoint(ref, delta, CLOSE, tol=0.01, speed=0.4),
         Waypoint(ref, delta, OPEN, tol=0.03, hold=6),
@@ -78,7 +85,7 @@ def _pull_knob(ref, delta):
 
 def _press_button():
     return [
-        _up(CLOSE),
+        *_up(CLOSE),
         Waypoint(BUTTON_TOP, (0.0, 0.0, 0.08), CLOSE, tol=0.012),
         Waypoint(BUTTON_TOP, (0.0, 0.0, -0.002), CLOSE, tol=0.006, hold=3),
         Waypoint(BUTTON_TOP, (0.0, 0.0, 0.08), CLOSE, tol=0.02, hold=30),
@@ -87,11 +94,11 @@ def _press_button():
 
 def _flip_lever(sign):
     """Push the lever tip through to the other side (sign +1: toward -y, turning the light on)."""
-    start, end = 0.045 * sign, -0.13 * sign
+    start, end = 0.05 * sign, -0.13 * sign
     return [
-        _up(CLOSE),
+        *_up(CLOSE),
         Waypoint(LEVER_TIP, (0.0, start, 0.08), CLOSE, YAW_SIDE, tol=0.012),
-        Waypoint(LEVER_TIP, (0.0, start, -0.012), CLOSE, YAW_SIDE, tol=0.008),
+        Waypoint(LEVER_TIP, (0.0, start, -0.012), CLOSE, YAW_SIDE, tol=0.014),
         Waypoint(LEVER_TIP, (0.0, end, -0.02), CLOSE, YAW_SIDE, tol=0.01, speed=0.4),
         Waypoint(LEVER_TIP, (0.0, end, 0.10), CLOSE, YAW_SIDE, tol=0.02, hold=30),
     ]
@@ -99,7 +106,7 @@ def _flip_lever(sign):
 
 def _place(c, target, z):
     return [
-        _up(),
+        *_up(),
         *_grasp(c),
         Waypoint(c, (0.0, 0.0, 0.13), CLOSE, YAW_BLOCK, tol=0.02),
         Waypoint(target, (0.0, 0.0, z + 0.08), CLOSE, YAW_BLOCK, tol=0.012),
@@ -210,7 +217,8 @@ def snapshot(d, led, light) -> Snapshot:
     drawer_x = d.xpos[ix.drawer_body, 0]
     slot = jnp.array([0.0, 0.0, 0.0]).at[0].set(drawer_x + 0.075).at[1].set(0.22).at[2].set(0.03 + scene.BLOCK_HALF)
     anchors = jnp.stack([pos[0], pos[1], pos[2], d.geom_xpos[g["drawer_knob"]], d.geom_xpos[g["slider_knob"]],
-                         button_top, d.geom_xpos[g["lever_tip"]], d.site_xpos[ix.grip_site], slot])
+                         button_top, d.geom_xpos[g["lever_tip"]], d.site_xpos[ix.grip_site], slot,
+                         jnp.asarray(READY_POS, pos.dtype)])
     yaw = jnp.zeros((NUM_ANCHORS,)).at[:3].set(scene.yaw_of_quat(quat))
     return Snapshot(pos, d.qpos[ix.drawer], d.qpos[ix.slider], led, light, anchors, yaw)
 
@@ -251,6 +259,20 @@ class Symbolic:
     slider_left: bool
     led: bool
     light: bool
+    drawer_full: bool = False  # a block lies in the drawer (there is room for one)
+    block_x: np.ndarray | None = None  # (3,) approximate x of each block (pushes and lifts keep it)
+    on_table: np.ndarray | None = None  # (3,) bool, the block occupies its (x, y) on the table
+
+
+PUSH_CLEARANCE = 0.075  # the closed hand beside a block, and a pushed block's new place, keep this
+# far (centre to centre, metres) from every other block on the table
+
+
+def _clear(s: Symbolic, color: int, x: float, y: float) -> bool:
+    if s.block_x is None:
+        return True
+    others = [j for j in range(3) if j != color and (s.on_table is None or s.on_table[j])]
+    return all(np.hypot(s.block_x[j] - x, s.block_y[j] - y) >= PUSH_CLEARANCE for j in others)
 
 
 PUSH_STEP = 0.09
@@ -266,7 +288,10 @@ def feasible(task: int, s: Symbolic) -> bool:
     if name.startswith("push_"):
         sign = 1 if name.endswith("left") else -1
         y = s.block_y[color] + sign * PUSH_STEP
-        return bool(s.free[color]) and PUSH_Y_RANGE[0] <= y <= PUSH_Y_RANGE[1]
+        x = None if s.block_x is None else s.block_x[color]
+        room = x is None or (_clear(s, color, x, s.block_y[color] - sign * PUSH_SIDE)
+                             and _clear(s, color, x, y))  # where the hand goes down, and the block ends up
+        return bool(s.free[color]) and PUSH_Y_RANGE[0] <= y <= PUSH_Y_RANGE[1] and room
     if name == "open_drawer":
         return not s.drawer_open
     if name == "close_drawer":
@@ -286,13 +311,15 @@ def feasible(task: int, s: Symbolic) -> bool:
     if name == "stack_red_block_on_blue":
         return bool(s.free[RED] and s.free[BLUE])
     if name.startswith("place_"):
-        return bool(s.drawer_open and s.free[color])
+        return bool(s.drawer_open and s.free[color] and not s.drawer_full)
     raise AssertionError(name)
 
 
 def apply(task: int, s: Symbolic) -> Symbolic:
     """The symbolic effect of a successful `task`."""
-    s = dataclasses.replace(s, block_y=s.block_y.copy(), free=s.free.copy())
+    s = dataclasses.replace(s, block_y=s.block_y.copy(), free=s.free.copy(),
+                            block_x=None if s.block_x is None else s.block_x.copy(),
+                            on_table=None if s.on_table is None else s.on_table.copy())
     name = TASKS[task]
     color = next((c for c, n in enumerate(COLORS) if f"_{n}_" in f"_{name}_"), None)
     if name.startswith("lift_"):
@@ -309,8 +336,13 @@ def apply(task: int, s: Symbolic) -> Symbolic:
         s.light = name == "turn_on_light"
     elif name == "stack_red_block_on_blue":
         s.free[RED] = s.free[BLUE] = False
+        if s.on_table is not None:
+            s.on_table[RED] = False  # it sits on blue, which keeps its place
     elif name.startswith("place_"):
         s.free[color] = False
+        s.drawer_full = True
+        if s.on_table is not None:
+            s.on_table[color] = False
     return s
 
 
