@@ -59,7 +59,7 @@ def _training(kind: str, preset: str):
     from train.verifier import VerifierTrainConfig
 
     root = pathlib.Path("runs") / preset
-    data = root / "demos"
+    data = str(root / "demos")
     tiny = preset == "tiny"
     quick = OptimConfig(steps=200, batch_size=32, lr=1e-3, schedule="cosine", warmup_steps=20, steps_per_call=50,
                         eval_every=100, checkpoint_every=100, ema_decay=0.99)

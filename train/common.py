@@ -7,19 +7,23 @@ import pathlib
 
 import numpy as np
 
-from tapjax.data import Episode, read_lerobot
+from tapjax.data import Episode
 from tapjax.data.chunks import check_episodes
+from tapjax.data.readers import FORMATS, KeyMap, read_episodes
 
 
-def load_episodes(path: str | pathlib.Path, horizon: int, max_per_task: int | None = None) -> list[Episode]:
-    """A dataset folder -> its episodes, checked (missing folder, empty, too short, NaN: clear errors).
+def load_episodes(spec: str | pathlib.Path, horizon: int, max_per_task: int | None = None,
+                  keys: KeyMap = KeyMap()) -> list[Episode]:
+    """A dataset ('lerobot:PATH', 'hdf5:PATH', 'calvin:PATH' or a path) -> its episodes, checked
+    (missing, empty, too short, NaN: clear errors).
 
     `max_per_task` keeps the first n episodes of every task (fewer demonstrations, a weaker policy).
     """
-    path = pathlib.Path(path)
+    s = str(spec)
+    path = pathlib.Path(s.split(":", 1)[1] if s.split(":", 1)[0] in FORMATS else s)
     if not path.exists():
         raise FileNotFoundError(f"data: {path} does not exist (make one with `python -m train.collect --out {path}`)")
-    episodes = read_lerobot(path)
+    episodes = read_episodes(spec, keys)
     if max_per_task is not None:
         if max_per_task < 1:
             raise ValueError(f"max_episodes_per_task: expected None or >= 1, got {max_per_task}")
@@ -30,7 +34,7 @@ def load_episodes(path: str | pathlib.Path, horizon: int, max_per_task: int | No
             if seen[e.task_index] <= max_per_task:
                 kept.append(e)
         episodes = kept
-    check_episodes(episodes, horizon, name=f"data {path}")
+    check_episodes(episodes, horizon, name=f"data {spec}")
     return episodes
 
 
@@ -43,6 +47,6 @@ def run_dict(cfg) -> dict:
     (paths, resume, sweeps and the nested model / optimizer configs, saved separately, excluded)."""
     import dataclasses
 
-    skip = {"out", "resume", "stop_at", "model", "optim", "data", "latent_sweep"}
+    skip = {"out", "resume", "stop_at", "model", "optim", "data", "keys", "latent_sweep"}
     d = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name not in skip}
     return json.loads(json.dumps(d, default=str))

@@ -25,13 +25,15 @@ from tapjax import checkpoint, policies
 from tapjax.config import PolicyConfig
 from tapjax.data.chunks import action_stats, chunk_arrays, obs_stats, split_episodes
 from tapjax.policies import PolicyBatch
+from tapjax.data.readers import KeyMap
 from train import common
 from train.loop import FitSpec, OptimConfig, fit, uniform_batch
 
 
 @dataclasses.dataclass(frozen=True)
 class PolicyTrainConfig:
-    data: pathlib.Path = pathlib.Path("runs/demos")
+    data: str = "runs/demos"  # a dataset: "lerobot:PATH", "hdf5:PATH", "calvin:PATH" or a path
+    keys: KeyMap = KeyMap()  # column / dataset names of actions and state, for datasets from elsewhere
     out: pathlib.Path = pathlib.Path("runs/policy")
     model: PolicyConfig = PolicyConfig()
     optim: OptimConfig = OptimConfig(steps=20_000, batch_size=256, lr=3e-4, schedule="cosine", warmup_steps=500,
@@ -76,7 +78,7 @@ def closed_loop(model, episodes_per_task: int, chains: int, execute: int) -> dic
 
 def train(cfg: PolicyTrainConfig) -> dict:
     c = cfg.model
-    episodes = common.load_episodes(cfg.data, c.horizon, cfg.max_episodes_per_task)
+    episodes = common.load_episodes(cfg.data, c.horizon, cfg.max_episodes_per_task, keys=cfg.keys)
     if episodes[0].actions.shape[1] != c.action_dim or episodes[0].states.shape[1] != c.obs_dim:
         raise ValueError(f"model: reads obs {c.obs_dim} / actions {c.action_dim} dims, the data has "
                          f"{episodes[0].states.shape[1]} / {episodes[0].actions.shape[1]}")

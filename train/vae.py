@@ -20,13 +20,15 @@ import numpy as np
 from tapjax import checkpoint, vae as vae_lib
 from tapjax.config import VAEConfig
 from tapjax.data.chunks import action_stats, chunk_arrays, split_episodes
+from tapjax.data.readers import KeyMap
 from train import common
 from train.loop import FitSpec, OptimConfig, fit, uniform_batch
 
 
 @dataclasses.dataclass(frozen=True)
 class VAETrainConfig:
-    data: pathlib.Path = pathlib.Path("runs/demos")
+    data: str = "runs/demos"  # a dataset: "lerobot:PATH", "hdf5:PATH", "calvin:PATH" or a path
+    keys: KeyMap = KeyMap()  # column / dataset names of actions and state, for datasets from elsewhere
     out: pathlib.Path = pathlib.Path("runs/vae")
     model: VAEConfig = VAEConfig()
     optim: OptimConfig = OptimConfig(steps=20_000, batch_size=64, lr=1e-4, schedule="linear", grad_clip=1.0,
@@ -58,7 +60,7 @@ def train(cfg: VAETrainConfig) -> dict:
             out[d] = train(sub)
         return {"sweep": out}
     c = cfg.model
-    episodes = common.load_episodes(cfg.data, c.horizon)
+    episodes = common.load_episodes(cfg.data, c.horizon, keys=cfg.keys)
     if episodes[0].actions.shape[1] != c.action_dim:
         raise ValueError(f"model.action_dim: {c.action_dim}, but the data's actions have "
                          f"{episodes[0].actions.shape[1]} dims")

@@ -22,13 +22,15 @@ from tapjax import checkpoint, progress, verifier as verifier_lib
 from tapjax.config import VerifierConfig
 from tapjax.data.chunks import action_stats, episode_arrays, obs_stats, split_episodes
 from tapjax.verifier import ProgressBatch
+from tapjax.data.readers import KeyMap
 from train import common
 from train.loop import FitSpec, OptimConfig, fit
 
 
 @dataclasses.dataclass(frozen=True)
 class VerifierTrainConfig:
-    data: pathlib.Path = pathlib.Path("runs/demos")
+    data: str = "runs/demos"  # a dataset: "lerobot:PATH", "hdf5:PATH", "calvin:PATH" or a path
+    keys: KeyMap = KeyMap()  # column / dataset names of actions and state, for datasets from elsewhere
     out: pathlib.Path = pathlib.Path("runs/verifier")
     model: VerifierConfig = VerifierConfig()
     optim: OptimConfig = OptimConfig(steps=20_000, batch_size=256, lr=3e-4, schedule="cosine", warmup_steps=500,
@@ -89,7 +91,7 @@ def train(cfg: VerifierTrainConfig) -> dict:
         raise ValueError(f"optim.batch_size: expected an even number (positive + negative pairs), got "
                          f"{cfg.optim.batch_size}")
     c = cfg.model
-    episodes = common.load_episodes(cfg.data, max(c.horizon, 2 * cfg.k_range[0]))
+    episodes = common.load_episodes(cfg.data, max(c.horizon, 2 * cfg.k_range[0]), keys=cfg.keys)
     if episodes[0].actions.shape[1] != c.action_dim or episodes[0].states.shape[1] != c.obs_dim:
         raise ValueError(f"model: reads obs {c.obs_dim} / actions {c.action_dim} dims, the data has "
                          f"{episodes[0].states.shape[1]} / {episodes[0].actions.shape[1]}")

@@ -1,0 +1,227 @@
+"""One reader interface over the common demonstration formats: `read_episodes(spec) -> [Episode]`.
+
+    read_episodes("lerobot:/data/my_set")                       # LeRobot v3.0 or v2.1 (from meta/info.json)
+    read_episodes("lerobot:/data/pi_set", keys=KeyMap(action="actions", state="state"))   # openpi's names
+    read_episodes("hdf5:/data/libero_spatial/demo.hdf5")        # robomimic / LIBERO
+    read_episodes("calvin:/data/calvin/training")               # CALVIN (language-annotated windows)
+    read_episodes("/data/anything")                             # format detected from the files
+
+Every reader yields `Episode(actions (T, A) float32, states (T, S) float32, instruction)`. pyarrow,
+h5py and numpy only. Video / image features are skipped (state-based training), with a note.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import warnings
+from typing import Sequence
+
+import numpy as np
+
+from tapjax.data.episode import Episode
+
+FORMATS = ("lerobot", "hdf5", "calvin")
+
+
+@dataclasses.dataclass(frozen=True)
+class KeyMap:
+    """Which columns / datasets hold the actions and the state.
+
+    LeRobot: column names (`action`, `observation.state`; openpi's converted sets use `actions`,
+    `state`). HDF5: `action` is the dataset under data/demo_N (robomimic: `actions`); the state is
+    the concatenation of `obs_keys` under data/demo_N/obs (default: every low-dimensional obs key in
+    sorted order), or of `states` when there is no obs group.
+    """
+
+    action: str | None = None
+    state: str | None = None
+    obs_keys: tuple[str, ...] = ()
+
+
+def split_spec(spec: str | pathlib.Path) -> tuple[str, pathlib.Path]:
+    """'fmt:/path' -> (fmt, path); a bare path gets its format detected."""
+    s = str(spec)
+    fmt, sep, rest = s.partition(":")
+    if sep and fmt in FORMATS:
+        path = pathlib.Path(rest)
+    else:
+        fmt, path = None, pathlib.Path(s)
+    if not path.exists():
+        raise FileNotFoundError(f"data: {path} does not exist")
+    return fmt or detect_format(path), path
+
+
+def detect_format(path: pathlib.Path) -> str:
+    if path.is_dir() and (path / "meta" / "info.json").exists():
+        return "lerobot"
+    if path.is_file() and path.suffix in (".hdf5", ".h5", ".he5"):
+        return "hdf5"
+    if path.is_dir() and ((path / "ep_start_end_ids.npy").exists() or any(path.glob("episode_*.npz"))):
+        return "calvin"
+    if path.is_dir() and len(list(path.glob("*.hdf5"))) == 1:
+        return "hdf5"
+    raise ValueError(f"data: cannot tell the format of {path}; write it as 'lerobot:PATH', 'hdf5:PATH' or "
+                     f"'calvin:PATH' (formats: {', '.join(FORMATS)})")
+
+
+def read_episodes(spec: str | pathlib.Path, keys: KeyMap = KeyMap()) -> list[Episode]:
+    """All episodes of a dataset given as 'fmt:/path' or a path (see the module docstring)."""
+    fmt, path = split_spec(spec)
+    reader = {"lerobot": read_lerobot_any, "hdf5": read_hdf5, "calvin": read_calvin}[fmt]
+    return reader(path, keys)
+
+
+# ---- LeRobot v3.0 and v2.1 ----
+
+def _frames(tables, keys: KeyMap, where: pathlib.Path):
+    import pyarrow as pa
+
+    data = pa.concat_tables(tables)
+    a_key = keys.action or ("action" if "action" in data.column_names else "actions")
+    s_key = keys.state or next((k for k in ("observation.state", "state", "observation/state")
+                                if k in data.column_names), "observation.state")
+    for col in (a_key, s_key, "episode_index"):
+        if col not in data.column_names:
+            raise ValueError(f"{where}: column {col!r} missing; columns are {data.column_names} "
+                             f"(set KeyMap(action=..., state=...) for other names)")
+    to_np = lambda c: np.stack(data[c].to_numpy(zero_copy_only=False)).astype(np.float32)  # noqa: E731
+    task = data["task_index"].to_numpy() if "task_index" in data.column_names else np.zeros(len(data), np.int64)
+    frame = data["frame_index"].to_numpy() if "frame_index" in data.column_names else None
+    return to_np(a_key), to_np(s_key), data["episode_index"].to_numpy(), task, frame
+
+
+def _note_videos(info: dict, where: pathlib.Path) -> None:
+    videos = [k for k, f in info.get("features", {}).items() if f.get("dtype") in ("video", "image")]
+    if videos:
+        warnings.warn(f"{where}: skipping image/video features {videos} (state-based training)", stacklevel=3)
+
+
+def read_lerobot_any(path: pathlib.Path, keys: KeyMap = KeyMap()) -> list[Episode]:
+    import pyarrow.parquet as pq
+
+    info_file = path / "meta" / "info.json"
+    if not info_file.exists():
+        raise FileNotFoundError(f"{info_file}: missing; not a LeRobot dataset folder")
+    info = json.loads(info_file.read_text())
+    version = str(info.get("codebase_version", ""))
+    _note_videos(info, path)
+    if version.startswith("v3"):
+        tasks = pq.read_table(path / "meta" / "tasks.parquet").to_pydict()
+        task_text = dict(zip(tasks["task_index"], tasks["task"]))
+        files = sorted((path / "data").glob("chunk-*/file-*.parquet"))
+        meta_files = sorted((path / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+        meta = {}
+        if meta_files:
+            import pyarrow as pa
+
+            m = pa.concat_tables([pq.read_table(f) for f in meta_files]).to_pydict()
+            meta = {e: {k: m[k][i] for k in m} for i, e in enumerate(m["episode_index"])}
+    elif version.startswith("v2"):
+        task_text = {}
+        tasks_file = path / "meta" / "tasks.jsonl"
+        if tasks_file.exists():
+            for line in tasks_file.read_text().splitlines():
+                if line.strip():
+                    row = json.loads(line)
+                    task_text[row["task_index"]] = row["task"]
+        files = sorted((path / "data").glob("chunk-*/episode_*.parquet"))
+        meta = {}
+        ep_file = path / "meta" / "episodes.jsonl"
+        if ep_file.exists():
+            for line in ep_file.read_text().splitlines():
+                if line.strip():
+                    row = json.loads(line)
+                    meta[row["episode_index"]] = row
+    else:
+        raise ValueError(f"{info_file}: codebase_version {version!r}; supported: v2.x, v3.x")
+    if not files:
+        raise ValueError(f"{path / 'data'}: no parquet files (an empty dataset)")
+    actions, states, ep_index, task_index, frame = _frames([pq.read_table(f) for f in files], keys, path)
+    out = []
+    for e in dict.fromkeys(ep_index.tolist()):
+        rows = np.nonzero(ep_index == e)[0]
+        if frame is not None:
+            rows = rows[np.argsort(frame[rows], kind="stable")]
+        m = meta.get(e, {})
+        text = task_text.get(int(task_index[rows[0]]))
+        if text is None:
+            text = (m.get("tasks") or [""])[0]
+        out.append(Episode(actions[rows], states[rows], str(text), bool(m.get("success", True)),
+                           int(m.get("suite_task_index", task_index[rows[0]]))))
+    return out
+
+
+# ---- robomimic / LIBERO HDF5 ----
+
+def read_hdf5(path: pathlib.Path, keys: KeyMap = KeyMap()) -> list[Episode]:
+    import h5py
+
+    if path.is_dir():
+        (path,) = sorted(path.glob("*.hdf5"))
+    with h5py.File(path, "r") as f:
+        if "data" not in f:
+            raise ValueError(f"{path}: no 'data' group (robomimic / LIBERO layout: data/demo_N/...)")
+        data = f["data"]
+        instruction = ""
+        if "problem_info" in data.attrs:
+            instruction = json.loads(data.attrs["problem_info"]).get("language_instruction", "")
+        demos = sorted(data.keys(), key=lambda k: int(k.split("_")[-1]) if k.split("_")[-1].isdigit() else k)
+        if not demos:
+            raise ValueError(f"{path}: data/ holds no demonstrations")
+        out, skipped = [], set()
+        for name in demos:
+            g = data[name]
+            a_key = keys.action or ("actions" if "actions" in g else "action")
+            if a_key not in g:
+                raise ValueError(f"{path}: data/{name} has no {a_key!r} dataset; it has {sorted(g.keys())}")
+            actions = np.asarray(g[a_key], np.float32)
+            if "obs" in g:
+                obs = g["obs"]
+                names = list(keys.obs_keys) or sorted(k for k in obs.keys() if obs[k].ndim <= 2)
+                skipped |= {k for k in obs.keys() if obs[k].ndim > 2}
+                missing = [k for k in names if k not in obs]
+                if missing:
+                    raise ValueError(f"{path}: data/{name}/obs lacks {missing}; it has {sorted(obs.keys())}")
+                parts = [np.asarray(obs[k], np.float32).reshape(len(actions), -1) for k in names]
+                states = np.concatenate(parts, axis=1)
+            elif "states" in g:
+                states = np.asarray(g["states"], np.float32)
+            else:
+                raise ValueError(f"{path}: data/{name} has neither obs/ nor states")
+            text = instruction or str(g.attrs.get("instruction", ""))
+            out.append(Episode(actions, states, text))
+        if skipped:
+            warnings.warn(f"{path}: skipping image observations {sorted(skipped)} (state-based training)", stacklevel=2)
+    return out
+
+
+# ---- CALVIN ----
+
+def read_calvin(path: pathlib.Path, keys: KeyMap = KeyMap()) -> list[Episode]:
+    """Language-annotated windows (lang_annotations/auto_lang_ann.npy) when present, else the
+    episodes of ep_start_end_ids.npy without instructions. Actions: `rel_actions` (7); state:
+    robot_obs (15) + scene_obs (24)."""
+    a_key = keys.action or "rel_actions"
+    ann_file = path / "lang_annotations" / "auto_lang_ann.npy"
+    if ann_file.exists():
+        ann = np.load(ann_file, allow_pickle=True).item()
+        windows = [(int(s), int(e), str(t)) for (s, e), t in zip(ann["info"]["indx"], ann["language"]["ann"])]
+    elif (path / "ep_start_end_ids.npy").exists():
+        windows = [(int(s), int(e), "") for s, e in np.load(path / "ep_start_end_ids.npy")]
+    else:
+        raise ValueError(f"{path}: neither lang_annotations/auto_lang_ann.npy nor ep_start_end_ids.npy (not CALVIN)")
+    out = []
+    for start, end, text in windows:
+        acts, states = [], []
+        for i in range(start, end + 1):  # CALVIN's end index is inclusive
+            f = path / f"episode_{i:07d}.npz"
+            if not f.exists():
+                raise FileNotFoundError(f"{f}: frame {i} of the window [{start}, {end}] is missing")
+            frame = np.load(f)
+            acts.append(np.asarray(frame[a_key], np.float32))
+            states.append(np.concatenate([frame["robot_obs"], frame["scene_obs"]]).astype(np.float32))
+        out.append(Episode(np.stack(acts), np.stack(states), text))
+    return out
+
