@@ -150,3 +150,35 @@ def test_the_vae_trainer_runs_on_a_lerobot_spec(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     summary = json.loads((tmp_path / "vae" / "summary.json").read_text())
     assert summary["train_chunks"] > 0 and np.isfinite(summary["val_recon_mse"])
+
+
+def test_bad_datasets_name_the_file_and_field(tmp_path):
+    eps = _episodes()
+    write_lerobot(tmp_path / "v", eps, fps=10.0)
+    info = json.loads((tmp_path / "v" / "meta" / "info.json").read_text())
+    (tmp_path / "v" / "meta" / "info.json").write_text(json.dumps(dict(info, codebase_version="v1.6")))
+    with pytest.raises(ValueError, match=r"codebase_version 'v1.6'"):
+        read_episodes(f"lerobot:{tmp_path / 'v'}")
+    write_lerobot(tmp_path / "t", eps, fps=10.0)
+    (f,) = (tmp_path / "t" / "data").glob("chunk-*/file-*.parquet")
+    f.write_bytes(f.read_bytes()[: len(f.read_bytes()) // 2])
+    with pytest.raises(ValueError, match=r"file-000.parquet: cannot read this parquet file"):
+        read_episodes(tmp_path / "t")
+    h = tmp_path / "cut.hdf5"
+    with h5py.File(h, "w") as g:
+        g["data/demo_0/actions"] = np.zeros((50, 7))
+        g["data/demo_0/obs/x"] = np.zeros((50, 3))
+    h.write_bytes(h.read_bytes()[:300])
+    with pytest.raises(ValueError, match="cut.hdf5: cannot read this HDF5 file"):
+        read_episodes(h)
+    with h5py.File(tmp_path / "nokey.hdf5", "w") as g:
+        g["data/demo_0/act"] = np.zeros((5, 7))
+        g["data/demo_0/obs/x"] = np.zeros((5, 3))
+    with pytest.raises(ValueError, match=r"no 'actions' or 'action' dataset; it has \['act', 'obs'\]"):
+        read_episodes(tmp_path / "nokey.hdf5")
+    c = tmp_path / "calvin"
+    c.mkdir()
+    np.savez(c / "episode_0000000.npz", actions=np.zeros(7), robot_obs=np.zeros(15), scene_obs=np.zeros(24))
+    np.save(c / "ep_start_end_ids.npy", np.array([[0, 0]]))
+    with pytest.raises(ValueError, match=r"missing \['rel_actions'\]; the frame has"):
+        read_episodes(f"calvin:{c}")

@@ -16,8 +16,6 @@ import dataclasses
 import json
 import pathlib
 import warnings
-from typing import Sequence
-
 import numpy as np
 
 from tapjax.data.episode import Episode
@@ -92,6 +90,16 @@ def _frames(tables, keys: KeyMap, where: pathlib.Path):
     return to_np(a_key), to_np(s_key), data["episode_index"].to_numpy(), task, frame
 
 
+def _read_parquet(f: pathlib.Path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        return pq.read_table(f)
+    except (pa.ArrowException, OSError) as e:
+        raise ValueError(f"{f}: cannot read this parquet file (truncated or not parquet): {e}") from e
+
+
 def _note_videos(info: dict, where: pathlib.Path) -> None:
     videos = [k for k, f in info.get("features", {}).items() if f.get("dtype") in ("video", "image")]
     if videos:
@@ -99,8 +107,6 @@ def _note_videos(info: dict, where: pathlib.Path) -> None:
 
 
 def read_lerobot_any(path: pathlib.Path, keys: KeyMap = KeyMap()) -> list[Episode]:
-    import pyarrow.parquet as pq
-
     info_file = path / "meta" / "info.json"
     if not info_file.exists():
         raise FileNotFoundError(f"{info_file}: missing; not a LeRobot dataset folder")
@@ -108,7 +114,7 @@ def read_lerobot_any(path: pathlib.Path, keys: KeyMap = KeyMap()) -> list[Episod
     version = str(info.get("codebase_version", ""))
     _note_videos(info, path)
     if version.startswith("v3"):
-        tasks = pq.read_table(path / "meta" / "tasks.parquet").to_pydict()
+        tasks = _read_parquet(path / "meta" / "tasks.parquet").to_pydict()
         task_text = dict(zip(tasks["task_index"], tasks["task"]))
         files = sorted((path / "data").glob("chunk-*/file-*.parquet"))
         meta_files = sorted((path / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
@@ -116,7 +122,7 @@ def read_lerobot_any(path: pathlib.Path, keys: KeyMap = KeyMap()) -> list[Episod
         if meta_files:
             import pyarrow as pa
 
-            m = pa.concat_tables([pq.read_table(f) for f in meta_files]).to_pydict()
+            m = pa.concat_tables([_read_parquet(f) for f in meta_files]).to_pydict()
             meta = {e: {k: m[k][i] for k in m} for i, e in enumerate(m["episode_index"])}
     elif version.startswith("v2"):
         task_text = {}
@@ -138,7 +144,7 @@ def read_lerobot_any(path: pathlib.Path, keys: KeyMap = KeyMap()) -> list[Episod
         raise ValueError(f"{info_file}: codebase_version {version!r}; supported: v2.x, v3.x")
     if not files:
         raise ValueError(f"{path / 'data'}: no parquet files (an empty dataset)")
-    actions, states, ep_index, task_index, frame = _frames([pq.read_table(f) for f in files], keys, path)
+    actions, states, ep_index, task_index, frame = _frames([_read_parquet(f) for f in files], keys, path)
     out = []
     for e in dict.fromkeys(ep_index.tolist()):
         rows = np.nonzero(ep_index == e)[0]
@@ -160,7 +166,11 @@ def read_hdf5(path: pathlib.Path, keys: KeyMap = KeyMap()) -> list[Episode]:
 
     if path.is_dir():
         (path,) = sorted(path.glob("*.hdf5"))
-    with h5py.File(path, "r") as f:
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read this HDF5 file (truncated or not HDF5): {e}") from e
+    with f:
         if "data" not in f:
             raise ValueError(f"{path}: no 'data' group (robomimic / LIBERO layout: data/demo_N/...)")
         data = f["data"]
@@ -175,7 +185,9 @@ def read_hdf5(path: pathlib.Path, keys: KeyMap = KeyMap()) -> list[Episode]:
             g = data[name]
             a_key = keys.action or ("actions" if "actions" in g else "action")
             if a_key not in g:
-                raise ValueError(f"{path}: data/{name} has no {a_key!r} dataset; it has {sorted(g.keys())}")
+                want = repr(a_key) if keys.action else "'actions' or 'action'"
+                raise ValueError(f"{path}: data/{name} has no {want} dataset; it has {sorted(g.keys())} "
+                                 f"(set KeyMap(action=...))")
             actions = np.asarray(g[a_key], np.float32)
             if "obs" in g:
                 obs = g["obs"]
@@ -219,7 +231,13 @@ def read_calvin(path: pathlib.Path, keys: KeyMap = KeyMap()) -> list[Episode]:
             f = path / f"episode_{i:07d}.npz"
             if not f.exists():
                 raise FileNotFoundError(f"{f}: frame {i} of the window [{start}, {end}] is missing")
-            frame = np.load(f)
+            try:
+                frame = np.load(f)
+                missing = [k for k in (a_key, "robot_obs", "scene_obs") if k not in frame.files]
+            except (OSError, ValueError, EOFError) as e:
+                raise ValueError(f"{f}: cannot read this npz frame (truncated?): {e}") from e
+            if missing:
+                raise ValueError(f"{f}: missing {missing}; the frame has {sorted(frame.files)}")
             acts.append(np.asarray(frame[a_key], np.float32))
             states.append(np.concatenate([frame["robot_obs"], frame["scene_obs"]]).astype(np.float32))
         out.append(Episode(np.stack(acts), np.stack(states), text))
