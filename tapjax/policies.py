@@ -131,20 +131,19 @@ class TokenPolicy(nnx.Module):
         c = self.config
         mem, mask = self.encoder(obs, tokens)
         b, s = obs.shape[0], c.horizon * c.action_dim
-        seq = jnp.full((b, num_samples, s), c.num_bins, jnp.int32)  # position 0 stays begin-of-chunk
+        # seq[..., 0] is begin-of-chunk, seq[..., j + 1] the j-th sampled token; token i is read
+        # from the logits at position i of seq[..., :s].
+        seq = jnp.full((b, num_samples, s + 1), c.num_bins, jnp.int32)
 
-        def step(i, carry):
-            seq, out = carry
-            logit = self.logits(mem, mask, seq)[:, :, i]  # (B, K, num_bins): the distribution of token i
+        def step(i, seq):
+            logit = self.logits(mem, mask, seq[:, :, :s])[:, :, i]  # (B, K, num_bins)
             if c.temperature == 0:
                 tok = jnp.argmax(logit, axis=-1)
             else:
                 tok = jax.random.categorical(jax.random.fold_in(key, i), logit / c.temperature)
-            out = out.at[:, :, i].set(tok)
-            seq = jnp.where(i + 1 < s, seq.at[:, :, jnp.minimum(i + 1, s - 1)].set(tok), seq)
-            return seq, out
+            return seq.at[:, :, i + 1].set(tok)
 
-        _, out = jax.lax.fori_loop(0, s, step, (seq, jnp.zeros((b, num_samples, s), jnp.int32)))
+        out = jax.lax.fori_loop(0, s, step, seq)[:, :, 1:]
         return from_bins(out.reshape(b, num_samples, c.horizon, c.action_dim), c)
 
     def loss(self, obs, tokens, actions, key):

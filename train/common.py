@@ -9,7 +9,7 @@ import numpy as np
 
 from tapjax.data import Episode
 from tapjax.data.chunks import check_episodes
-from tapjax.data.readers import FORMATS, KeyMap, read_episodes
+from tapjax.data.readers import KeyMap, read_episodes
 
 
 def load_episodes(spec: str | pathlib.Path, horizon: int, max_per_task: int | None = None,
@@ -19,11 +19,7 @@ def load_episodes(spec: str | pathlib.Path, horizon: int, max_per_task: int | No
 
     `max_per_task` keeps the first n episodes of every task (fewer demonstrations, a weaker policy).
     """
-    s = str(spec)
-    path = pathlib.Path(s.split(":", 1)[1] if s.split(":", 1)[0] in FORMATS else s)
-    if not path.exists():
-        raise FileNotFoundError(f"data: {path} does not exist (make one with `python -m train.collect --out {path}`)")
-    episodes = read_episodes(spec, keys)
+    episodes = read_episodes(spec, keys)  # a missing path: FileNotFoundError naming it
     if max_per_task is not None:
         if max_per_task < 1:
             raise ValueError(f"max_episodes_per_task: expected None or >= 1, got {max_per_task}")

@@ -153,7 +153,7 @@ def fit(spec: FitSpec, optim: OptimConfig, out: str | os.PathLike, resume: bool 
     update = make_update(spec.loss, optimizer, optim.ema_decay)
     replicated = NamedSharding(mesh, P())
     split = NamedSharding(mesh, P("data"))
-    meta = dict(spec.meta, optim=dataclasses.asdict(optim) | {"ema_decay": optim.ema_decay},
+    meta = dict(spec.meta, optim=dataclasses.asdict(optim),
                 extra=dict(spec.meta.get("extra", {}), has_ema=optim.ema_decay is not None))
     base_key = jax.random.key(optim.seed)
     state = init_train_state(spec.model.params, optimizer, ema=optim.ema_decay is not None)

@@ -100,6 +100,11 @@ def _read_parquet(f: pathlib.Path):
         raise ValueError(f"{f}: cannot read this parquet file (truncated or not parquet): {e}") from e
 
 
+def _jsonl(f: pathlib.Path) -> list[dict]:
+    """The rows of a JSON-lines file; none when it does not exist."""
+    return [json.loads(ln) for ln in f.read_text().splitlines() if ln.strip()] if f.exists() else []
+
+
 def _note_videos(info: dict, where: pathlib.Path) -> None:
     videos = [k for k, f in info.get("features", {}).items() if f.get("dtype") in ("video", "image")]
     if videos:
@@ -125,21 +130,9 @@ def read_lerobot_any(path: pathlib.Path, keys: KeyMap = KeyMap()) -> list[Episod
             m = pa.concat_tables([_read_parquet(f) for f in meta_files]).to_pydict()
             meta = {e: {k: m[k][i] for k in m} for i, e in enumerate(m["episode_index"])}
     elif version.startswith("v2"):
-        task_text = {}
-        tasks_file = path / "meta" / "tasks.jsonl"
-        if tasks_file.exists():
-            for line in tasks_file.read_text().splitlines():
-                if line.strip():
-                    row = json.loads(line)
-                    task_text[row["task_index"]] = row["task"]
+        task_text = {r["task_index"]: r["task"] for r in _jsonl(path / "meta" / "tasks.jsonl")}
         files = sorted((path / "data").glob("chunk-*/episode_*.parquet"))
-        meta = {}
-        ep_file = path / "meta" / "episodes.jsonl"
-        if ep_file.exists():
-            for line in ep_file.read_text().splitlines():
-                if line.strip():
-                    row = json.loads(line)
-                    meta[row["episode_index"]] = row
+        meta = {r["episode_index"]: r for r in _jsonl(path / "meta" / "episodes.jsonl")}
     else:
         raise ValueError(f"{info_file}: codebase_version {version!r}; supported: v2.x, v3.x")
     if not files:
