@@ -19,7 +19,8 @@ import jax
 import tyro
 
 import configs
-from train import collect, policy, vae, verifier
+from tapjax import checkpoint
+from train import collect, export, policy, vae, verifier
 
 STAGES = ("collect", "policy-flow", "policy-token", "vae", "verifier")
 
@@ -32,6 +33,7 @@ class AllConfig:
     skip: tuple[str, ...] = ()  # stages to skip (e.g. collect, when the demos exist)
     report: pathlib.Path | None = None
     closed_loop: bool = True  # measure the policies in the suite after training (the preset's episode counts)
+    export: pathlib.Path | None = None  # also write inference-only checkpoints (weights + configs) to <export>/<stage>
 
 
 COLLECT_EPISODES = {"tiny": 3, "default": 64}
@@ -62,6 +64,11 @@ def run(cfg: AllConfig) -> dict:
         if not cfg.closed_loop and stage.startswith("policy"):
             c = dataclasses.replace(c, eval_episodes_per_task=0, eval_chains=0)
         result["stages"][stage] = fn(c)
+    if cfg.export:
+        for stage in trainers:
+            src = root / stage / "checkpoints"
+            if checkpoint.latest_step(src) is not None:
+                export.export(src, cfg.export / stage)
     (root / "training.json").write_text(json.dumps(result, indent=2, default=str))
     md = report(result)
     (root / "training.md").write_text(md)
