@@ -1,11 +1,12 @@
 """The whole chain: collect demonstrations, train both base policies, the Action-VAE and the verifier.
 
-    python -m train.all tiny                    # CPU, a few minutes: runs/tiny/...
+    python -m train.all tiny                    # CPU, minutes: runs/tiny/... then base vs + TapSampling
     python -m train.all default --report results/training.md     # GPU: the reported numbers
 
 Writes <root>/training.json and <root>/training.md (and --report, if given): per model the final
 train / validation losses, wall time and steps/s; per policy its closed-loop single-task success
-and five-task average length.
+and five-task average length. Then the `--experiments` of `eval.experiments` (default: the main
+table, base policies vs + TapSampling) on the trained models, into <root>/results.
 """
 
 from __future__ import annotations
@@ -32,7 +33,8 @@ class AllConfig:
     episodes_per_task: int | None = None  # demonstrations to collect (preset default when None)
     skip: tuple[str, ...] = ()  # stages to skip (e.g. collect, when the demos exist)
     report: pathlib.Path | None = None
-    closed_loop: bool = True  # measure the policies in the suite after training (the preset's episode counts)
+    closed_loop: bool | None = None  # single-task + chain success of each policy after training (default: not on tiny)
+    experiments: tuple[str, ...] = ("main_table",)  # eval.experiments run on the trained models (() for none)
     export: pathlib.Path | None = None  # also write inference-only checkpoints (weights + configs) to <export>/<stage>
 
 
@@ -61,7 +63,8 @@ def run(cfg: AllConfig) -> dict:
             continue
         c = configs.training(stage, cfg.preset)
         c = dataclasses.replace(c, data=data, out=root / stage)
-        if not cfg.closed_loop and stage.startswith("policy"):
+        closed = cfg.closed_loop if cfg.closed_loop is not None else cfg.preset != "tiny"
+        if not closed and stage.startswith("policy"):
             c = dataclasses.replace(c, eval_episodes_per_task=0, eval_chains=0)
         result["stages"][stage] = fn(c)
     if cfg.export:
@@ -77,6 +80,13 @@ def run(cfg: AllConfig) -> dict:
         cfg.report.write_text(md)
         cfg.report.with_suffix(".json").write_text(json.dumps(result, indent=2, default=str))
     print(md)
+    if cfg.experiments:
+        from eval import experiments
+
+        out = experiments.run(experiments.ExperimentConfig(cfg.preset, models=root, out=root / "results",
+                                                           only=cfg.experiments))
+        result["experiments"] = {k: str(root / "results" / f"{k}.json") for k in out}
+        print(f"Experiment results, tables and plots: {root / 'results'}")
     return result
 
 

@@ -1,0 +1,342 @@
+"""Latency and throughput: sampling, shared vs per-candidate scoring, sample_and_select, rollouts.
+
+    python -m eval.bench                                   # this machine (CPU: small sizes, marked CPU)
+    python -m eval.bench --preset gpu --models runs/default --out results   # the committed GPU numbers
+
+Method: every function is jitted and compiled outside the timed region, `block_until_ready`, two
+warm-up calls, then the median (min / max) of `repeats` calls (`eval.timing.time_fn`). Models
+carry random weights except where `--models` gives trained ones (the rollouts, whose length depends
+on success). Writes bench.json, bench.md and bench.png.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tyro
+
+import configs
+from eval import rollout as R
+from eval import timing
+from tapjax import envs, policies, sampling, vae as vae_lib, verifier as verifier_lib
+from tapjax.config import QwenBackboneConfig, SamplerConfig, VerifierConfig
+from tapjax.inference import TapModels, make_sample_and_select
+
+QWEN05 = QwenBackboneConfig()  # 24 x 896, 14 / 2 heads, SwiGLU 4864, 576 + 24 tokens
+ROBOMONKEY7B = QwenBackboneConfig(vocab_size=32_000, width=4096, mlp_dim=11_008, num_heads=32, num_kv_heads=32,
+                                  num_layers=32)  # LLaVA-7B-shaped (Llama-2-7B dims), run once per candidate
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchConfig:
+    preset: str = "cpu"  # "cpu" (small, minutes on 2 cores) or "gpu" (the issue's sizes)
+    models: pathlib.Path | None = None  # trained models for the rollout part (a train.all root or an export)
+    out: pathlib.Path = pathlib.Path("results")
+    name: str = "bench"  # output file stem
+    only: tuple[str, ...] = ()  # sections: sampling, verification, sample_and_select, batch, rollout
+    repeats: int = 10
+    dtype: str | None = None  # backbone compute dtype (default: bfloat16 on GPU, float32 on CPU)
+
+
+SIZES = {
+    "cpu": dict(sample_k=(4, 16, 64), verify_k=(1, 4, 16), rm_k=(), qwen=QwenBackboneConfig(
+        num_layers=2, width=224, mlp_dim=1216, num_heads=14, num_kv_heads=2, num_obs_tokens=144, vocab_size=4096),
+        e2e_k=(24,), batch=(1, 16, 64), rollout_b=(16,), chains=16),
+    "gpu": dict(sample_k=(4, 8, 16, 32, 64, 128, 256), verify_k=(1, 4, 16, 64, 256), rm_k=(1, 4, 16, 64),
+                qwen=QWEN05, e2e_k=(24, 256), batch=(1, 16, 256, 1024, 4096), rollout_b=(256, 1024, 4096),
+                chains=1000),
+}
+SECTIONS = ("sampling", "verification", "sample_and_select", "batch", "rollout")
+
+
+def _env_inputs(b: int, obs_dim: int, max_tokens: int):
+    obs = jax.random.normal(jax.random.key(0), (b, obs_dim))
+    tok = jnp.ones((b, max_tokens), jnp.int32)
+    return obs, tok
+
+
+def _default_policy(kind: str):
+    return policies.init_model(configs.training(f"policy-{kind}", "default").model, 0)
+
+
+def sampling_latency(cfg, sizes) -> dict:
+    """ms to produce k candidates for one environment: k policy draws, or 4 draws + (k - 4) samples."""
+    out = {"policy_flow": {}, "policy_token": {}, "gaussian": {}, "posterior": {}, "policy_4_draws": {}}
+    vae = vae_lib.init_model(configs.get("default").vae, 0)
+    pols = {k: _default_policy(k) for k in ("flow", "token")}
+    obs, tok = _env_inputs(1, pols["flow"].config.obs_dim, 16)
+    n = 4
+    for kind, pm in pols.items():
+        fn = policies.policy_fn(pm.config)
+        for k in sizes["sample_k"]:
+            f = jax.jit(lambda p, o, t, key, k=k: sampling.sample_policy(fn, p, o, t, key, k))
+            out[f"policy_{kind}"][k] = timing.time_fn(f, pm, obs, tok, jax.random.key(1), repeats=cfg.repeats)["median_ms"]
+    fn = policies.policy_fn(pols["flow"].config)
+    four = jax.jit(lambda p, o, t, key: sampling.sample_policy(fn, p, o, t, key, n))
+    out["policy_4_draws"] = timing.time_fn(four, pols["flow"], obs, tok, jax.random.key(1), repeats=cfg.repeats)["median_ms"]
+    for k in sizes["sample_k"]:
+        m = max(k - n, 0)
+
+        def gauss(p, o, t, key, m=m):
+            c = sampling.sample_policy(fn, p, o, t, key, n)
+            return jnp.concatenate([c, sampling.gaussian_sample(key, c[0], m)[None]], 1)
+
+        def post(p, v, o, t, key, m=m):
+            c = sampling.sample_policy(fn, p, o, t, key, n)
+            mu, lv = v.module().encode(c[0])
+            return jnp.concatenate([c, v.module().decode(sampling.mixture_posterior_sample(key, mu, lv, m))[None]], 1)
+
+        out["gaussian"][k] = timing.time_fn(jax.jit(gauss), pols["flow"], obs, tok, jax.random.key(2),
+                                            repeats=cfg.repeats)["median_ms"]
+        out["posterior"][k] = timing.time_fn(jax.jit(post), pols["flow"], vae, obs, tok, jax.random.key(2),
+                                             repeats=cfg.repeats)["median_ms"]
+    return out
+
+
+def _verifier(backbone, dtype):
+    bb = dataclasses.replace(backbone, dtype=dtype)
+    return verifier_lib.init_model(VerifierConfig(backbone=bb), 0)
+
+
+def _score_fn(mode: str, chunk: int | None = None):
+    def f(m, o, t, c):
+        if chunk is None or c.shape[1] <= chunk:
+            return m.module()(o, t, c, mode)
+        # Bound memory for the 7B model: candidates in groups, each group still run per candidate.
+        groups = c.reshape((c.shape[0], -1, chunk) + c.shape[2:]).swapaxes(0, 1)
+        return jax.lax.map(lambda g: m.module()(o, t, g, mode), groups).swapaxes(0, 1).reshape(c.shape[0], -1)
+    return jax.jit(f)
+
+
+def verification_latency(cfg, sizes, dtype) -> dict:
+    out: dict = {"state": {"shared": {}, "per_candidate": {}}, "qwen0.5b": {"shared": {}, "per_candidate": {}},
+                 "robomonkey7b": {}}
+    for name, bb in (("state", configs.training("verifier", "default").model.backbone), ("qwen0.5b", sizes["qwen"])):
+        m = _verifier(bb, dtype) if name != "state" else verifier_lib.init_model(configs.training("verifier", "default").model, 0)
+        obs, tok = _env_inputs(1, m.config.obs_dim, m.config.max_instruction_len)
+        for mode in ("shared", "per_candidate"):
+            f = _score_fn(mode)
+            for k in sizes["verify_k"]:
+                cands = jnp.zeros((1, k, 10, 7))
+                out[name][mode][k] = timing.time_fn(f, m, obs, tok, cands, repeats=cfg.repeats)["median_ms"]
+        del m
+    if sizes["rm_k"]:
+        m = _verifier(ROBOMONKEY7B, dtype)
+        obs, tok = _env_inputs(1, m.config.obs_dim, m.config.max_instruction_len)
+        for k in sizes["rm_k"]:
+            cands = jnp.zeros((1, k, 10, 7))
+            out["robomonkey7b"][k] = timing.time_fn(_score_fn("per_candidate", 16), m, obs, tok, cands,
+                                                    repeats=max(3, cfg.repeats // 3))["median_ms"]
+        del m
+    out["ratio_per_candidate_over_shared"] = {
+        n: {k: out[n]["per_candidate"][k] / out[n]["shared"][k] for k in sizes["verify_k"]} for n in ("state", "qwen0.5b")}
+    if sizes["rm_k"]:
+        out["ratio_robomonkey_over_ours"] = {k: out["robomonkey7b"][k] / out["qwen0.5b"]["shared"][k]
+                                             for k in sizes["rm_k"] if k in out["qwen0.5b"]["shared"]}
+    return out
+
+
+def sample_and_select_latency(cfg, sizes, dtype) -> dict:
+    """One decision (N = 4 flow-policy draws, posterior to K, qwen-shaped verifier) vs its floor:
+    one backbone pass + the N policy draws, timed in the same run."""
+    pol = _default_policy("flow")
+    fn = policies.policy_fn(pol.config)
+    ver = _verifier(sizes["qwen"], dtype)
+    models = TapModels(verifier=ver, vae=vae_lib.init_model(configs.get("default").vae, 0))
+    obs, tok = _env_inputs(1, ver.config.obs_dim, 16)
+    out = {}
+    for k in sizes["e2e_k"]:
+        sas = make_sample_and_select(SamplerConfig(num_policy=4, num_samples=k - 4, gripper_dims=(-1,)), fn)
+        out[f"k{k}_ms"] = timing.time_fn(lambda *a: sas(*a).action, models, obs, tok, jax.random.key(0), None, pol,
+                                         repeats=cfg.repeats)["median_ms"]
+    backbone = jax.jit(lambda m, o, t: m.module().features(o, t))
+    draws = jax.jit(lambda p, o, t, key: sampling.sample_policy(fn, p, o, t, key, 4))
+    out["backbone_ms"] = timing.time_fn(backbone, ver, obs, tok, repeats=cfg.repeats)["median_ms"]
+    out["policy_draws_ms"] = timing.time_fn(draws, pol, obs, tok, jax.random.key(0), repeats=cfg.repeats)["median_ms"]
+    out["floor_ms"] = out["backbone_ms"] + out["policy_draws_ms"]
+    for k in sizes["e2e_k"]:
+        out[f"k{k}_over_floor"] = out[f"k{k}_ms"] / out["floor_ms"]
+    return out
+
+
+def batch_scaling(cfg, sizes) -> dict:
+    """sample_and_select decisions/s (K = 24, state verifier, flow policy) vs the number of environments."""
+    pol = _default_policy("flow")
+    fn = policies.policy_fn(pol.config)
+    models = TapModels(verifier=verifier_lib.init_model(configs.training("verifier", "default").model, 0),
+                       vae=vae_lib.init_model(configs.get("default").vae, 0))
+    sas = make_sample_and_select(SamplerConfig(num_policy=4, num_samples=20, gripper_dims=(-1,)), fn)
+    out = {}
+    for b in sizes["batch"]:
+        obs, tok = _env_inputs(b, pol.config.obs_dim, 16)
+        t = timing.time_fn(lambda *a: sas(*a).action, models, obs, tok, jax.random.key(0), None, pol, repeats=cfg.repeats)
+        out[b] = {"ms": t["median_ms"], "decisions_per_s": b / (t["median_ms"] / 1e3)}
+    return out
+
+
+def rollout_throughput(cfg, sizes) -> dict:
+    """Environment / physics steps per second with the policy and with TapSampling in the loop, and
+    the wall time of 1000 five-task chains with TapSampling (trained models when --models)."""
+    from eval import experiments as X
+
+    env = envs.TabletopChain(envs.TabletopConfig(instructions="eval"))
+    if cfg.models is not None:
+        m = X.load_models(cfg.models, ("flow",), envs.make("tabletop"))
+        pol, tap, trained = m.policies["flow"], m.tap, True
+    else:
+        pol = _default_policy("flow")
+        tap = TapModels(verifier=verifier_lib.init_model(configs.training("verifier", "default").model, 0),
+                        vae=vae_lib.init_model(configs.get("default").vae, 0))
+        trained = False
+    rc = R.RolloutConfig(5, R.decisions_for(env, 5, True))
+    runs = {"policy": (R.make_rollout(env, R.policy_decider(pol.config), rc), pol),
+            "tapsampling": (R.make_rollout(env, R.arm_decider(pol.config, 4, 20), rc), (pol, tap))}
+    out = {"env_steps_per_s": {}, "physics_steps_per_s": {}, "trained_models": trained}
+    mesh = R.env_mesh()
+    for arm, (run, params) in runs.items():
+        out["env_steps_per_s"][arm], out["physics_steps_per_s"][arm] = {}, {}
+        for b in sizes["rollout_b"]:
+            kn = R.knobs_for(b, 0.04, 24) if arm == "tapsampling" else None
+            R.run_batched(run, params, np.arange(b) % 1000, np.zeros(b, int), kn, b, mesh)  # compile + warm-up
+            t0 = time.perf_counter()
+            rec = R.run_batched(run, params, np.arange(b) % 1000, np.ones(b, int), kn, b, mesh)
+            dt = time.perf_counter() - t0
+            steps = int(rec.steps_at.sum())
+            out["env_steps_per_s"][arm][b] = steps / dt
+            out["physics_steps_per_s"][arm][b] = steps * env.config.substeps / dt
+    n = sizes["chains"]
+    b = max(sizes["rollout_b"])
+    run, params = runs["tapsampling"]
+    t0 = time.perf_counter()
+    rec = R.run_batched(run, params, np.arange(n) % 1000, np.full(n, 2), R.knobs_for(n, 0.04, 24), b, mesh)
+    out[f"chains_{n}_tapsampling_s"] = time.perf_counter() - t0
+    out["chains_avg_len"] = float(rec.completed.mean())
+    if n == 1000:
+        out["chains_1000_tapsampling_s"] = out[f"chains_{n}_tapsampling_s"]
+    return out
+
+
+def run(cfg: BenchConfig) -> dict:
+    if cfg.preset not in SIZES:
+        raise ValueError(f"preset: unknown name {cfg.preset!r}; known: {sorted(SIZES)}")
+    bad = sorted(set(cfg.only) - set(SECTIONS))
+    if bad:
+        raise ValueError(f"only: unknown section(s) {bad}; known: {list(SECTIONS)}")
+    sizes = SIZES[cfg.preset]
+    dev = jax.devices()[0]
+    dtype = cfg.dtype or ("bfloat16" if dev.platform == "gpu" else "float32")
+    res = {"device": f"{dev.device_kind} ({dev.platform})", "platform": dev.platform, "jax": jax.__version__,
+           "dtype": dtype, "preset": cfg.preset, "method": "median of repeats after compile + 2 warm-up calls"}
+    todo = cfg.only or SECTIONS
+    t0 = time.perf_counter()
+    if "sampling" in todo:
+        res["sampling_ms"] = sampling_latency(cfg, sizes)
+        print("sampling", res["sampling_ms"], flush=True)
+    if "verification" in todo:
+        res["verify_ms"] = verification_latency(cfg, sizes, dtype)
+        print("verification", res["verify_ms"], flush=True)
+    if "sample_and_select" in todo:
+        res["sample_and_select"] = sample_and_select_latency(cfg, sizes, dtype)
+        print("sample_and_select", res["sample_and_select"], flush=True)
+    if "batch" in todo:
+        res["batch_scaling"] = batch_scaling(cfg, sizes)
+        print("batch", res["batch_scaling"], flush=True)
+    if "rollout" in todo:
+        res["rollout"] = rollout_throughput(cfg, sizes)
+        print("rollout", res["rollout"], flush=True)
+    res["wall_s"] = time.perf_counter() - t0
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    (cfg.out / f"{cfg.name}.json").write_text(json.dumps(res, indent=2, default=float))
+    (cfg.out / f"{cfg.name}.md").write_text(markdown(res))
+    plot(res, cfg.out / f"{cfg.name}.png")
+    print(markdown(res))
+    return res
+
+
+def _row(d: dict, ks) -> str:
+    return " | ".join(f"{d[k]:.2f}" if k in d else "" for k in ks)
+
+
+def markdown(r: dict) -> str:
+    lines = [f"# Benchmarks ({r['device']}, jax {r['jax']}, backbone dtype {r['dtype']}, preset {r['preset']})", "",
+             f"Method: {r['method']}. CPU numbers are marked by the device line." if r["platform"] == "cpu" else
+             f"Method: {r['method']}.", ""]
+    if "sampling_ms" in r:
+        s = r["sampling_ms"]
+        ks = list(s["gaussian"])
+        lines += ["## Sampling latency (ms, one environment) vs candidates k", "",
+                  "| strategy | " + " | ".join(map(str, ks)) + " |", "|---|" + "---|" * len(ks)]
+        for name in ("policy_flow", "policy_token", "gaussian", "posterior"):
+            lines.append(f"| {name} | " + _row(s[name], ks) + " |")
+        lines += ["", f"Gaussian and posterior include the 4 policy draws ({s['policy_4_draws']:.2f} ms); their "
+                  f"overhead at k = {ks[-1]}: gaussian {s['gaussian'][ks[-1]] - s['policy_4_draws']:.2f} ms, posterior "
+                  f"{s['posterior'][ks[-1]] - s['policy_4_draws']:.2f} ms (target < 10 ms).", ""]
+    if "verify_ms" in r:
+        v = r["verify_ms"]
+        ks = list(v["state"]["shared"])
+        lines += ["## Verification latency (ms) vs candidates k", "", "| verifier | " + " | ".join(map(str, ks)) + " |",
+                  "|---|" + "---|" * len(ks)]
+        for n in ("state", "qwen0.5b"):
+            for mode in ("shared", "per_candidate"):
+                lines.append(f"| {n} {mode} | " + _row(v[n][mode], ks) + " |")
+            lines.append(f"| {n} per_candidate / shared | " + _row(v["ratio_per_candidate_over_shared"][n], ks) + " |")
+        if v.get("robomonkey7b"):
+            lines.append("| robomonkey7b per candidate | " + _row(v["robomonkey7b"], ks) + " |")
+            lines.append("| robomonkey7b / qwen0.5b shared | " + _row(v["ratio_robomonkey_over_ours"], ks) + " |")
+        q = v["qwen0.5b"]["shared"]
+        lines += ["", f"qwen0.5b shared k = {ks[-1]} / k = {ks[0]}: {q[ks[-1]] / q[ks[0]]:.2f} (target <= 1.3).", ""]
+    if "sample_and_select" in r:
+        e = r["sample_and_select"]
+        lines += ["## sample_and_select vs its floor (one env, qwen-shaped verifier, N = 4 flow draws)", "",
+                  "| | ms |", "|---|---|"] + [f"| {k} | {v:.3f} |" for k, v in e.items()] + [""]
+    if "batch_scaling" in r:
+        lines += ["## Batch scaling (K = 24, state verifier)", "", "| envs | ms / call | decisions/s |", "|---|---|---|"]
+        lines += [f"| {b} | {v['ms']:.2f} | {v['decisions_per_s']:,.0f} |" for b, v in r["batch_scaling"].items()] + [""]
+    if "rollout" in r:
+        ro = r["rollout"]
+        lines += [f"## Rollouts (five-task chains; trained models: {ro['trained_models']})", "",
+                  "| loop | envs | env steps/s | physics steps/s |", "|---|---|---|---|"]
+        for arm in ro["env_steps_per_s"]:
+            for b, v in ro["env_steps_per_s"][arm].items():
+                lines.append(f"| {arm} | {b} | {v:,.0f} | {ro['physics_steps_per_s'][arm][b]:,.0f} |")
+        wall = [k for k in ro if k.startswith("chains_") and k.endswith("_s")]
+        lines += [""] + [f"{k}: {ro[k]:.1f} s (avg len {ro['chains_avg_len']:.2f})" for k in wall] + [""]
+    return "\n".join(lines) + "\n"
+
+
+def plot(r: dict, path: pathlib.Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    if "sampling_ms" in r:
+        for n in ("policy_flow", "policy_token", "gaussian", "posterior"):
+            d = r["sampling_ms"][n]
+            axes[0].plot(list(map(int, d)), list(d.values()), marker="o", label=n)
+        axes[0].set(xscale="log", yscale="log", xlabel="candidates k", ylabel="ms", title="Sampling")
+        axes[0].legend(fontsize=7)
+    if "verify_ms" in r:
+        v = r["verify_ms"]
+        for n in ("state", "qwen0.5b"):
+            for mode in ("shared", "per_candidate"):
+                axes[1].plot(list(map(int, v[n][mode])), list(v[n][mode].values()), marker="o", label=f"{n} {mode}")
+        if v.get("robomonkey7b"):
+            axes[1].plot(list(map(int, v["robomonkey7b"])), list(v["robomonkey7b"].values()), marker="s",
+                         label="robomonkey7b")
+        axes[1].set(xscale="log", yscale="log", xlabel="candidates k", ylabel="ms", title="Verification")
+        axes[1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    run(tyro.cli(BenchConfig))

@@ -1,0 +1,597 @@
+"""The paper's experiments on the MJX suite, each one command: JSON + a markdown table + a PNG plot.
+
+    python -m eval.experiments tiny                      # CPU: every experiment on runs/tiny, small counts
+    python -m eval.experiments default --models runs/default --only main sampling_ablation
+    python -m eval.report                                # results/*.json -> results/REPORT.md
+
+Names (`--only`): main_table, sampling_ablation, mmd, ood_verification, step_count, num_samples,
+latent_dim, retry_bound, diagnosis, soak. Models come from a training run root (<models>/<stage>/
+checkpoints, as `python -m train.all` writes) or an export (<models>/<stage>, `train.export`).
+
+Thresholds are tuned on held-out chains (evaluation-set indices >= 1000, never evaluated), then
+the evaluation uses chains 0 .. chains - 1. Arms that differ only in knobs (threshold, candidate
+count, sampler, sign) share one compiled rollout; see `eval.rollout.arm_decider`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tyro
+
+from eval import rollout as R
+from eval import stats, timing
+from tapjax import checkpoint, envs, metrics, progress
+from tapjax.data.chunks import episode_arrays, split_episodes
+from tapjax.inference import TapModels
+
+EXPERIMENTS = ("main_table", "sampling_ablation", "mmd", "ood_verification", "step_count", "num_samples",
+               "latent_dim", "retry_bound", "diagnosis", "soak")
+POLICIES = ("flow", "token")
+OOD_BINS = [-0.20, -0.16, -0.12, -0.08, -0.04, 0.0, 0.04, 0.08, 0.12, 0.16, 0.20]
+NUM_HELD_OUT = 1024  # chains 1000 .. 2023 of the seeded set: threshold tuning only
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+    preset: tyro.conf.Positional[str] = "tiny"  # "tiny" (CPU) or "default" (GPU): sets the counts below when None
+    models: pathlib.Path | None = None  # a train.all root or an export (default runs/<preset>)
+    data: str | None = None  # the demonstrations (OOD, MMD states, latent sweep); default <models>/demos
+    out: pathlib.Path = pathlib.Path("results")
+    only: tuple[str, ...] = ()  # experiments to run (default all)
+    policies: tuple[str, ...] = POLICIES
+    chains: int | None = None  # main table / soak batch chains
+    ablation_chains: int | None = None  # sampling, num_samples, latent, step count, retry
+    tune_chains: int | None = None
+    thresholds: tuple[float, ...] | None = None
+    num_policy: int = 4  # N
+    num_samples: int | None = None  # M of the main arm (default: the preset's sampler)
+    sample_counts: tuple[int, ...] | None = None  # n of App. G
+    latents: tuple[int, ...] | None = None
+    latent_steps: int | None = None  # training steps of each latent-sweep VAE (when not trained yet)
+    mmd_states: int | None = None
+    mmd_samples: int | None = None
+    step_count_k: int = 8
+    retries: int = 4
+    diagnosis_states: int | None = None
+    diagnosis_at: int = 4  # the forced decision (steps = diagnosis_at * execute into the task)
+    soak_chains: int | None = None
+    execute: int = 5
+    ensemble: int = 1
+    max_steps: int | None = None  # control steps per subtask (the suite's 240 when None)
+    batch: int | None = None  # environments per rollout call
+    seed: int = 0
+
+
+PRESET_COUNTS = {
+    "tiny": dict(chains=24, ablation_chains=8, tune_chains=8, thresholds=(0.0, 0.04), num_samples=6,
+                 sample_counts=(4, 6, 10), latents=(4, 8), latent_steps=100, mmd_states=8, mmd_samples=16,
+                 diagnosis_states=2, soak_chains=48, batch=24, max_steps=48),
+    "default": dict(chains=1000, ablation_chains=400, tune_chains=256, thresholds=(0.0, 0.02, 0.04, 0.06, 0.08),
+                    num_samples=20, sample_counts=(4, 8, 16, 24, 32, 48, 64), latents=(8, 16, 24, 32),
+                    latent_steps=4000, mmd_states=1000, mmd_samples=256, diagnosis_states=64, soak_chains=10_000,
+                    batch=1024, max_steps=None),
+}
+
+
+def resolved(cfg: ExperimentConfig) -> ExperimentConfig:
+    if cfg.preset not in PRESET_COUNTS:
+        raise ValueError(f"preset: unknown name {cfg.preset!r}; known: {sorted(PRESET_COUNTS)}")
+    bad = sorted(set(cfg.only) - set(EXPERIMENTS))
+    if bad:
+        raise ValueError(f"only: unknown experiment(s) {bad}; known: {list(EXPERIMENTS)}")
+    badp = sorted(set(cfg.policies) - set(POLICIES))
+    if badp or not cfg.policies:
+        raise ValueError(f"policies: unknown or no policy {badp or list(cfg.policies)}; known: {list(POLICIES)}")
+    fill = {k: v for k, v in PRESET_COUNTS[cfg.preset].items() if getattr(cfg, k) is None}
+    cfg = dataclasses.replace(cfg, **fill)
+    if cfg.models is None:
+        cfg = dataclasses.replace(cfg, models=pathlib.Path("runs") / cfg.preset)
+    if cfg.data is None:
+        cfg = dataclasses.replace(cfg, data=str(cfg.models / "demos"))
+    return cfg
+
+
+# ---- models ----
+
+def _model_dir(root: pathlib.Path, stage: str) -> pathlib.Path:
+    for d in (root / stage / "checkpoints", root / stage):
+        if checkpoint.latest_step(d) is not None:
+            return d
+    raise FileNotFoundError(f"models: no checkpoint for {stage!r} under {root} (looked in {root / stage}/checkpoints "
+                            f"and {root / stage}); make it with `python -m train.all <preset> --root {root}`")
+
+
+@dataclasses.dataclass
+class Models:
+    policies: dict[str, Any]
+    tap: TapModels
+    meta: dict[str, dict]
+
+
+def load_models(root: pathlib.Path, policies: tuple[str, ...], env) -> Models:
+    pol, meta = {}, {}
+    for p in policies:
+        pol[p], meta[f"policy-{p}"] = checkpoint.load_model(_model_dir(root, f"policy-{p}"))
+    vae, meta["vae"] = checkpoint.load_model(_model_dir(root, "vae"))
+    ver, meta["verifier"] = checkpoint.load_model(_model_dir(root, "verifier"))
+    obs_dim, act_dim = env.obs_dim, env.action_dim
+    for name, m in [*((f"policy-{p}", pol[p]) for p in policies), ("verifier", ver)]:
+        c = m.config
+        if (c.obs_dim, c.action_dim) != (obs_dim, act_dim):
+            raise ValueError(f"models: {name} reads obs {c.obs_dim} / actions {c.action_dim} dims but the suite's "
+                             f"{env.config.action_mode!r} action space has obs {obs_dim} / actions {act_dim}; train it "
+                             f"on demonstrations of that action space (`python -m train.all <preset>`)")
+    for name, m in [*((f"policy-{p}", pol[p]) for p in policies), ("vae", vae)]:
+        if (m.config.horizon, m.config.action_dim) != (ver.config.horizon, ver.config.action_dim):
+            raise ValueError(f"models: {name} makes chunks of (H, A) = {(m.config.horizon, m.config.action_dim)} but "
+                             f"the verifier scores {(ver.config.horizon, ver.config.action_dim)}")
+    return Models(pol, TapModels(verifier=ver, vae=vae), meta)
+
+
+# ---- the runner: compiled rollouts cached per (decider, env) ----
+
+class Runner:
+    def __init__(self, cfg: ExperimentConfig, models: Models):
+        self.cfg, self.models = cfg, models
+        over = {"instructions": "eval"} if cfg.max_steps is None else {"instructions": "eval", "max_steps": cfg.max_steps}
+        self.chain_env = envs.TabletopChain(envs.TabletopConfig(**over), num_chains=1000 + NUM_HELD_OUT)
+        self.task_env = envs.make("tabletop", **over)
+        self.rc_chain = R.RolloutConfig(cfg.execute, R.decisions_for(self.chain_env, cfg.execute, True), cfg.ensemble)
+        self.rc_task = R.RolloutConfig(cfg.execute, R.decisions_for(self.task_env, cfg.execute, False), cfg.ensemble)
+        self.mesh = R.env_mesh()
+        self._runs: dict = {}
+        self.timings: dict[str, float] = {}
+
+    def run(self, name: str, decide, params, task_arg, seeds, knobs=None, env="chain") -> R.Record:
+        key = (name, env)
+        if key not in self._runs:
+            e = self.chain_env if env == "chain" else self.task_env
+            self._runs[key] = R.make_rollout(e, decide, self.rc_chain if env == "chain" else self.rc_task)
+        t0 = time.perf_counter()
+        rec = R.run_batched(self._runs[key], params, np.asarray(task_arg), np.asarray(seeds), knobs, self.cfg.batch,
+                            self.mesh)
+        self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
+        print(f"  [{name}] {len(task_arg)} episodes, {time.perf_counter() - t0:.1f} s", flush=True)
+        return rec
+
+    def base(self, p: str, chains_idx, seed: int) -> R.Record:
+        m = self.models.policies[p]
+        return self.run(f"base-{p}", R.policy_decider(m.config), m, chains_idx, np.full(len(chains_idx), seed))
+
+    def tap(self, p: str, chains_idx, knobs, seed: int, vae=None, m_extra=None, extra="mixed") -> R.Record:
+        m = self.models.policies[p]
+        n_extra = self.cfg.num_samples if m_extra is None else m_extra
+        name = f"tap-{p}-{extra}-k{self.cfg.num_policy + n_extra}"
+        if vae is not None:
+            name += f"-z{vae.config.latent_dim}"
+        tapm = self.models.tap if vae is None else TapModels(self.models.tap.verifier, vae)
+        dec = R.arm_decider(m.config, self.cfg.num_policy, n_extra, extra)
+        return self.run(name, dec, (m, tapm), chains_idx, np.full(len(chains_idx), seed), knobs)
+
+
+def _arms(rec: R.Record, sizes: list[int]) -> list[np.ndarray]:
+    out, i = [], 0
+    for s in sizes:
+        out.append(rec.completed[i:i + s])
+        i += s
+    return out
+
+
+# ---- experiments ----
+
+def main_table(rn: Runner, res: dict) -> dict:
+    c = rn.cfg
+    k = c.num_policy + c.num_samples
+    held = 1000 + np.arange(c.tune_chains)
+    evalc = np.arange(c.chains)
+    arms, tuning, records = {}, {}, {}
+    for p in c.policies:
+        kn = R.cat_knobs([R.knobs_for(len(held), t, k) for t in c.thresholds])
+        rec = rn.tap(p, np.tile(held, len(c.thresholds)), kn, c.seed + 100)
+        lens = {t: float(x.mean()) for t, x in zip(c.thresholds, _arms(rec, [len(held)] * len(c.thresholds)))}
+        best = max(c.thresholds, key=lambda t: (lens[t], -t))
+        tuning[p] = {"held_out_chains": len(held), "avg_len": {str(t): v for t, v in lens.items()}, "threshold": best}
+        base = rn.base(p, evalc, c.seed)
+        tap = rn.tap(p, evalc, R.knobs_for(len(evalc), best, k), c.seed)
+        records[p] = {"base": base, "tap": tap}
+        arms[p] = stats.chain_stats(base.completed)
+        arms[f"{p}+tapsampling"] = dict(stats.chain_stats(tap.completed), threshold=best,
+                                        mean_kept=_mean_live(tap.aux["num_kept"], tap, c.execute),
+                                        mean_spread=_mean_live(tap.aux["spread"], tap, c.execute))
+    res["_records"] = records
+    res["_thresholds"] = {p: tuning[p]["threshold"] for p in c.policies}
+    return {"arms": arms, "tuning": tuning, "num_policy": c.num_policy, "num_samples": c.num_samples,
+            "execute": c.execute, "ensemble": c.ensemble}
+
+
+def _mean_live(x: np.ndarray, rec: R.Record, execute: int) -> float:
+    """Mean of a (D, B) per-decision record over the decisions each environment actually took."""
+    taken = np.arange(x.shape[0])[:, None] < -(-rec.steps_at.sum(1)[None, :] // execute)
+    return float(x[taken].mean()) if taken.any() else float("nan")
+
+
+def _threshold(res: dict, rn: Runner, p: str) -> float:
+    return res.get("_thresholds", {}).get(p, rn.cfg.thresholds[min(2, len(rn.cfg.thresholds) - 1)])
+
+
+def _base_records(res: dict, rn: Runner, p: str, n: int):
+    rec = res.get("_records", {}).get(p, {}).get("base")
+    if rec is not None and len(rec.completed) >= n:
+        return rec.completed[:n]
+    return rn.base(p, np.arange(n), rn.cfg.seed).completed
+
+
+def sampling_ablation(rn: Runner, res: dict) -> dict:
+    c = rn.cfg
+    p = c.policies[0]
+    n = c.ablation_chains
+    k = c.num_policy + c.num_samples
+    thr = _threshold(res, rn, p)
+    idx = np.arange(n)
+    kn = R.cat_knobs([R.knobs_for(n, thr, k, "gaussian"), R.knobs_for(n, thr, k, "posterior")])
+    g, post = _arms(rn.tap(p, np.tile(idx, 2), kn, c.seed), [n, n])
+    pol = rn.tap(p, idx, R.knobs_for(n, thr, k), c.seed, m_extra=c.num_samples, extra="policy").completed
+    none = _base_records(res, rn, p, n)
+    lat = decision_latency(rn, p)
+    arms = {"none": none, "gaussian": g, "posterior": post, "policy": pol}
+    return {"policy": p, "threshold": thr, "candidates": k,
+            "arms": {a: dict(stats.chain_stats(v), latency_ms=lat[a]) for a, v in arms.items()}}
+
+
+def decision_latency(rn: Runner, p: str, b: int = 1) -> dict[str, dict]:
+    """Per-decision latency (one environment) of each sampling strategy: the decider alone, jitted."""
+    c = rn.cfg
+    m = rn.models.policies[p]
+    k = c.num_policy + c.num_samples
+    env = rn.chain_env
+    s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), b), jnp.zeros((b,), jnp.int32))
+    obs, tok = s.obs["state"], s.obs["tokens"]
+    out = {}
+    base = jax.jit(lambda pm, o, t, key: R.policy_decider(m.config)(pm, o, t, key)[0])
+    out["none"] = timing.time_fn(base, m, obs, tok, jax.random.key(1))
+    for name, extra, sampler in (("gaussian", "mixed", "gaussian"), ("posterior", "mixed", "posterior"),
+                                 ("policy", "policy", "posterior")):
+        dec = R.arm_decider(m.config, c.num_policy, c.num_samples, extra)
+        kn = jax.tree.map(jnp.asarray, R.knobs_for(b, 0.0, k, sampler))
+        fn = jax.jit(lambda params, o, t, key, kn, dec=dec: dec(params, o, t, key, kn)[0])
+        out[name] = timing.time_fn(fn, (m, rn.models.tap), obs, tok, jax.random.key(1), kn)
+    return {a: v["median_ms"] for a, v in out.items()}
+
+
+def _held_arrays(cfg: ExperimentConfig, vc):
+    from train import common
+
+    eps = common.load_episodes(cfg.data, vc.horizon)
+    _, val = split_episodes(eps, 0.1, 0)  # the verifier's own split (train.verifier's defaults): held out
+    return val, jax.tree.map(jnp.asarray, episode_arrays(val, vc.max_instruction_len))
+
+
+def _action_pool(cfg: ExperimentConfig, vc) -> jax.Array:
+    """Every held-out action, episode after episode: random chunks are windows of it."""
+    val, arr = _held_arrays(cfg, vc)
+    return jnp.concatenate([arr["actions"][i, :int(arr["length"][i])] for i in range(len(val))])
+
+
+def ood_chunks(cfg: ExperimentConfig, vc, per: int = 16):
+    """(obs (S, O), tokens (S, L), ProgressSamples, OODChunks) on the held-out demonstrations:
+    `per` progress samples per episode and their `progress.ood_variants`."""
+    val, arr = _held_arrays(cfg, vc)
+
+    def one(actions, length, key):
+        return progress.progress_samples(actions, key, num_samples=per, horizon=vc.horizon, length=length)
+
+    s = jax.vmap(one)(arr["actions"], arr["length"], jax.random.split(jax.random.key(cfg.seed), len(val)))
+    flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731
+    obs = flat(jnp.take_along_axis(arr["obs"], s.start[..., None], axis=1))
+    s = progress.ProgressSamples(*(flat(x) for x in s))
+    ood = progress.ood_variants(s, jax.random.key(cfg.seed + 1), _action_pool(cfg, vc))
+    return obs, jnp.repeat(arr["tokens"], per, axis=0), s, ood
+
+
+def ood_verification(rn: Runner, res: dict) -> dict:
+    c = rn.cfg
+    ver = rn.models.tap.verifier
+    obs, tok, s, ood = ood_chunks(c, ver.config)
+    score = jax.jit(lambda m, o, t, a: m.module()(o, t, a[:, None], "shared")[:, 0])
+    thr = _threshold(res, rn, c.policies[0])
+    out = {"mean": {}, "histogram": {}, "above_threshold": {}, "samples": int(obs.shape[0])}
+    edges = np.array([-np.inf] + OOD_BINS + [np.inf])
+    for name in progress.OODChunks._fields:
+        v = np.asarray(score(ver, obs, tok, getattr(ood, name)))
+        out["mean"][name] = float(v.mean())
+        h, _ = np.histogram(v, edges)
+        out["histogram"][name] = (h / len(v)).tolist()
+        out["above_threshold"][name] = float((v > thr).mean())
+    bad = ("backward", "random", "corrupted")
+    out["threshold"] = thr
+    out["filtered_at_threshold"] = float(np.mean([1 - out["above_threshold"][b] for b in bad]))
+    out["bins"] = ["< -0.20"] + [f"[{a:.2f}, {b:.2f})" for a, b in zip(OOD_BINS[:-1], OOD_BINS[1:])] + [">= 0.20"]
+    out["label_scale"] = {"mean_forward_target": float(np.asarray(s.positive_target).mean())}
+    return out
+
+
+def mmd_experiment(rn: Runner, res: dict) -> dict:
+    c = rn.cfg
+    p = c.policies[0]
+    m = rn.models.policies[p]
+    vc = rn.models.tap.verifier.config
+    val, arr = _held_arrays(c, vc)
+    arr = jax.tree.map(np.asarray, arr)
+    rng = np.random.default_rng(c.seed)
+    e = rng.integers(0, len(val), c.mmd_states)
+    t = (rng.random(c.mmd_states) * (arr["length"][e] - 1)).astype(int)
+    obs, tok = jnp.asarray(arr["obs"][e, t]), jnp.asarray(arr["tokens"][e])
+    stats_ = rn.models.meta[f"policy-{p}"].get("extra", {}).get("action_stats")
+    mean = jnp.asarray(stats_["mean"]) if stats_ else 0.0
+    std = jnp.maximum(jnp.asarray(stats_["std"]), 1e-3) if stats_ else 1.0
+    n = c.mmd_samples
+    gammas = [2.0, 4.0, 6.0, 8.0, 10.0]
+    from tapjax.sampling import gaussian_sample, mixture_posterior_sample, sample_policy
+    from tapjax import policies as pol_lib
+
+    fn = pol_lib.policy_fn(m.config)
+    vae = rn.models.tap.vae
+
+    @jax.jit
+    def per_state(pm, vm, o, tk, key):
+        k1, k2, k3 = jax.random.split(key, 3)
+        ref = sample_policy(fn, pm, o[None], tk[None], k1, n)[0]  # (n, H, A): the reference policy samples
+        first = ref[:c.num_policy]  # both samplers are built on the first N policy chunks
+        g = gaussian_sample(k2, first, n)
+        mu, lv = vm.module().encode(first)
+        post = vm.module().decode(mixture_posterior_sample(k3, mu, lv, n))
+        # Normalised chunks: each dim standardised by the training actions' statistics, and the
+        # squared distance averaged over the H x A entries (so gamma reads per entry).
+        norm = lambda x: ((x - mean) / std).reshape(n, -1) / jnp.sqrt(x.shape[1] * x.shape[2])  # noqa: E731
+        r, gg, pp = norm(ref), norm(g), norm(post)
+        ref2 = norm(sample_policy(fn, pm, o[None], tk[None], jax.random.fold_in(k1, 7), n)[0])
+        return (jnp.stack([metrics.mmd(gg, r, gm) for gm in gammas]),
+                jnp.stack([metrics.mmd(pp, r, gm) for gm in gammas]),
+                jnp.stack([metrics.mmd(ref2, r, gm) for gm in gammas]))
+
+    keys = jax.random.split(jax.random.key(c.seed + 5), c.mmd_states)
+    g, post, floor = (np.asarray(x) for x in jax.lax.map(lambda a: per_state(m, vae, *a), (obs, tok, keys)))
+    return {"gamma": gammas, "gaussian": g.mean(0).tolist(), "posterior": post.mean(0).tolist(),
+            "policy_vs_policy": floor.mean(0).tolist(), "states": int(c.mmd_states), "samples": int(n),
+            "policy": p, "states_from": "held-out demonstration frames"}
+
+
+def step_count(rn: Runner, res: dict) -> dict:
+    c = rn.cfg
+    p = c.policies[0]
+    n = c.ablation_chains
+    k = c.num_policy + c.num_samples
+    idx = np.arange(n)
+    kn = R.cat_knobs([R.knobs_for(n, R.NEVER, c.step_count_k, sign=1.0),
+                      R.knobs_for(n, R.NEVER, c.step_count_k, sign=-1.0)])
+    rec = rn.tap(p, np.tile(idx, 2), kn, c.seed, m_extra=c.num_samples, extra="policy")
+    out = {"policy": p, "k": c.step_count_k, "candidates_compiled": k}
+    for j, arm in enumerate(("high", "low")):
+        sl = slice(j * n, (j + 1) * n)
+        comp, steps = rec.completed[sl], rec.steps_at[sl]
+        done = np.arange(5)[None, :] < comp[:, None]
+        out[arm] = {"mean_steps": float(steps[done].mean()) if done.any() else float("nan"),
+                    "success": float((comp >= 1).mean()), **stats.chain_stats(comp)}
+    return out
+
+
+def num_samples(rn: Runner, res: dict) -> dict:
+    c = rn.cfg
+    p = c.policies[0]
+    n = c.ablation_chains
+    idx = np.arange(n)
+    thr = _threshold(res, rn, p)
+    k_main = c.num_policy + c.num_samples
+    out = {"policy": p, "threshold": thr, "n": [], "avg_len": [], "avg_len_ci": []}
+    groups = [[s for s in c.sample_counts if s <= k_main], [s for s in c.sample_counts if s > k_main]]
+    for g in groups:
+        if not g:
+            continue
+        kmax = k_main if max(g) <= k_main else max(g)
+        kn = R.cat_knobs([R.knobs_for(n, thr, s) for s in g])
+        rec = rn.tap(p, np.tile(idx, len(g)), kn, c.seed, m_extra=kmax - c.num_policy)
+        for s, comp in zip(g, _arms(rec, [n] * len(g))):
+            st = stats.chain_stats(comp)
+            out["n"].append(int(s))
+            out["avg_len"].append(st["avg_len"])
+            out["avg_len_ci"].append(st["avg_len_ci"])
+    out["base_avg_len"] = float(_base_records(res, rn, p, n).mean())
+    return out
+
+
+def latent_dim(rn: Runner, res: dict) -> dict:
+    from train import vae as vae_train
+    import configs
+
+    c = rn.cfg
+    p = c.policies[0]
+    n = c.ablation_chains
+    thr = _threshold(res, rn, p)
+    k = c.num_policy + c.num_samples
+    root = c.models / "vae-latent"
+    out = {"policy": p, "latent": [], "val_recon": [], "avg_len": [], "avg_len_ci": []}
+    base_cfg = configs.training("vae", c.preset)
+    for d in c.latents:
+        sub = root / f"latent_{d}"
+        if checkpoint.latest_step(sub / "checkpoints") is None:
+            tc = dataclasses.replace(base_cfg, data=c.data, out=sub, model=dataclasses.replace(base_cfg.model, latent_dim=d),
+                                     optim=dataclasses.replace(base_cfg.optim, steps=c.latent_steps,
+                                                               eval_every=c.latent_steps,
+                                                               checkpoint_every=c.latent_steps))
+            summary = vae_train.train(tc)
+        else:
+            summary = json.loads((sub / "summary.json").read_text())
+        vae, _ = checkpoint.load_model(sub / "checkpoints")
+        comp = rn.tap(p, np.arange(n), R.knobs_for(n, thr, k), c.seed, vae=vae).completed
+        st = stats.chain_stats(comp)
+        out["latent"].append(int(d))
+        out["val_recon"].append(float(summary.get("val_recon_mse", float("nan"))))
+        out["avg_len"].append(st["avg_len"])
+        out["avg_len_ci"].append(st["avg_len_ci"])
+    out["vae_steps"] = c.latent_steps
+    return out
+
+
+def retry_bound(rn: Runner, res: dict) -> dict:
+    """Trajectory-level pass@(n+1) with an oracle: of n + 1 independent attempts at a chain (each
+    from the chain's clean initial scene), the best one counts."""
+    c = rn.cfg
+    p = c.policies[0]
+    n = c.ablation_chains
+    idx = np.arange(n)
+    attempts = [_base_records(res, rn, p, n)]
+    rec = rn.base(p, np.tile(idx, c.retries), 1000 + np.repeat(np.arange(c.retries), n) + c.seed)
+    attempts += _arms(rec, [n] * c.retries)
+    a = np.stack(attempts)  # (retries + 1, n)
+    best = np.maximum.accumulate(a, axis=0)
+    first_fail = a[0] < 5
+    return {"policy": p, "retries": list(range(c.retries + 1)), "avg_len": best.mean(1).tolist(),
+            "avg_len_ci": [list(stats.bootstrap_ci(b)) for b in best],
+            "success_at": [[float((b >= i).mean()) for i in range(1, 6)] for b in best],
+            "chains_improved_by_one_retry": float((best[min(1, c.retries)] > a[0])[first_fail].mean())
+            if first_fail.any() else 0.0}
+
+
+def diagnosis(rn: Runner, res: dict) -> dict:
+    """Does the verifier rank TapSampling's candidates by their real outcome?
+
+    S single-task states (all tasks), reached by the base policy after `diagnosis_at` decisions;
+    from each, K + 1 copies execute candidate r (r < K) or the selected chunk (r = K) once, then
+    the base policy to the end of the episode. Outcome: task success.
+    """
+    c = rn.cfg
+    p = c.policies[0]
+    m = rn.models.policies[p]
+    k = c.num_policy + c.num_samples
+    thr = _threshold(res, rn, p)
+    tasks = len(rn.task_env.tasks)
+    s = max(1, c.diagnosis_states // tasks) * tasks if c.diagnosis_states >= tasks else c.diagnosis_states
+    task_ids = np.arange(s) % tasks
+    reps = k + 1
+    group = np.repeat(np.arange(s), reps)
+    kn = {"group": group.astype(np.int32), "replica": np.tile(np.arange(reps), s).astype(np.int32),
+          "force_at": np.full(s * reps, c.diagnosis_at, np.int32), "n": np.full(s * reps, k, np.int32),
+          "sampler": np.full(s * reps, R.SAMPLERS["posterior"], np.int32),
+          "threshold": np.full(s * reps, thr, np.float32)}
+    tap = R.arm_decider(m.config, c.num_policy, c.num_samples)
+    dec = R.probe_decider(m.config, tap)
+    rec = _probe_run(rn, dec, (m, rn.models.tap), task_ids, reps, kn)  # the copies of a state share its reset key
+    ok = rec.success.reshape(s, reps).astype(float)
+    sc = rec.aux["forced_scores"].sum(0).reshape(s, reps, k)[:, 0]  # (S, K): the same in every copy
+    cand_ok, sel_ok = ok[:, :k], ok[:, k]
+    top = cand_ok[np.arange(s), sc.argmax(1)]
+    low = cand_ok[np.arange(s), sc.argmin(1)]
+    varied = (cand_ok.min(1) < cand_ok.max(1))
+    corr = [stats.rank_corr(sc[i], cand_ok[i]) for i in np.where(varied)[0]]
+    pol_first = cand_ok[:, 0]
+    return {"policy": p, "states": int(s), "candidates": k, "threshold": thr, "forced_at_step": c.diagnosis_at * c.execute,
+            "success": {"mean_candidate": float(cand_ok.mean()), "policy_first_chunk": float(pol_first.mean()),
+                        "top_scored": float(top.mean()), "lowest_scored": float(low.mean()),
+                        "selected": float(sel_ok.mean()), "oracle_best": float(cand_ok.max(1).mean())},
+            "states_with_varied_outcomes": int(varied.sum()),
+            "spearman_score_vs_success": float(np.nanmean(corr)) if corr and not np.all(np.isnan(corr)) else None,
+            "mean_score_success": float(sc[cand_ok > 0].mean()) if (cand_ok > 0).any() else None,
+            "mean_score_failure": float(sc[cand_ok == 0].mean()) if (cand_ok == 0).any() else None}
+
+
+def _probe_run(rn: Runner, dec, params, task_ids, reps, kn) -> R.Record:
+    """Like Runner.run on the single-task env, but the K + 1 copies of a state share its reset key."""
+    s = len(task_ids)
+    key = ("probe", "task")
+    if key not in rn._runs:
+        rn._runs[key] = R.make_rollout(rn.task_env, dec, rn.rc_task)
+    mesh = rn.mesh
+    per = len(mesh.devices.flat)
+    b = s * reps
+    pad = (-b) % per
+    idx = np.concatenate([np.arange(b), np.zeros(pad, int)])
+    keys = jax.vmap(lambda g: jax.random.fold_in(jax.random.key(rn.cfg.seed + 77), g))(jnp.asarray(np.repeat(
+        np.arange(s), reps)[idx]))
+    knp = {k: v[idx] for k, v in kn.items()}
+    args = R.shard((keys, jnp.asarray(np.repeat(task_ids, reps)[idx], jnp.int32), knp), mesh)
+    t0 = time.perf_counter()
+    _, rec = rn._runs[key](R.replicate(params, mesh), *args[:2], jax.random.key(rn.cfg.seed + 78), args[2])
+    print(f"  [probe] {b} episodes, {time.perf_counter() - t0:.1f} s", flush=True)
+    return R.Record(*(np.asarray(x)[:b] for x in rec[:4]), jax.tree.map(lambda x: np.asarray(x)[:, :b], rec.aux))
+
+
+def soak(rn: Runner, res: dict) -> dict:
+    c = rn.cfg
+    p = c.policies[0]
+    k = c.num_policy + c.num_samples
+    thr = _threshold(res, rn, p)
+    per_batch = min(c.batch, c.soak_chains)
+    out = {"policy": p, "chains": 0, "nonfinite_steps": 0, "nan_scores": 0, "batches": [], "threshold": thr}
+    dev = jax.devices()[0]
+    done = 0
+    while done < c.soak_chains:
+        n = min(per_batch, c.soak_chains - done)
+        idx = (done + np.arange(n)) % 1000
+        rec = rn.tap(p, idx, R.knobs_for(n, thr, k), c.seed + 1 + done // 1000)
+        mem = (dev.memory_stats() or {}) if hasattr(dev, "memory_stats") else {}
+        out["batches"].append({"chains": int(n), "avg_len": float(rec.completed.mean()),
+                               "nonfinite_steps": int(rec.nonfinite.sum()),
+                               "bytes_in_use": int(mem.get("bytes_in_use", -1)),
+                               "peak_bytes_in_use": int(mem.get("peak_bytes_in_use", -1))})
+        out["nonfinite_steps"] += int(rec.nonfinite.sum())
+        out["nan_scores"] += int(sum(np.isnan(v).sum() for v in rec.aux.values()))
+        out["chains"] += int(n)
+        done += n
+    used = [b["bytes_in_use"] for b in out["batches"] if b["bytes_in_use"] >= 0]
+    out["memory_flat"] = bool(used) and (max(used) - min(used)) <= 0.05 * max(used) if used else None
+    out["avg_len"] = float(np.mean([b["avg_len"] for b in out["batches"]]))
+    return out
+
+
+RUNNERS = {"main_table": main_table, "sampling_ablation": sampling_ablation, "mmd": mmd_experiment,
+           "ood_verification": ood_verification, "step_count": step_count, "num_samples": num_samples,
+           "latent_dim": latent_dim, "retry_bound": retry_bound, "diagnosis": diagnosis, "soak": soak}
+
+
+def run(cfg: ExperimentConfig) -> dict:
+    from eval import report
+
+    cfg = resolved(cfg)
+    names = cfg.only or EXPERIMENTS
+    env = envs.make("tabletop")
+    models = load_models(cfg.models, cfg.policies, env)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    rn = Runner(cfg, models)
+    res: dict = {}
+    prev = cfg.out / "main_table.json"
+    if "main_table" not in names and prev.exists():  # thresholds tuned by an earlier main-table run
+        res["_thresholds"] = {p: a["threshold"] for p, a in json.loads(prev.read_text()).get("tuning", {}).items()}
+    device = f"{jax.devices()[0].device_kind} x{len(jax.devices())} ({jax.devices()[0].platform}), jax {jax.__version__}"
+    written = {}
+    for name in tqdm_iter(names):
+        t0 = time.perf_counter()
+        print(f"== {name}", flush=True)
+        out = RUNNERS[name](rn, res)
+        out["wall_s"] = time.perf_counter() - t0
+        out["device"] = device
+        out["preset"] = cfg.preset
+        out["config"] = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+        report.write_experiment(cfg.out, name, out)
+        written[name] = out
+        print(report.markdown(name, out), flush=True)
+    return written
+
+
+def tqdm_iter(names):
+    try:
+        from tqdm import tqdm
+        return tqdm(names, desc="experiments", unit="exp")
+    except ImportError:  # tqdm is a dependency; this keeps a bare device image working
+        return names
+
+
+if __name__ == "__main__":
+    run(tyro.cli(ExperimentConfig))

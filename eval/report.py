@@ -1,0 +1,224 @@
+"""Tables, plots and the gathered report of the experiments.
+
+    python -m eval.report                       # results/*.json -> results/REPORT.md (+ the paper's numbers)
+    python -m eval.report --results runs/tiny/results
+
+`write_experiment` writes <name>.json, <name>.md and <name>.png for one experiment.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+
+import tyro
+
+# The paper's numbers (CALVIN ABC->D unless noted) beside ours; the simulator differs.
+PAPER = {
+    "main_table": {"flow": ("DP", 2.41, 2.58), "token": ("OpenVLA", 3.30, 3.51)},
+    "sampling_ablation": {"none": (4.39, 136), "gaussian": (4.43, 465), "posterior": (4.46, 488),
+                          "policy": (4.50, 2638)},
+    "mmd": {"gaussian": [0.098, 0.155, 0.187, 0.204, 0.212], "posterior": [0.064, 0.082, 0.095, 0.104, 0.112]},
+    "ood_verification": {"forward": 0.0771, "backward": -0.0713, "half_speed": 0.0477, "random": -0.0020,
+                         "corrupted": -0.0198, "filtered": 0.80},
+    "retry_bound": {0: 4.39, 1: 4.61, 4: 4.72},
+}
+
+
+def _f(x, d=3):
+    return "n/a" if x is None else (f"{x:.{d}f}" if isinstance(x, float) else str(x))
+
+
+def _ci(ci):
+    return f"[{ci[0]:.2f}, {ci[1]:.2f}]"
+
+
+def markdown(name: str, r: dict) -> str:
+    lines = [f"### {name}", ""]
+    if name == "main_table":
+        lines += ["| arm | avg len (95% CI) | task 1 | 2 | 3 | 4 | 5 | chains | paper |", "|---|---|---|---|---|---|---|---|---|"]
+        for arm, a in r["arms"].items():
+            pol = arm.split("+")[0]
+            pp = PAPER["main_table"].get(pol)
+            paper = "" if pp is None else f"{pp[0]} {pp[2] if '+' in arm else pp[1]:.2f}"
+            lines.append(f"| {arm} | {a['avg_len']:.2f} {_ci(a['avg_len_ci'])} | "
+                         + " | ".join(f"{100 * s:.1f}" for s in a["success_at"]) + f" | {a['episodes']} | {paper} |")
+        lines += ["", "Thresholds tuned on held-out chains: " + ", ".join(
+            f"{p}: {t['threshold']} (avg len " + ", ".join(f"{k}: {v:.2f}" for k, v in t["avg_len"].items()) + ")"
+            for p, t in r["tuning"].items())]
+    elif name == "sampling_ablation":
+        lines += [f"Policy `{r['policy']}`, {r['candidates']} candidates, threshold {r['threshold']}.", "",
+                  "| strategy | avg len (95% CI) | task 5 | latency ms / decision | paper avg len | paper latency ms |",
+                  "|---|---|---|---|---|---|"]
+        for arm, a in r["arms"].items():
+            pp = PAPER["sampling_ablation"][arm]
+            lines.append(f"| {arm} | {a['avg_len']:.2f} {_ci(a['avg_len_ci'])} | {100 * a['success_at'][4]:.1f} | "
+                         f"{a['latency_ms']:.2f} | {pp[0]:.2f} | {pp[1]} |")
+    elif name == "mmd":
+        lines += ["| strategy | " + " | ".join(f"gamma {g:g}" for g in r["gamma"]) + " |",
+                  "|---|" + "---|" * len(r["gamma"])]
+        for k in ("gaussian", "posterior", "policy_vs_policy"):
+            lines.append(f"| {k} | " + " | ".join(f"{v:.3f}" for v in r[k]) + " |")
+        for k in ("gaussian", "posterior"):
+            lines.append(f"| paper {k} | " + " | ".join(f"{v:.3f}" for v in PAPER["mmd"][k]) + " |")
+        lines += ["", f"{r['states']} states ({r['states_from']}), {r['samples']} samples each; "
+                  "policy_vs_policy: a second set of policy samples (the estimator's floor)."]
+    elif name == "ood_verification":
+        types = list(r["mean"])
+        lines += ["| progress | " + " | ".join(types) + " |", "|---|" + "---|" * len(types)]
+        for i, b in enumerate(r["bins"]):
+            lines.append(f"| {b} | " + " | ".join(f"{100 * r['histogram'][t][i]:.1f}" for t in types) + " |")
+        lines.append("| mean | " + " | ".join(f"{r['mean'][t]:.4f}" for t in types) + " |")
+        lines.append("| paper mean | " + " | ".join(f"{PAPER['ood_verification'][t]:.4f}" for t in types) + " |")
+        lines += ["", f"Filtered at threshold {r['threshold']}: {100 * r['filtered_at_threshold']:.1f}% of bad "
+                  f"(backward, random, corrupted) chunks (paper: about 80% at 0.08). Mean forward label "
+                  f"{r['label_scale']['mean_forward_target']:.4f}; {r['samples']} chunks per type."]
+    elif name == "step_count":
+        lines += [f"Policy `{r['policy']}`, k = {r['k']} policy chunks per decision.", "",
+                  "| execute | mean steps per completed subtask | task 1 success | avg len (95% CI) |", "|---|---|---|---|"]
+        for arm in ("high", "low"):
+            a = r[arm]
+            lines.append(f"| {arm}est-scoring | {_f(a['mean_steps'], 1)} | {100 * a['success']:.1f} | "
+                         f"{a['avg_len']:.2f} {_ci(a['avg_len_ci'])} |")
+    elif name == "num_samples":
+        lines += [f"Policy `{r['policy']}` (base avg len {r['base_avg_len']:.2f}), threshold {r['threshold']}.", "",
+                  "| n | avg len (95% CI) |", "|---|---|"]
+        lines += [f"| {n} | {a:.2f} {_ci(c)} |" for n, a, c in zip(r["n"], r["avg_len"], r["avg_len_ci"])]
+    elif name == "latent_dim":
+        lines += [f"Policy `{r['policy']}`; each VAE trained {r['vae_steps']} steps.", "",
+                  "| latent | val recon MSE | avg len (95% CI) |", "|---|---|---|"]
+        lines += [f"| {d} | {v:.4f} | {a:.2f} {_ci(c)} |"
+                  for d, v, a, c in zip(r["latent"], r["val_recon"], r["avg_len"], r["avg_len_ci"])]
+    elif name == "retry_bound":
+        lines += [f"Policy `{r['policy']}`: best of n + 1 independent attempts per chain (oracle).", "",
+                  "| retries | avg len (95% CI) | paper (VPP) |", "|---|---|---|"]
+        lines += [f"| {n} | {a:.2f} {_ci(c)} | {_f(PAPER['retry_bound'].get(n), 2)} |"
+                  for n, a, c in zip(r["retries"], r["avg_len"], r["avg_len_ci"])]
+    elif name == "diagnosis":
+        s = r["success"]
+        lines += [f"Policy `{r['policy']}`, {r['states']} single-task states at step {r['forced_at_step']}, "
+                  f"{r['candidates']} candidates each executed once, then the base policy.", "",
+                  "| chunk executed | task success |", "|---|---|"]
+        lines += [f"| {k.replace('_', ' ')} | {100 * v:.1f} |" for k, v in s.items()]
+        lines += ["", f"States where candidates' outcomes differ: {r['states_with_varied_outcomes']}; mean Spearman "
+                  f"(score vs success) there: {_f(r['spearman_score_vs_success'])}; mean score of candidates that "
+                  f"succeeded {_f(r['mean_score_success'], 4)} vs failed {_f(r['mean_score_failure'], 4)}."]
+    elif name == "soak":
+        lines += [f"{r['chains']} chains with TapSampling in the loop ({len(r['batches'])} batches): "
+                  f"{r['nonfinite_steps']} control steps with a non-finite state, action or score; "
+                  f"{r['nan_scores']} NaN in the recorded scores; device memory flat across batches: "
+                  f"{r['memory_flat']}; avg len {r['avg_len']:.2f}.", "",
+                  "| batch | chains | avg len | bytes in use | peak bytes |", "|---|---|---|---|---|"]
+        lines += [f"| {i} | {b['chains']} | {b['avg_len']:.2f} | {b['bytes_in_use']} | {b['peak_bytes_in_use']} |"
+                  for i, b in enumerate(r["batches"])]
+    lines += ["", f"Device: {r.get('device', '?')}; wall {r.get('wall_s', 0):.0f} s; preset `{r.get('preset', '?')}`."]
+    return "\n".join(lines) + "\n"
+
+
+def plot(name: str, r: dict, path: pathlib.Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.5))
+    if name == "main_table":
+        for arm, a in r["arms"].items():
+            ax.plot(range(1, 6), [100 * s for s in a["success_at"]], marker="o", label=arm)
+        ax.set(xlabel="subtask", ylabel="success (%)", title="Five-task chains")
+    elif name in ("sampling_ablation",):
+        arms = list(r["arms"])
+        ax.bar(arms, [r["arms"][a]["avg_len"] for a in arms],
+               yerr=[[r["arms"][a]["avg_len"] - r["arms"][a]["avg_len_ci"][0] for a in arms],
+                     [r["arms"][a]["avg_len_ci"][1] - r["arms"][a]["avg_len"] for a in arms]])
+        ax.set(ylabel="average length", title="Sampling strategies")
+    elif name == "mmd":
+        for k in ("gaussian", "posterior", "policy_vs_policy"):
+            ax.plot(r["gamma"], r[k], marker="o", label=k)
+        ax.set(xlabel="gamma", ylabel="MMD to policy samples", title="MMD")
+    elif name == "ood_verification":
+        x = range(len(r["bins"]))
+        for t in r["mean"]:
+            ax.plot(x, [100 * v for v in r["histogram"][t]], marker=".", label=t)
+        ax.set_xticks(list(x), r["bins"], rotation=60, fontsize=6)
+        ax.set(ylabel="% of chunks", title="Verifier scores by chunk type")
+    elif name == "step_count":
+        ax.bar(["highest", "lowest"], [float("nan") if r[a]["mean_steps"] is None else r[a]["mean_steps"]
+                                       for a in ("high", "low")])
+        ax.set(ylabel="steps per completed subtask", title="Step count")
+    elif name in ("num_samples", "latent_dim", "retry_bound"):
+        xs = r["n"] if name == "num_samples" else r["latent"] if name == "latent_dim" else r["retries"]
+        lo = [a - c[0] for a, c in zip(r["avg_len"], r["avg_len_ci"])]
+        hi = [c[1] - a for a, c in zip(r["avg_len"], r["avg_len_ci"])]
+        ax.errorbar(xs, r["avg_len"], yerr=[lo, hi], marker="o", capsize=3, label="average length")
+        if name == "latent_dim":
+            ax2 = ax.twinx()
+            ax2.plot(xs, r["val_recon"], "s--", color="gray", label="val recon MSE")
+            ax2.set_ylabel("val recon MSE")
+        ax.set(xlabel={"num_samples": "candidates n", "latent_dim": "latent size", "retry_bound": "retries"}[name],
+               ylabel="average length", title=name.replace("_", " "))
+    elif name == "diagnosis":
+        s = r["success"]
+        ax.bar([k.replace("_", "\n") for k in s], [100 * v for v in s.values()])
+        ax.tick_params(axis="x", labelsize=6)
+        ax.set(ylabel="task success (%)", title="Chunk executed at the probe")
+    elif name == "soak":
+        ax.plot([b["bytes_in_use"] / 2**20 for b in r["batches"]], marker="o")
+        ax.set(xlabel="batch", ylabel="device MiB in use", title="Soak")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _nan_to_none(v):
+    if isinstance(v, float) and v != v:
+        return None
+    if isinstance(v, dict):
+        return {k: _nan_to_none(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_nan_to_none(x) for x in v]
+    return v
+
+
+def write_experiment(out: pathlib.Path, name: str, r: dict) -> None:
+    """<name>.json (NaN written as null), <name>.md and <name>.png under `out`."""
+    out = pathlib.Path(out)
+    clean = _nan_to_none(json.loads(json.dumps({k: v for k, v in r.items() if not k.startswith("_")}, default=float)))
+    (out / f"{name}.json").write_text(json.dumps(clean, indent=2, default=float))
+    (out / f"{name}.md").write_text(markdown(name, clean))
+    plot(name, clean, out / f"{name}.png")
+
+
+ORDER = ("main_table", "sampling_ablation", "mmd", "ood_verification", "step_count", "num_samples", "latent_dim",
+         "retry_bound", "diagnosis", "soak")
+
+
+@dataclasses.dataclass(frozen=True)
+class ReportConfig:
+    results: pathlib.Path = pathlib.Path("results")
+    out: pathlib.Path | None = None  # default <results>/REPORT.md
+    command: str = ""  # the command that produced the JSON (written into the report)
+
+
+def gather(cfg: ReportConfig) -> str:
+    found = [n for n in ORDER if (cfg.results / f"{n}.json").exists()]
+    if not found:
+        raise FileNotFoundError(f"results: no experiment JSON under {cfg.results}; run `python -m eval.experiments "
+                                f"<preset> --out {cfg.results}` first")
+    parts = ["# TapSampling on the MJX tabletop suite: the paper's experiments", ""]
+    if cfg.command:
+        parts += ["Produced by:", "", "    " + cfg.command, ""]
+    for n in found:
+        r = json.loads((cfg.results / f"{n}.json").read_text())
+        parts += [markdown(n, r), f"![{n}]({n}.png)", ""]
+    return "\n".join(parts)
+
+
+if __name__ == "__main__":
+    c = tyro.cli(ReportConfig)
+    text = gather(c)
+    (c.out or c.results / "REPORT.md").write_text(text)
+    print(text)
