@@ -235,23 +235,19 @@ def run(cfg: BenchConfig) -> dict:
            "dtype": dtype, "preset": cfg.preset, "method": "median of repeats after compile + 2 warm-up calls"}
     todo = cfg.only or SECTIONS
     t0 = time.perf_counter()
-    if "sampling" in todo:
-        res["sampling_ms"] = sampling_latency(cfg, sizes)
-        print("sampling", res["sampling_ms"], flush=True)
-    if "verification" in todo:
-        res["verify_ms"] = verification_latency(cfg, sizes, dtype)
-        print("verification", res["verify_ms"], flush=True)
-    if "sample_and_select" in todo:
-        res["sample_and_select"] = sample_and_select_latency(cfg, sizes, dtype)
-        print("sample_and_select", res["sample_and_select"], flush=True)
-    if "batch" in todo:
-        res["batch_scaling"] = batch_scaling(cfg, sizes)
-        print("batch", res["batch_scaling"], flush=True)
-    if "rollout" in todo:
-        res["rollout"] = rollout_throughput(cfg, sizes)
-        print("rollout", res["rollout"], flush=True)
-    res["wall_s"] = time.perf_counter() - t0
     cfg.out.mkdir(parents=True, exist_ok=True)
+    steps = [("sampling", "sampling_ms", lambda: sampling_latency(cfg, sizes)),
+             ("verification", "verify_ms", lambda: verification_latency(cfg, sizes, dtype)),
+             ("sample_and_select", "sample_and_select", lambda: sample_and_select_latency(cfg, sizes, dtype)),
+             ("batch", "batch_scaling", lambda: batch_scaling(cfg, sizes)),
+             ("rollout", "rollout", lambda: rollout_throughput(cfg, sizes))]
+    for section, key, fn in steps:
+        if section in todo:
+            res[key] = fn()
+            print(section, json.dumps(res[key], default=float), flush=True)
+            # Written after every section, so a run cut short keeps what it measured.
+            (cfg.out / f"{cfg.name}.json").write_text(json.dumps(res, indent=2, default=float))
+    res["wall_s"] = time.perf_counter() - t0
     (cfg.out / f"{cfg.name}.json").write_text(json.dumps(res, indent=2, default=float))
     (cfg.out / f"{cfg.name}.md").write_text(markdown(res))
     plot(res, cfg.out / f"{cfg.name}.png")
