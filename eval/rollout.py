@@ -276,7 +276,10 @@ def arm_decider(policy_config, num_policy: int, num_extra: int, extra: str = "mi
         eff = jnp.where(live, knobs["sign"][:, None] * scores, jnp.nan)
         sel = jax.vmap(lambda c, s, t: select(c, s, t, gripper_dims=gripper_dims))(cands, eff, knobs["threshold"])
         masked = jnp.where(live, scores, jnp.nan)
-        aux = {"selected_score": jnp.sum(jnp.where(sel.kept, scores, 0.0), 1) / jnp.maximum(jnp.sum(sel.kept, 1), 1),
+        nk = jnp.sum(sel.kept, 1)
+        chosen = jnp.take_along_axis(scores, jnp.nanargmax(eff, 1)[:, None], 1)[:, 0]  # the fallback when none kept
+        aux = {"selected_score": jnp.where(nk > 0, jnp.sum(jnp.where(sel.kept, scores, 0.0), 1) / jnp.maximum(nk, 1),
+                                           chosen),
                "num_kept": jnp.sum(sel.kept, 1).astype(jnp.float32),
                "best_score": jnp.nanmax(masked, 1), "first_score": scores[:, 0],
                "spread": jnp.mean(jnp.std(cands, axis=1, where=live[..., None, None]), axis=(1, 2))}

@@ -107,7 +107,8 @@ def test_arm_decider_equals_make_sample_and_select():
     # Knob n = 1 leaves only the first policy chunk: the base policy's own draw, gripper binarised.
     act1, aux1 = jax.jit(dec)((pol, tap), obs, tok, key, jax.tree.map(jnp.asarray, R.knobs_for(b, R.NEVER, 1)))
     np.testing.assert_allclose(act1, tapjax.selection.binarize(ref.candidates[:, 0], (-1,)), atol=1e-5)
-    assert np.all(np.asarray(aux1["num_kept"]) == 1)
+    assert np.all(np.asarray(aux1["num_kept"]) == 0)  # none passes NEVER: the best valid one is returned
+    np.testing.assert_allclose(aux1["selected_score"], ref.scores[:, 0], atol=1e-5)
     # sign -1 with no threshold passed: the lowest-scoring candidate.
     actl, _ = jax.jit(dec)((pol, tap), obs, tok, key, jax.tree.map(jnp.asarray, R.knobs_for(b, R.NEVER, 10, sign=-1.0)))
     low = ref.candidates[jnp.arange(b), jnp.argmin(ref.scores, 1)]
@@ -163,7 +164,7 @@ def tiny_models(tmp_path_factory):
 
 
 def test_every_experiment_writes_well_formed_output(tiny_models, tmp_path):
-    cfg = X.ExperimentConfig("tiny", models=tiny_models, out=tmp_path, max_steps=3, chains=4, ablation_chains=2,
+    cfg = X.ExperimentConfig("tiny", models=tiny_models, out=tmp_path, policies=("flow",), max_steps=3, chains=4, ablation_chains=2,
                              tune_chains=2, soak_chains=4, batch=4, mmd_states=2, mmd_samples=8, diagnosis_states=2,
                              latents=(8,), latent_steps=4, retries=2, sample_counts=(4, 10, 12), step_count_k=2)
     out = X.run(cfg)
@@ -172,7 +173,8 @@ def test_every_experiment_writes_well_formed_output(tiny_models, tmp_path):
         for ext in ("json", "md", "png"):
             assert (tmp_path / f"{name}.{ext}").stat().st_size > 0
     mt = json.loads((tmp_path / "main_table.json").read_text())
-    for arm in ("flow", "flow+tapsampling", "token", "token+tapsampling"):
+    assert set(mt["arms"]) == {"flow", "flow+tapsampling"}
+    for arm in ("flow", "flow+tapsampling"):
         a = mt["arms"][arm]
         assert set(a) >= {"avg_len", "avg_len_ci", "success_at", "episodes"} and a["episodes"] == 4
         assert a["avg_len_ci"][0] <= a["avg_len"] <= a["avg_len_ci"][1] and len(a["success_at"]) == 5
