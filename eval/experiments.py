@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import pathlib
 import time
 from typing import Any
@@ -150,7 +151,10 @@ class Runner:
         self._runs: dict = {}
         self.timings: dict[str, float] = {}
 
-    def run(self, name: str, decide, params, task_arg, seeds, knobs=None, env="chain") -> R.Record:
+    def run(self, name: str, decide, params, task_arg, seeds, knobs=None, env="chain", label: str | None = None
+            ) -> R.Record:
+        """Runs episodes with the rollout compiled for `name` (one per decider: arms that differ in
+        knobs or in same-shaped params reuse it)."""
         key = (name, env)
         if key not in self._runs:
             e = self.chain_env if env == "chain" else self.task_env
@@ -158,8 +162,9 @@ class Runner:
         t0 = time.perf_counter()
         rec = R.run_batched(self._runs[key], params, np.asarray(task_arg), np.asarray(seeds), knobs, self.cfg.batch,
                             self.mesh)
-        self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
-        print(f"  [{name}] {len(task_arg)} episodes, {time.perf_counter() - t0:.1f} s", flush=True)
+        label = label or name
+        self.timings[label] = self.timings.get(label, 0.0) + time.perf_counter() - t0
+        print(f"  [{label}] {len(task_arg)} episodes, {time.perf_counter() - t0:.1f} s", flush=True)
         return rec
 
     def base(self, p: str, chains_idx, seed: int) -> R.Record:
@@ -170,11 +175,10 @@ class Runner:
         m = self.models.policies[p]
         n_extra = self.cfg.num_samples if m_extra is None else m_extra
         name = f"tap-{p}-{extra}-k{self.cfg.num_policy + n_extra}"
-        if vae is not None:
-            name += f"-z{vae.config.latent_dim}"
+        label = name if vae is None else f"{name}-z{vae.config.latent_dim}"
         tapm = self.models.tap if vae is None else TapModels(self.models.tap.verifier, vae)
         dec = R.arm_decider(m.config, self.cfg.num_policy, n_extra, extra)
-        return self.run(name, dec, (m, tapm), chains_idx, np.full(len(chains_idx), seed), knobs)
+        return self.run(name, dec, (m, tapm), chains_idx, np.full(len(chains_idx), seed), knobs, label=label)
 
 
 def _arms(rec: R.Record, sizes: list[int]) -> list[np.ndarray]:
@@ -424,6 +428,10 @@ def latent_dim(rn: Runner, res: dict) -> dict:
         if checkpoint.latest_step(sub / "checkpoints") is None:
             tc = dataclasses.replace(base_cfg, data=c.data, out=sub, model=dataclasses.replace(base_cfg.model, latent_dim=d),
                                      optim=dataclasses.replace(base_cfg.optim, steps=c.latent_steps,
+                                                               steps_per_call=math.gcd(base_cfg.optim.steps_per_call,
+                                                                                       c.latent_steps),
+                                                               warmup_steps=min(base_cfg.optim.warmup_steps,
+                                                                                c.latent_steps // 10),
                                                                eval_every=c.latent_steps,
                                                                checkpoint_every=c.latent_steps))
             summary = vae_train.train(tc)

@@ -115,6 +115,7 @@ def test_arm_decider_equals_make_sample_and_select():
     np.testing.assert_allclose(actl, tapjax.selection.binarize(low, (-1,)), atol=1e-5)
 
 
+@pytest.mark.timeout(1500)  # two child processes, each compiling the rollout
 def test_one_and_eight_devices_give_the_same_rollout():
     code = """
         import json, jax, jax.numpy as jnp, numpy as np, configs
@@ -163,6 +164,7 @@ def tiny_models(tmp_path_factory):
     return root
 
 
+@pytest.mark.timeout(1800)  # a handful of rollout compilations on two CPU cores
 def test_every_experiment_writes_well_formed_output(tiny_models, tmp_path):
     cfg = X.ExperimentConfig("tiny", models=tiny_models, out=tmp_path, policies=("flow",), max_steps=3, chains=4, ablation_chains=2,
                              tune_chains=2, soak_chains=4, batch=4, mmd_states=2, mmd_samples=8, diagnosis_states=2,
