@@ -42,6 +42,9 @@ class BenchConfig:
     only: tuple[str, ...] = ()  # sections: sampling, verification, sample_and_select, batch, rollout
     repeats: int = 10
     dtype: str | None = None  # backbone compute dtype (default: bfloat16 on GPU, float32 on CPU)
+    verify_k: tuple[int, ...] | None = None  # override the preset's candidate counts (verification)
+    rm_k: tuple[int, ...] | None = None  # ... and the RoboMonkey-shaped verifier's (() skips it)
+    render: pathlib.Path | None = None  # only re-write the markdown and plot of an existing bench JSON
 
 
 SIZES = {
@@ -222,13 +225,26 @@ def rollout_throughput(cfg, sizes) -> dict:
     return out
 
 
+def render(path: pathlib.Path) -> dict:
+    """Re-writes <stem>.md and <stem>.png beside a bench JSON (e.g. one a cut-short run left)."""
+    if not path.exists():
+        raise FileNotFoundError(f"render: no bench JSON at {path}; make one with `python -m eval.bench`")
+    res = json.loads(path.read_text())
+    path.with_suffix(".md").write_text(markdown(res))
+    plot(res, path.with_suffix(".png"))
+    return res
+
+
 def run(cfg: BenchConfig) -> dict:
+    if cfg.render is not None:
+        return render(cfg.render)
     if cfg.preset not in SIZES:
         raise ValueError(f"preset: unknown name {cfg.preset!r}; known: {sorted(SIZES)}")
     bad = sorted(set(cfg.only) - set(SECTIONS))
     if bad:
         raise ValueError(f"only: unknown section(s) {bad}; known: {list(SECTIONS)}")
-    sizes = SIZES[cfg.preset]
+    sizes = dict(SIZES[cfg.preset])
+    sizes.update({k: getattr(cfg, k) for k in ("verify_k", "rm_k") if getattr(cfg, k) is not None})
     dev = jax.devices()[0]
     dtype = cfg.dtype or ("bfloat16" if dev.platform == "gpu" else "float32")
     res = {"device": f"{dev.device_kind} ({dev.platform})", "platform": dev.platform, "jax": jax.__version__,
