@@ -232,10 +232,16 @@ def test_the_tiny_chain_runs_end_to_end(tmp_path):
     and the verifier; every stage leaves a loadable checkpoint and the report names them all."""
     from train import all as train_all
 
-    r = train_all.run(train_all.AllConfig(preset="tiny", root=tmp_path, episodes_per_task=1, closed_loop=False))
+    # The experiments that train.all runs afterwards are tested in test_eval.py; the export here.
+    r = train_all.run(train_all.AllConfig(preset="tiny", root=tmp_path, episodes_per_task=1, closed_loop=False,
+                                          experiments=(), export=tmp_path / "export"))
     assert r["stages"]["collect"]["episodes"] >= 18
     for stage in ("policy-flow", "policy-token", "vae", "verifier"):
         model, _ = checkpoint.load_model(tmp_path / stage / "checkpoints")
         assert np.isfinite(r["stages"][stage]["train_loss"])
+        exported, meta = checkpoint.load_model(tmp_path / "export" / stage)
+        assert meta["extra"]["exported"]
+        for a, b in zip(jax.tree.leaves(model.params), jax.tree.leaves(exported.params)):
+            np.testing.assert_array_equal(a, b)  # the EMA weights, when the run kept them
     md = (tmp_path / "training.md").read_text()
     assert all(s in md for s in ("policy-flow", "policy-token", "vae", "verifier"))
