@@ -29,7 +29,8 @@ import tyro
 
 from eval import rollout as R
 from eval import stats, timing
-from tapjax import checkpoint, envs, metrics, progress
+from tapjax import checkpoint, envs, metrics, policies as pol_lib, progress
+from tapjax.sampling import gaussian_sample, mixture_posterior_sample, sample_policy
 from tapjax.data.chunks import episode_arrays, split_episodes
 from tapjax.inference import TapModels
 
@@ -151,8 +152,8 @@ class Runner:
         self._runs: dict = {}
         self.timings: dict[str, float] = {}
 
-    def run(self, name: str, decide, params, task_arg, seeds, knobs=None, env="chain", label: str | None = None
-            ) -> R.Record:
+    def run(self, name: str, decide, params, task_arg, seeds, knobs=None, env="chain", label: str | None = None,
+            batch: int | None = None, reset_ids=None) -> R.Record:
         """Runs episodes with the rollout compiled for `name` (one per decider: arms that differ in
         knobs or in same-shaped params reuse it)."""
         key = (name, env)
@@ -160,8 +161,8 @@ class Runner:
             e = self.chain_env if env == "chain" else self.task_env
             self._runs[key] = R.make_rollout(e, decide, self.rc_chain if env == "chain" else self.rc_task)
         t0 = time.perf_counter()
-        rec = R.run_batched(self._runs[key], params, np.asarray(task_arg), np.asarray(seeds), knobs, self.cfg.batch,
-                            self.mesh)
+        rec = R.run_batched(self._runs[key], params, np.asarray(task_arg), np.asarray(seeds), knobs,
+                            batch or self.cfg.batch, self.mesh, reset_ids=reset_ids)
         label = label or name
         self.timings[label] = self.timings.get(label, 0.0) + time.perf_counter() - t0
         print(f"  [{label}] {len(task_arg)} episodes, {time.perf_counter() - t0:.1f} s", flush=True)
@@ -338,9 +339,6 @@ def mmd_experiment(rn: Runner, res: dict) -> dict:
     std = jnp.maximum(jnp.asarray(stats_["std"]), 1e-3) if stats_ else 1.0
     n = c.mmd_samples
     gammas = [2.0, 4.0, 6.0, 8.0, 10.0]
-    from tapjax.sampling import gaussian_sample, mixture_posterior_sample, sample_policy
-    from tapjax import policies as pol_lib
-
     fn = pol_lib.policy_fn(m.config)
     vae = rn.models.tap.vae
 
@@ -491,7 +489,9 @@ def diagnosis(rn: Runner, res: dict) -> dict:
           "threshold": np.full(s * reps, thr, np.float32)}
     tap = R.arm_decider(m.config, c.num_policy, c.num_samples)
     dec = R.probe_decider(m.config, tap)
-    rec = _probe_run(rn, dec, (m, rn.models.tap), task_ids, reps, kn)  # the copies of a state share its reset key
+    # The K + 1 copies of a state share its reset key (reset id = its group) and one batch.
+    rec = rn.run(f"probe-{p}", dec, (m, rn.models.tap), np.repeat(task_ids, reps), np.full(s * reps, c.seed + 77),
+                 kn, env="task", batch=s * reps, reset_ids=group)
     ok = rec.success.reshape(s, reps).astype(float)
     sc = rec.aux["forced_scores"].sum(0).reshape(s, reps, k)[:, 0]  # (S, K): the same in every copy
     cand_ok, sel_ok = ok[:, :k], ok[:, k]
@@ -508,27 +508,6 @@ def diagnosis(rn: Runner, res: dict) -> dict:
             "spearman_score_vs_success": float(np.nanmean(corr)) if corr and not np.all(np.isnan(corr)) else None,
             "mean_score_success": float(sc[cand_ok > 0].mean()) if (cand_ok > 0).any() else None,
             "mean_score_failure": float(sc[cand_ok == 0].mean()) if (cand_ok == 0).any() else None}
-
-
-def _probe_run(rn: Runner, dec, params, task_ids, reps, kn) -> R.Record:
-    """Like Runner.run on the single-task env, but the K + 1 copies of a state share its reset key."""
-    s = len(task_ids)
-    key = ("probe", "task")
-    if key not in rn._runs:
-        rn._runs[key] = R.make_rollout(rn.task_env, dec, rn.rc_task)
-    mesh = rn.mesh
-    per = len(mesh.devices.flat)
-    b = s * reps
-    pad = (-b) % per
-    idx = np.concatenate([np.arange(b), np.zeros(pad, int)])
-    keys = jax.vmap(lambda g: jax.random.fold_in(jax.random.key(rn.cfg.seed + 77), g))(jnp.asarray(np.repeat(
-        np.arange(s), reps)[idx]))
-    knp = {k: v[idx] for k, v in kn.items()}
-    args = R.shard((keys, jnp.asarray(np.repeat(task_ids, reps)[idx], jnp.int32), knp), mesh)
-    t0 = time.perf_counter()
-    _, rec = rn._runs[key](R.replicate(params, mesh), *args[:2], jax.random.key(rn.cfg.seed + 78), args[2])
-    print(f"  [probe] {b} episodes, {time.perf_counter() - t0:.1f} s", flush=True)
-    return R.Record(*(np.asarray(x)[:b] for x in rec[:4]), jax.tree.map(lambda x: np.asarray(x)[:, :b], rec.aux))
 
 
 def soak(rn: Runner, res: dict) -> dict:

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from tapjax import policies, vae as vae_lib
+from tapjax import policies
 from tapjax.envs import chains
 from tapjax.sampling import gaussian_sample, mixture_posterior_sample, sample_policy
 from tapjax.selection import binarize, select
@@ -97,10 +97,7 @@ def _at(knobs, i):
 
 
 def make_rollout(env, decide: Callable, config: RolloutConfig = RolloutConfig()) -> Callable:
-    """A jitted `run(params, keys (B,), task_arg (B,), key, knobs=None) -> (last State, Record)`.
-
-    Also `run.from_state(params, state, key, knobs)` to continue from given environment states.
-    """
+    """A jitted `run(params, keys (B,), task_arg (B,), key, knobs=None) -> (last State, Record)`."""
     e, q = config.execute, config.ensemble
 
     def from_state(params, s0, key, knobs):
@@ -128,13 +125,12 @@ def make_rollout(env, decide: Callable, config: RolloutConfig = RolloutConfig())
             (s, steps_at, bad), _ = jax.lax.scan(act, (s, steps_at, bad), jnp.arange(e))
             return (s, buf, filled, steps_at, bad), aux
 
-        chunk0, _ = jax.eval_shape(lambda: decide(params, s0.obs["state"], s0.obs["tokens"], key, _at(knobs, 0)))
+        chunk0, aux0 = jax.eval_shape(lambda: decide(params, s0.obs["state"], s0.obs["tokens"], key, _at(knobs, 0)))
         buf = jnp.zeros((q,) + chunk0.shape, chunk0.dtype)
         filled = jnp.zeros((q,), bool)
         steps_at = jnp.zeros((b, chains.CHAIN_LENGTH), jnp.int32)
         init = (s0, buf, filled, steps_at, jnp.zeros((b,), jnp.int32))
         keys = jax.random.split(key, config.num_decisions)
-        _, aux0 = jax.eval_shape(lambda: decide(params, s0.obs["state"], s0.obs["tokens"], key, _at(knobs, 0)))
         aux_buf = jax.tree.map(lambda x: jnp.zeros((config.num_decisions,) + x.shape, x.dtype), aux0)
 
         # A while loop, not a scan: it stops once every environment is done (a batch of failed
@@ -156,7 +152,6 @@ def make_rollout(env, decide: Callable, config: RolloutConfig = RolloutConfig())
     def run(params, keys, task_arg, key, knobs=None):
         return from_state(params, jax.vmap(env.reset)(keys, task_arg), key, knobs)
 
-    run.from_state = jax.jit(from_state)
     return run
 
 
@@ -178,11 +173,13 @@ def replicate(tree, mesh: Mesh):
 
 
 def run_batched(run: Callable, params, task_arg: np.ndarray, seeds: np.ndarray, knobs: dict | None,
-                batch: int, mesh: Mesh | None = None, progress: Callable | None = None) -> Record:
+                batch: int, mesh: Mesh | None = None, progress: Callable | None = None,
+                reset_ids: np.ndarray | None = None) -> Record:
     """Runs `len(task_arg)` episodes in batches of exactly `batch` environments (the last padded
     with repeats that are dropped; sharded over `mesh`), results on host.
 
-    Episode i uses reset key `key(seeds[i])` split by its index and the batch's decision key
+    Episode i uses reset key fold_in(key(seeds[i]), reset_ids[i]) (default: its index; episodes
+    with equal ids start from the same state) and the batch's decision key
     fold_in(key(seeds[i0]), i0) of its first episode i0, so results do not depend on how many
     episodes are run together only through the batch composition (fixed for a fixed `batch`).
     """
@@ -196,8 +193,9 @@ def run_batched(run: Callable, params, task_arg: np.ndarray, seeds: np.ndarray, 
     out = []
     for i0 in range(0, n, batch):
         idx = np.arange(i0, i0 + batch) % n  # pad the last batch with repeats (dropped below)
+        ids = idx if reset_ids is None else np.asarray(reset_ids)[idx]
         keys = jax.vmap(lambda s, i: jax.random.fold_in(jax.random.key(s), i))(jnp.asarray(seeds[idx]),
-                                                                               jnp.asarray(idx))
+                                                                               jnp.asarray(ids))
         kn = None if knobs is None else {k: v[idx] for k, v in knobs.items()}
         args = shard((keys, jnp.asarray(task_arg[idx], jnp.int32), kn), mesh)
         _, rec = run(params, *args[:2], jax.random.fold_in(jax.random.key(int(seeds[i0])), i0), args[2])
@@ -307,17 +305,26 @@ def probe_decider(policy_config, tap: Callable, gripper_dims: Sequence[int] = (-
         one = lambda o, t, k: fn(policy_model, o[None], t[None], k)[0]  # noqa: E731
         base = jax.vmap(one)(obs, tokens, keys)
         pool_key = jax.random.fold_in(key, 1 << 30)
-        cands, scores, live = jax.vmap(lambda o, t, k, kn: jax.tree.map(
-            lambda x: x[0], tap.candidates(params, o[None], t[None], k, jax.tree.map(lambda v: v[None], kn))))(
-            obs, tokens, jax.vmap(lambda g: jax.random.fold_in(pool_key, g))(knobs["group"]),
-            {k: knobs[k] for k in ("n", "sampler")})
-        eff = jnp.where(live, scores, jnp.nan)
-        sel = jax.vmap(lambda c, s, t: select(c, s, t, gripper_dims=gripper_dims))(cands, eff, knobs["threshold"])
-        pool = jnp.concatenate([cands, sel.action[:, None]], axis=1)  # (B, K + 1, H, A)
-        forced = jnp.take_along_axis(pool, knobs["replica"][:, None, None, None], axis=1)[:, 0]
         now = knobs["decision"] == knobs["force_at"]
-        chunk = jnp.where(now[:, None, None], forced, base)
-        return chunk, {"forced_scores": jnp.where(now[:, None], scores, 0.0)}
+
+        def forced_chunk(_):
+            cands, scores, live = jax.vmap(lambda o, t, k, kn: jax.tree.map(
+                lambda x: x[0], tap.candidates(params, o[None], t[None], k, jax.tree.map(lambda v: v[None], kn))))(
+                obs, tokens, jax.vmap(lambda g: jax.random.fold_in(pool_key, g))(knobs["group"]),
+                {k: knobs[k] for k in ("n", "sampler")})
+            eff = jnp.where(live, scores, jnp.nan)
+            sel = jax.vmap(lambda c, s, t: select(c, s, t, gripper_dims=gripper_dims))(cands, eff, knobs["threshold"])
+            pool = jnp.concatenate([cands, sel.action[:, None]], axis=1)  # (B, K + 1, H, A)
+            forced = jnp.take_along_axis(pool, knobs["replica"][:, None, None, None], axis=1)[:, 0]
+            return jnp.where(now[:, None, None], forced, base), jnp.where(now[:, None], scores, 0.0)
+
+        def base_chunk(_):
+            k = tap.num_candidates
+            return base, jnp.zeros((obs.shape[0], k), base.dtype)
+
+        # The K-candidate pool is drawn only at the forced decision, not at every one.
+        chunk, scores = jax.lax.cond(jnp.any(now), forced_chunk, base_chunk, None)
+        return chunk, {"forced_scores": scores}
 
     return decide
 
