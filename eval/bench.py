@@ -1,10 +1,10 @@
 """Latency and throughput: sampling, shared vs per-candidate scoring, sample_and_select, rollouts.
 
-    python -m eval.bench                                   # this machine (CPU: small sizes, marked CPU)
-    python -m eval.bench --preset gpu --models runs/default --out results   # the committed GPU numbers
+    python -m eval.bench                                   # this machine (preset tiny: small sizes)
+    python -m eval.bench --preset default --models runs/default --out results   # the committed GPU numbers
 
 Method: every function is jitted and compiled outside the timed region, `block_until_ready`, two
-warm-up calls, then the median (min / max) of `repeats` calls (`eval.timing.time_fn`). Models
+warm-up calls, then the median (min / max) of `repeats` calls (`tapjax.timing.time_fn`). Models
 carry random weights except where `--models` gives trained ones (the rollouts, whose length depends
 on success). Writes bench.json, bench.md and bench.png.
 """
@@ -22,9 +22,8 @@ import numpy as np
 import tyro
 
 import configs
-from eval import rollout as R
-from eval import timing
-from tapjax import envs, policies, sampling, vae as vae_lib, verifier as verifier_lib
+from tapjax import envs, language, policies, sampling, timing, vae as vae_lib, verifier as verifier_lib
+from tapjax import rollout as R
 from tapjax.config import QwenBackboneConfig, SamplerConfig, VerifierConfig
 from tapjax.inference import TapModels, make_sample_and_select
 
@@ -35,7 +34,7 @@ ROBOMONKEY7B = QwenBackboneConfig(vocab_size=32_000, width=4096, mlp_dim=11_008,
 
 @dataclasses.dataclass(frozen=True)
 class BenchConfig:
-    preset: str = "cpu"  # "cpu" (small, minutes on 2 cores) or "gpu" (the issue's sizes)
+    preset: str = "tiny"  # a name of configs.NAMES: "tiny" (minutes on 2 CPU cores) or "default" (a GPU)
     models: pathlib.Path | None = None  # trained models for the rollout part (a train.all root or an export)
     out: pathlib.Path = pathlib.Path("results")
     name: str = "bench"  # output file stem
@@ -47,25 +46,23 @@ class BenchConfig:
     render: pathlib.Path | None = None  # only re-write the markdown and plot of an existing bench JSON
 
 
-SIZES = {
-    "cpu": dict(sample_k=(4, 16, 64), verify_k=(1, 4, 16), rm_k=(), qwen=QwenBackboneConfig(
-        num_layers=2, width=224, mlp_dim=1216, num_heads=14, num_kv_heads=2, num_obs_tokens=144, vocab_size=4096),
-        e2e_k=(24,), batch=(1, 16, 64), rollout_b=(16,), chains=16),
-    "gpu": dict(sample_k=(4, 8, 16, 32, 64, 128, 256), verify_k=(1, 4, 16, 64, 256), rm_k=(1, 4, 16, 64),
-                qwen=QWEN05, e2e_k=(24, 256), batch=(1, 16, 256, 1024, 4096), rollout_b=(256, 1024, 4096),
-                chains=1000),
-}
 SECTIONS = ("sampling", "verification", "sample_and_select", "batch", "rollout")
 
 
-def _env_inputs(b: int, obs_dim: int, max_tokens: int):
-    obs = jax.random.normal(jax.random.key(0), (b, obs_dim))
-    tok = jnp.ones((b, max_tokens), jnp.int32)
-    return obs, tok
+def _env_inputs(b: int, config):
+    """Random observations and an instruction the model reads: a suite embedding (state backbone) or
+    `instruction_dim` token ids (Qwen-shaped backbone)."""
+    obs = jax.random.normal(jax.random.key(0), (b, config.obs_dim))
+    bb = config.backbone
+    if bb.instruction_kind == "float":
+        ins = jnp.tile(jnp.asarray(language.embed(["lift the red block"], bb.encoder)), (b, 1))
+    else:
+        ins = jnp.ones((b, bb.instruction_dim), jnp.int32)
+    return obs, ins
 
 
 def _default_policy(kind: str):
-    return policies.init_model(configs.training(f"policy-{kind}", "default").model, 0)
+    return policies.init_model(configs.get("default").policy[kind], 0)
 
 
 def sampling_latency(cfg, sizes) -> dict:
@@ -73,17 +70,17 @@ def sampling_latency(cfg, sizes) -> dict:
     out = {"policy_flow": {}, "policy_token": {}, "gaussian": {}, "posterior": {}, "policy_4_draws": {}}
     vae = vae_lib.init_model(configs.get("default").vae, 0)
     pols = {k: _default_policy(k) for k in ("flow", "token")}
-    obs, tok = _env_inputs(1, pols["flow"].config.obs_dim, 16)
+    obs, tok = _env_inputs(1, pols["flow"].config)
     n = 4
     for kind, pm in pols.items():
         fn = policies.policy_fn(pm.config)
-        for k in sizes["sample_k"]:
+        for k in sizes.sample_k:
             f = jax.jit(lambda p, o, t, key, k=k: sampling.sample_policy(fn, p, o, t, key, k))
             out[f"policy_{kind}"][k] = timing.time_fn(f, pm, obs, tok, jax.random.key(1), repeats=cfg.repeats)["median_ms"]
     fn = policies.policy_fn(pols["flow"].config)
     four = jax.jit(lambda p, o, t, key: sampling.sample_policy(fn, p, o, t, key, n))
     out["policy_4_draws"] = timing.time_fn(four, pols["flow"], obs, tok, jax.random.key(1), repeats=cfg.repeats)["median_ms"]
-    for k in sizes["sample_k"]:
+    for k in sizes.sample_k:
         m = max(k - n, 0)
 
         def gauss(p, o, t, key, m=m):
@@ -120,28 +117,28 @@ def _score_fn(mode: str, chunk: int | None = None):
 def verification_latency(cfg, sizes, dtype) -> dict:
     out: dict = {"state": {"shared": {}, "per_candidate": {}}, "qwen0.5b": {"shared": {}, "per_candidate": {}},
                  "robomonkey7b": {}}
-    for name, bb in (("state", configs.training("verifier", "default").model.backbone), ("qwen0.5b", sizes["qwen"])):
-        m = _verifier(bb, dtype) if name != "state" else verifier_lib.init_model(configs.training("verifier", "default").model, 0)
-        obs, tok = _env_inputs(1, m.config.obs_dim, m.config.max_instruction_len)
+    for name, bb in (("state", configs.get("default").verifier.backbone), ("qwen0.5b", sizes.qwen)):
+        m = _verifier(bb, dtype) if name != "state" else verifier_lib.init_model(configs.get("default").verifier, 0)
+        obs, tok = _env_inputs(1, m.config)
         for mode in ("shared", "per_candidate"):
             f = _score_fn(mode)
-            for k in sizes["verify_k"]:
+            for k in sizes.verify_k:
                 cands = jnp.zeros((1, k, 10, 7))
                 out[name][mode][k] = timing.time_fn(f, m, obs, tok, cands, repeats=cfg.repeats)["median_ms"]
         del m
-    if sizes["rm_k"]:
+    if sizes.robomonkey_k:
         m = _verifier(ROBOMONKEY7B, dtype)
-        obs, tok = _env_inputs(1, m.config.obs_dim, m.config.max_instruction_len)
-        for k in sizes["rm_k"]:
+        obs, tok = _env_inputs(1, m.config)
+        for k in sizes.robomonkey_k:
             cands = jnp.zeros((1, k, 10, 7))
             out["robomonkey7b"][k] = timing.time_fn(_score_fn("per_candidate", 16), m, obs, tok, cands,
                                                     repeats=max(3, cfg.repeats // 3))["median_ms"]
         del m
     out["ratio_per_candidate_over_shared"] = {
-        n: {k: out[n]["per_candidate"][k] / out[n]["shared"][k] for k in sizes["verify_k"]} for n in ("state", "qwen0.5b")}
-    if sizes["rm_k"]:
+        n: {k: out[n]["per_candidate"][k] / out[n]["shared"][k] for k in sizes.verify_k} for n in ("state", "qwen0.5b")}
+    if sizes.robomonkey_k:
         out["ratio_robomonkey_over_ours"] = {k: out["robomonkey7b"][k] / out["qwen0.5b"]["shared"][k]
-                                             for k in sizes["rm_k"] if k in out["qwen0.5b"]["shared"]}
+                                             for k in sizes.robomonkey_k if k in out["qwen0.5b"]["shared"]}
     return out
 
 
@@ -149,12 +146,17 @@ def sample_and_select_latency(cfg, sizes, dtype) -> dict:
     """One decision (N = 4 flow-policy draws, posterior to K, qwen-shaped verifier) vs its floor:
     one backbone pass + the N policy draws, timed in the same run."""
     pol = _default_policy("flow")
-    fn = policies.policy_fn(pol.config)
-    ver = _verifier(sizes["qwen"], dtype)
+    ver = _verifier(sizes.qwen, dtype)
     models = TapModels(verifier=ver, vae=vae_lib.init_model(configs.get("default").vae, 0))
-    obs, tok = _env_inputs(1, ver.config.obs_dim, 16)
+    obs, tok = _env_inputs(1, ver.config)  # the qwen-shaped backbone reads token ids ...
+    _, emb = _env_inputs(1, pol.config)  # ... the policy the instruction's embedding
+    flow = policies.policy_fn(pol.config)
+
+    def fn(p, o, t, key):
+        return flow(p, o, emb, key)
+
     out = {}
-    for k in sizes["e2e_k"]:
+    for k in sizes.e2e_k:
         sas = make_sample_and_select(SamplerConfig(num_policy=4, num_samples=k - 4, gripper_dims=(-1,)), fn)
         out[f"k{k}_ms"] = timing.time_fn(lambda *a: sas(*a).action, models, obs, tok, jax.random.key(0), None, pol,
                                          repeats=cfg.repeats)["median_ms"]
@@ -163,7 +165,7 @@ def sample_and_select_latency(cfg, sizes, dtype) -> dict:
     out["backbone_ms"] = timing.time_fn(backbone, ver, obs, tok, repeats=cfg.repeats)["median_ms"]
     out["policy_draws_ms"] = timing.time_fn(draws, pol, obs, tok, jax.random.key(0), repeats=cfg.repeats)["median_ms"]
     out["floor_ms"] = out["backbone_ms"] + out["policy_draws_ms"]
-    for k in sizes["e2e_k"]:
+    for k in sizes.e2e_k:
         out[f"k{k}_over_floor"] = out[f"k{k}_ms"] / out["floor_ms"]
     return out
 
@@ -172,12 +174,12 @@ def batch_scaling(cfg, sizes) -> dict:
     """sample_and_select decisions/s (K = 24, state verifier, flow policy) vs the number of environments."""
     pol = _default_policy("flow")
     fn = policies.policy_fn(pol.config)
-    models = TapModels(verifier=verifier_lib.init_model(configs.training("verifier", "default").model, 0),
+    models = TapModels(verifier=verifier_lib.init_model(configs.get("default").verifier, 0),
                        vae=vae_lib.init_model(configs.get("default").vae, 0))
     sas = make_sample_and_select(SamplerConfig(num_policy=4, num_samples=20, gripper_dims=(-1,)), fn)
     out = {}
-    for b in sizes["batch"]:
-        obs, tok = _env_inputs(b, pol.config.obs_dim, 16)
+    for b in sizes.batch:
+        obs, tok = _env_inputs(b, pol.config)
         t = timing.time_fn(lambda *a: sas(*a).action, models, obs, tok, jax.random.key(0), None, pol, repeats=cfg.repeats)
         out[b] = {"ms": t["median_ms"], "decisions_per_s": b / (t["median_ms"] / 1e3)}
     return out
@@ -185,7 +187,7 @@ def batch_scaling(cfg, sizes) -> dict:
 
 def rollout_throughput(cfg, sizes) -> dict:
     """Environment / physics steps per second with the policy and with TapSampling in the loop, and
-    the wall time of 1000 five-task chains with TapSampling (trained models when --models)."""
+    the wall time of `sizes.chains` five-task chains with TapSampling (trained models when --models)."""
     from eval import experiments as X
 
     env = envs.TabletopChain(envs.TabletopConfig(instructions="eval"))
@@ -194,18 +196,20 @@ def rollout_throughput(cfg, sizes) -> dict:
         pol, tap, trained = m.policies["flow"], m.tap, True
     else:
         pol = _default_policy("flow")
-        tap = TapModels(verifier=verifier_lib.init_model(configs.training("verifier", "default").model, 0),
+        tap = TapModels(verifier=verifier_lib.init_model(configs.get("default").verifier, 0),
                         vae=vae_lib.init_model(configs.get("default").vae, 0))
         trained = False
-    rc = R.RolloutConfig(5, R.decisions_for(env, 5, True))
+    rc = R.rollout_config(env, "hi3", chain=True)
+    sampler = SamplerConfig(num_policy=4, num_samples=20, gripper_dims=(-1,))
     runs = {"policy": (R.make_rollout(env, R.policy_decider(pol.config), rc), pol),
-            "tapsampling": (R.make_rollout(env, R.arm_decider(pol.config, 4, 20), rc), (pol, tap))}
-    out = {"env_steps_per_s": {}, "physics_steps_per_s": {}, "trained_models": trained}
+            "tapsampling": (R.make_rollout(env, R.tap_decider(sampler, pol.config), rc), (pol, tap))}
+    out = {"env_steps_per_s": {}, "physics_steps_per_s": {}, "trained_models": trained, "physics": env.physics,
+           "protocol": rc.protocol}
     mesh = R.env_mesh()
     for arm, (run, params) in runs.items():
         out["env_steps_per_s"][arm], out["physics_steps_per_s"][arm] = {}, {}
-        for b in sizes["rollout_b"]:
-            kn = R.knobs_for(b, 0.04, 24) if arm == "tapsampling" else None
+        for b in sizes.rollout_b:
+            kn = R.knobs_for(b, 0.08, 24) if arm == "tapsampling" else None
             R.run_batched(run, params, np.arange(b) % 1000, np.zeros(b, int), kn, b, mesh)  # compile + warm-up
             t0 = time.perf_counter()
             rec = R.run_batched(run, params, np.arange(b) % 1000, np.ones(b, int), kn, b, mesh)
@@ -213,15 +217,13 @@ def rollout_throughput(cfg, sizes) -> dict:
             steps = int(rec.steps_at.sum())
             out["env_steps_per_s"][arm][b] = steps / dt
             out["physics_steps_per_s"][arm][b] = steps * env.config.substeps / dt
-    n = sizes["chains"]
-    b = max(sizes["rollout_b"])
+    n = sizes.chains
+    b = max(sizes.rollout_b)
     run, params = runs["tapsampling"]
     t0 = time.perf_counter()
-    rec = R.run_batched(run, params, np.arange(n) % 1000, np.full(n, 2), R.knobs_for(n, 0.04, 24), b, mesh)
+    rec = R.run_batched(run, params, np.arange(n) % 1000, np.full(n, 2), R.knobs_for(n, 0.08, 24), b, mesh)
     out[f"chains_{n}_tapsampling_s"] = time.perf_counter() - t0
     out["chains_avg_len"] = float(rec.completed.mean())
-    if n == 1000:
-        out["chains_1000_tapsampling_s"] = out[f"chains_{n}_tapsampling_s"]
     return out
 
 
@@ -238,13 +240,14 @@ def render(path: pathlib.Path) -> dict:
 def run(cfg: BenchConfig) -> dict:
     if cfg.render is not None:
         return render(cfg.render)
-    if cfg.preset not in SIZES:
-        raise ValueError(f"preset: unknown name {cfg.preset!r}; known: {sorted(SIZES)}")
+    sizes = configs.get(cfg.preset).bench
     bad = sorted(set(cfg.only) - set(SECTIONS))
     if bad:
         raise ValueError(f"only: unknown section(s) {bad}; known: {list(SECTIONS)}")
-    sizes = dict(SIZES[cfg.preset])
-    sizes.update({k: getattr(cfg, k) for k in ("verify_k", "rm_k") if getattr(cfg, k) is not None})
+    if cfg.verify_k is not None:
+        sizes = dataclasses.replace(sizes, verify_k=cfg.verify_k)
+    if cfg.rm_k is not None:
+        sizes = dataclasses.replace(sizes, robomonkey_k=cfg.rm_k)
     dev = jax.devices()[0]
     dtype = cfg.dtype or ("bfloat16" if dev.platform == "gpu" else "float32")
     res = {"device": f"{dev.device_kind} ({dev.platform})", "platform": dev.platform, "jax": jax.__version__,

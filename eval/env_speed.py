@@ -1,11 +1,13 @@
-"""MJX tabletop suite: physics and environment throughput vs batch size, and the experts' success.
+"""The tabletop suite: physics and environment throughput vs batch size, and the experts' success.
 
     python -m eval.env_speed --batches 1 16 64 --episodes-per-task 0 --chains 0 --out results/env_speed_cpu   # CPU
     python -m eval.env_speed --out results/env_speed_gpu                                                     # GPU
+    python -m eval.env_speed --physics mjx ...       # a physics backend (tapjax.envs.physics; default auto)
 
-Physics steps/s: a 10-step `lax.scan` of `vmap(mjx.step)`; env steps/s: `vmap(env.step)` with the
-scripted expert choosing actions (each env step is `substeps` physics steps). Compile is outside the
-timed region; each number is the median of `repeats` timed calls after two warm-up calls. Expert
+Physics steps/s: the backend's `env.advance` (one control step = `substeps` physics steps) vmapped
+over the batch, 10 control steps per timed call; env steps/s: `vmap(env.step)` with the scripted
+expert choosing actions. Compile is outside the timed region; each number is the median of
+`repeats` timed calls after two warm-up calls. Expert
 success: `episodes_per_task` episodes of every task, and `chains` five-task chains of the
 evaluation set (0: skip), and `joint_episodes_per_task` episodes per task of the expert in the
 8-D joint-target action mode. Writes <out>.json and <out>.md.
@@ -21,7 +23,6 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from mujoco import mjx
 
 import tapjax.envs as envs
 from tapjax.envs.tabletop import expert_rollout
@@ -34,6 +35,7 @@ class SpeedConfig:
     chains: int = 1000
     joint_episodes_per_task: int = 16
     repeats: int = 5
+    physics: str = "auto"  # "mjx", "mujoco" or "auto" (tapjax.envs.physics)
     out: pathlib.Path = pathlib.Path("results/env_speed")
 
 
@@ -51,12 +53,10 @@ def _median_time(fn, arg, repeats):
 
 
 def throughput(env, batch: int, repeats: int) -> dict:
-    m = env.mjx_model
     keys = jax.random.split(jax.random.key(0), batch)
     state = jax.jit(jax.vmap(env.reset))(keys)
-    physics = jax.jit(lambda d: jax.lax.scan(lambda x, _: (jax.vmap(lambda y: mjx.step(m, y))(x), None), d, None,
-                                             length=10)[0])
-    t_phys = _median_time(physics, state.data, repeats)
+    physics = jax.jit(lambda d: jax.lax.scan(lambda x, _: (jax.vmap(env.advance)(x), None), d, None, length=10)[0])
+    t_phys = _median_time(physics, state.data, repeats) / env.config.substeps
 
     @jax.jit
     def env_steps(s):
@@ -82,12 +82,14 @@ def _per_task(env, episodes_per_task, seed):
             "episodes_per_task": episodes_per_task, "mean": float(ok.mean())}
 
 
-def expert_success(episodes_per_task: int, chains: int, joint_episodes_per_task: int = 0) -> dict:
-    out = _per_task(envs.make("tabletop"), episodes_per_task, 2) if episodes_per_task else {}
+def expert_success(episodes_per_task: int, chains: int, joint_episodes_per_task: int = 0,
+                   physics: str = "auto") -> dict:
+    out = _per_task(envs.make("tabletop", physics=physics), episodes_per_task, 2) if episodes_per_task else {}
     if joint_episodes_per_task:
-        out["joint_mode"] = _per_task(envs.make("tabletop", action_mode="joint"), joint_episodes_per_task, 4)
+        out["joint_mode"] = _per_task(envs.make("tabletop", action_mode="joint", physics=physics),
+                                      joint_episodes_per_task, 4)
     if chains:
-        cenv = envs.make("tabletop-chain")
+        cenv = envs.make("tabletop-chain", physics=physics)
         last = _rollout(cenv, jax.random.split(jax.random.key(3), chains), jnp.arange(chains), 5 * cenv.max_steps)
         done = np.asarray(last.metrics["completed"])
         failed = [cenv.tasks[cenv.chains[i][c]] for i, c in enumerate(done) if c < 5]
@@ -98,16 +100,17 @@ def expert_success(episodes_per_task: int, chains: int, joint_episodes_per_task:
 
 
 def main(cfg: SpeedConfig) -> dict:
-    env = envs.make("tabletop")
+    env = envs.make("tabletop", physics=cfg.physics)
     result = {"device": str(jax.devices()[0].device_kind), "platform": jax.devices()[0].platform,
-              "jax": jax.__version__, "substeps": env.config.substeps, "throughput": {}}
+              "jax": jax.__version__, "substeps": env.config.substeps, "physics": env.physics, "throughput": {}}
     for b in cfg.batches:
         result["throughput"][b] = throughput(env, b, cfg.repeats)
         print(b, result["throughput"][b], flush=True)
-    result["expert"] = expert_success(cfg.episodes_per_task, cfg.chains, cfg.joint_episodes_per_task)
+    result["expert"] = expert_success(cfg.episodes_per_task, cfg.chains, cfg.joint_episodes_per_task, cfg.physics)
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
     cfg.out.with_suffix(".json").write_text(json.dumps(result, indent=2))
-    lines = [f"# MJX tabletop: speed and expert success ({result['device']}, {result['platform']}, jax {result['jax']})", "",
+    lines = [f"# Tabletop suite: speed and expert success ({result['device']}, {result['platform']}, jax {result['jax']}, "
+             f"physics {result['physics']})", "",
              "| environments | physics steps/s | env steps/s | physics steps/s inside env.step |", "|---|---|---|---|"]
     for b, r in result["throughput"].items():
         lines.append(f"| {b} | {r['physics_steps_per_s']:,.0f} | {r['env_steps_per_s']:,.0f} | "

@@ -1,16 +1,20 @@
-"""The paper's experiments on the MJX suite, each one command: JSON + a markdown table + a PNG plot.
+"""The paper's experiments on the tabletop suite, each one command: JSON + a markdown table + a PNG plot.
 
     python -m eval.experiments tiny                      # CPU: every experiment on runs/tiny, small counts
-    python -m eval.experiments default --models runs/default --only main sampling_ablation
+    python -m eval.experiments default --models runs/default --only main_table sampling_ablation
     python -m eval.report                                # results/*.json -> results/REPORT.md
 
 Names (`--only`): main_table, sampling_ablation, mmd, ood_verification, step_count, num_samples,
 latent_dim, retry_bound, diagnosis, soak. Models come from a training run root (<models>/<stage>/
-checkpoints, as `python -m train.all` writes) or an export (<models>/<stage>, `train.export`).
+checkpoints, as `python -m train.all` writes) or a set of exported files (<models>/<stage>.npz,
+`tapjax.pretrained`). Counts come from the preset (`configs.ExperimentCounts`); each is overridable.
 
-Thresholds are tuned on held-out chains (evaluation-set indices >= 1000, never evaluated), then
-the evaluation uses chains 0 .. chains - 1. Arms that differ only in knobs (threshold, candidate
-count, sampler, sign) share one compiled rollout; see `eval.rollout.arm_decider`.
+Every decision goes through `tapjax.make_sample_and_select` (`tapjax.rollout.tap_decider`); arms
+that differ only in the per-environment `tapjax.Knobs` (threshold, active candidates, sampler,
+score sign) and the instruction split share one compiled rollout and one batch. The base policy
+is the arm with one active candidate (the first policy draw) and a threshold no score passes.
+Thresholds are tuned on held-out chains (evaluation-set indices >= 1000, never evaluated); the
+evaluation uses chains 0 .. chains - 1, every arm on the same chains with the same reset keys.
 """
 
 from __future__ import annotations
@@ -27,72 +31,72 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from eval import rollout as R
-from eval import stats, timing
-from tapjax import checkpoint, envs, metrics, policies as pol_lib, progress
-from tapjax.sampling import gaussian_sample, mixture_posterior_sample, sample_policy
+import configs
+from eval import stats
+from tapjax import checkpoint, envs, metrics, policies as pol_lib, pretrained, progress, timing
+from tapjax import rollout as R
+from tapjax.config import SamplerConfig
 from tapjax.data.chunks import episode_arrays, split_episodes
-from tapjax.inference import TapModels
+from tapjax.inference import TapModels, make_sample_and_select
+from tapjax.sampling import sample_policy
+from tapjax.training import data as train_data
 
 EXPERIMENTS = ("main_table", "sampling_ablation", "mmd", "ood_verification", "step_count", "num_samples",
                "latent_dim", "retry_bound", "diagnosis", "soak")
 POLICIES = ("flow", "token")
+SPLITS = ("train", "eval")  # seen and held-out instruction paraphrases
 OOD_BINS = [-0.20, -0.16, -0.12, -0.08, -0.04, 0.0, 0.04, 0.08, 0.12, 0.16, 0.20]
 NUM_HELD_OUT = 1024  # chains 1000 .. 2023 of the seeded set: threshold tuning only
+PAPER_THRESHOLD = 0.08
 
 
 @dataclasses.dataclass(frozen=True)
 class ExperimentConfig:
-    preset: tyro.conf.Positional[str] = "tiny"  # "tiny" (CPU) or "default" (GPU): sets the counts below when None
-    models: pathlib.Path | None = None  # a train.all root or an export (default runs/<preset>)
+    preset: tyro.conf.Positional[str] = "tiny"  # a name of configs.NAMES: the counts below when None
+    models: pathlib.Path | None = None  # a train.all root or a folder of exported models (default runs/<preset>)
     data: str | None = None  # the demonstrations (OOD, MMD states, latent sweep); default <models>/demos
     out: pathlib.Path = pathlib.Path("results")
     only: tuple[str, ...] = ()  # experiments to run (default all)
     policies: tuple[str, ...] = POLICIES
-    chains: int | None = None  # main table / soak batch chains
-    ablation_chains: int | None = None  # sampling, num_samples, latent, step count, retry
+    protocol: str = "hi3"  # the headline execution protocol (tapjax.rollout.PROTOCOLS)
+    second_protocol: str | None = "chunk"  # the main table's second row (None: none)
+    execute: int = 5  # the "chunk" protocol's actions per decision
+    chains: int | None = None
+    ablation_chains: int | None = None
     tune_chains: int | None = None
     thresholds: tuple[float, ...] | None = None
     num_policy: int = 4  # N
     num_samples: int | None = None  # M of the main arm (default: the preset's sampler)
-    sample_counts: tuple[int, ...] | None = None  # n of App. G
+    sample_counts: tuple[int, ...] | None = None
     latents: tuple[int, ...] | None = None
-    latent_steps: int | None = None  # training steps of each latent-sweep VAE (when not trained yet)
+    latent_steps: int | None = None
     mmd_states: int | None = None
     mmd_samples: int | None = None
     step_count_k: int = 8
     retries: int = 4
     diagnosis_states: int | None = None
-    diagnosis_at: int = 4  # the forced decision (steps = diagnosis_at * execute into the task)
+    diagnosis_at: int = 4  # the forced decision
     soak_chains: int | None = None
-    execute: int = 5
-    ensemble: int = 1
-    max_steps: int | None = None  # control steps per subtask (the suite's 240 when None)
-    batch: int | None = None  # environments per rollout call
+    max_steps: int | None = None
+    batch: int | None = None  # environments per rollout call (main-table arms run in one batch of their own)
     seed: int = 0
 
 
-PRESET_COUNTS = {
-    "tiny": dict(chains=24, ablation_chains=8, tune_chains=8, thresholds=(0.0, 0.04), num_samples=6,
-                 sample_counts=(4, 6, 10), latents=(4, 8), latent_steps=100, mmd_states=8, mmd_samples=16,
-                 diagnosis_states=2, soak_chains=48, batch=24, max_steps=48),
-    "default": dict(chains=1000, ablation_chains=400, tune_chains=256, thresholds=(0.0, 0.02, 0.04, 0.06, 0.08),
-                    num_samples=20, sample_counts=(4, 8, 16, 24, 32, 48, 64), latents=(8, 16, 24, 32),
-                    latent_steps=4000, mmd_states=1000, mmd_samples=256, diagnosis_states=64, soak_chains=10_000,
-                    batch=1024, max_steps=None),
-}
-
-
 def resolved(cfg: ExperimentConfig) -> ExperimentConfig:
-    if cfg.preset not in PRESET_COUNTS:
-        raise ValueError(f"preset: unknown name {cfg.preset!r}; known: {sorted(PRESET_COUNTS)}")
+    preset = configs.get(cfg.preset)
     bad = sorted(set(cfg.only) - set(EXPERIMENTS))
     if bad:
         raise ValueError(f"only: unknown experiment(s) {bad}; known: {list(EXPERIMENTS)}")
     badp = sorted(set(cfg.policies) - set(POLICIES))
     if badp or not cfg.policies:
         raise ValueError(f"policies: unknown or no policy {badp or list(cfg.policies)}; known: {list(POLICIES)}")
-    fill = {k: v for k, v in PRESET_COUNTS[cfg.preset].items() if getattr(cfg, k) is None}
+    for p in (cfg.protocol, cfg.second_protocol):
+        if p is not None and p not in R.PROTOCOLS:
+            raise ValueError(f"protocol: expected one of {R.PROTOCOLS}, got {p!r}")
+    counts = dataclasses.asdict(preset.experiments)
+    fill = {k: v for k, v in counts.items() if hasattr(cfg, k) and getattr(cfg, k) is None}
+    if cfg.num_samples is None:
+        fill["num_samples"] = preset.sampler.num_samples
     cfg = dataclasses.replace(cfg, **fill)
     if cfg.models is None:
         cfg = dataclasses.replace(cfg, models=pathlib.Path("runs") / cfg.preset)
@@ -103,27 +107,14 @@ def resolved(cfg: ExperimentConfig) -> ExperimentConfig:
 
 # ---- models ----
 
-def _model_dir(root: pathlib.Path, stage: str) -> pathlib.Path:
-    for d in (root / stage / "checkpoints", root / stage):
-        if checkpoint.latest_step(d) is not None:
-            return d
-    raise FileNotFoundError(f"models: no checkpoint for {stage!r} under {root} (looked in {root / stage}/checkpoints "
-                            f"and {root / stage}); make it with `python -m train.all <preset> --root {root}`")
-
-
-@dataclasses.dataclass
-class Models:
-    policies: dict[str, Any]
-    tap: TapModels
-    meta: dict[str, dict]
-
-
-def load_models(root: pathlib.Path, policies: tuple[str, ...], env) -> Models:
+def load_models(root: pathlib.Path, policies: tuple[str, ...], env) -> pretrained.Pretrained:
+    """The policies, VAE and verifier under `root` (a training root or exported files), checked
+    against the suite's spaces and each other."""
     pol, meta = {}, {}
     for p in policies:
-        pol[p], meta[f"policy-{p}"] = checkpoint.load_model(_model_dir(root, f"policy-{p}"))
-    vae, meta["vae"] = checkpoint.load_model(_model_dir(root, "vae"))
-    ver, meta["verifier"] = checkpoint.load_model(_model_dir(root, "verifier"))
+        pol[p], meta[f"policy-{p}"] = pretrained.model_dir_or_file(root, f"policy-{p}")
+    vae, meta["vae"] = pretrained.model_dir_or_file(root, "vae")
+    ver, meta["verifier"] = pretrained.model_dir_or_file(root, "verifier")
     obs_dim, act_dim = env.obs_dim, env.action_dim
     for name, m in [*((f"policy-{p}", pol[p]) for p in policies), ("verifier", ver)]:
         c = m.config
@@ -131,55 +122,77 @@ def load_models(root: pathlib.Path, policies: tuple[str, ...], env) -> Models:
             raise ValueError(f"models: {name} reads obs {c.obs_dim} / actions {c.action_dim} dims but the suite's "
                              f"{env.config.action_mode!r} action space has obs {obs_dim} / actions {act_dim}; train it "
                              f"on demonstrations of that action space (`python -m train.all <preset>`)")
+        if c.backbone.encoder != env.config.encoder:
+            raise ValueError(f"models: {name} reads instructions encoded by {c.backbone.encoder!r}, the suite gives "
+                             f"{env.config.encoder!r}")
     for name, m in [*((f"policy-{p}", pol[p]) for p in policies), ("vae", vae)]:
         if (m.config.horizon, m.config.action_dim) != (ver.config.horizon, ver.config.action_dim):
             raise ValueError(f"models: {name} makes chunks of (H, A) = {(m.config.horizon, m.config.action_dim)} but "
                              f"the verifier scores {(ver.config.horizon, ver.config.action_dim)}")
-    return Models(pol, TapModels(verifier=ver, vae=vae), meta)
+    return pretrained.Pretrained(pol, TapModels(verifier=ver, vae=vae), meta, pathlib.Path(root))
 
 
-# ---- the runner: compiled rollouts cached per (decider, env) ----
+# ---- the runner: compiled rollouts cached per (decider, env, protocol) ----
 
 class Runner:
-    def __init__(self, cfg: ExperimentConfig, models: Models):
+    def __init__(self, cfg: ExperimentConfig, models: pretrained.Pretrained):
         self.cfg, self.models = cfg, models
         over = {"instructions": "eval"} if cfg.max_steps is None else {"instructions": "eval", "max_steps": cfg.max_steps}
         self.chain_env = envs.TabletopChain(envs.TabletopConfig(**over), num_chains=1000 + NUM_HELD_OUT)
         self.task_env = envs.make("tabletop", **over)
-        self.rc_chain = R.RolloutConfig(cfg.execute, R.decisions_for(self.chain_env, cfg.execute, True), cfg.ensemble)
-        self.rc_task = R.RolloutConfig(cfg.execute, R.decisions_for(self.task_env, cfg.execute, False), cfg.ensemble)
         self.mesh = R.env_mesh()
         self._runs: dict = {}
         self.timings: dict[str, float] = {}
 
-    def run(self, name: str, decide, params, task_arg, seeds, knobs=None, env="chain", label: str | None = None,
-            batch: int | None = None, reset_ids=None) -> R.Record:
-        """Runs episodes with the rollout compiled for `name` (one per decider: arms that differ in
-        knobs or in same-shaped params reuse it)."""
-        key = (name, env)
+    def sampler(self, m_extra: int | None = None, strategy="posterior") -> SamplerConfig:
+        m = self.cfg.num_samples if m_extra is None else m_extra
+        return SamplerConfig(num_policy=self.cfg.num_policy, num_samples=m, strategy=strategy, gripper_dims=(-1,))
+
+    def run(self, name: str, decide, params, task_arg, seeds, knobs=None, env="chain", protocol: str | None = None,
+            label: str | None = None, batch: int | None = None, reset_ids=None, splits=None) -> R.Record:
+        """Runs episodes with the rollout compiled for `name` (one per decider and protocol: arms
+        that differ in knobs, splits or same-shaped params reuse it)."""
+        protocol = protocol or self.cfg.protocol
+        key = (name, env, protocol)
         if key not in self._runs:
             e = self.chain_env if env == "chain" else self.task_env
-            self._runs[key] = R.make_rollout(e, decide, self.rc_chain if env == "chain" else self.rc_task)
+            self._runs[key] = R.make_rollout(e, decide, R.rollout_config(e, protocol, self.cfg.execute, env == "chain"))
         t0 = time.perf_counter()
         rec = R.run_batched(self._runs[key], params, np.asarray(task_arg), np.asarray(seeds), knobs,
-                            batch or self.cfg.batch, self.mesh, reset_ids=reset_ids)
-        label = label or name
+                            batch or self.cfg.batch, self.mesh, reset_ids=reset_ids, splits=splits)
+        label = label or f"{name}-{protocol}"
         self.timings[label] = self.timings.get(label, 0.0) + time.perf_counter() - t0
         print(f"  [{label}] {len(task_arg)} episodes, {time.perf_counter() - t0:.1f} s", flush=True)
         return rec
 
-    def base(self, p: str, chains_idx, seed: int) -> R.Record:
+    def tap(self, p: str, chains_idx, knobs, seed: int, vae=None, m_extra=None, strategy="posterior",
+            protocol=None, batch=None, splits=None, reset_ids=None) -> R.Record:
+        """TapSampling arms of policy p (base = one active candidate, threshold NEVER)."""
         m = self.models.policies[p]
-        return self.run(f"base-{p}", R.policy_decider(m.config), m, chains_idx, np.full(len(chains_idx), seed))
-
-    def tap(self, p: str, chains_idx, knobs, seed: int, vae=None, m_extra=None, extra="mixed") -> R.Record:
-        m = self.models.policies[p]
-        n_extra = self.cfg.num_samples if m_extra is None else m_extra
-        name = f"tap-{p}-{extra}-k{self.cfg.num_policy + n_extra}"
-        label = name if vae is None else f"{name}-z{vae.config.latent_dim}"
+        sc = self.sampler(m_extra, strategy)
+        st = "+".join(sc.strategies)
+        name = f"tap-{p}-{st}-k{sc.num_candidates}"
         tapm = self.models.tap if vae is None else TapModels(self.models.tap.verifier, vae)
-        dec = R.arm_decider(m.config, self.cfg.num_policy, n_extra, extra)
-        return self.run(name, dec, (m, tapm), chains_idx, np.full(len(chains_idx), seed), knobs, label=label)
+        label = None if vae is None else f"{name}-z{vae.config.latent_dim}"
+        return self.run(name, R.tap_decider(sc, m.config), (m, tapm), chains_idx, np.full(len(chains_idx), seed),
+                        knobs, protocol=protocol, label=label, batch=batch, splits=splits,
+                        reset_ids=np.asarray(chains_idx) if reset_ids is None else reset_ids)
+
+    def tap_all(self, chains_idx, knobs, policy_idx, seed: int, protocol=None, splits=None) -> R.Record:
+        """TapSampling arms of every configured policy in one compiled rollout and one batch:
+        environment i runs policy cfg.policies[policy_idx[i]] (every policy is evaluated)."""
+        ms = tuple(self.models.policies[p] for p in self.cfg.policies)
+        dec = R.tap_decider(self.sampler(), tuple(m.config for m in ms))
+        kn = {**knobs._asdict(), "policy": np.asarray(policy_idx, np.int32)}
+        name = f"tap-{'+'.join(self.cfg.policies)}"
+        return self.run(name, dec, (ms, self.models.tap), chains_idx, np.full(len(chains_idx), seed), kn,
+                        protocol=protocol, batch=len(chains_idx), splits=splits, reset_ids=np.asarray(chains_idx))
+
+    def base(self, p: str, chains_idx, seed: int, protocol=None, splits=None) -> R.Record:
+        """The base policy alone (its own compiled rollout: no candidates drawn or scored)."""
+        m = self.models.policies[p]
+        return self.run(f"base-{p}", R.policy_decider(m.config), m, chains_idx, np.full(len(chains_idx), seed),
+                        protocol=protocol, splits=splits, reset_ids=np.asarray(chains_idx))
 
 
 def _arms(rec: R.Record, sizes: list[int]) -> list[np.ndarray]:
@@ -190,48 +203,79 @@ def _arms(rec: R.Record, sizes: list[int]) -> list[np.ndarray]:
     return out
 
 
+def base_knobs(n: int, k: int) -> Any:
+    """The base policy as a TapSampling arm: only the first (policy) candidate counts, nothing passes."""
+    return R.knobs_for(n, R.NEVER, 1)
+
+
 # ---- experiments ----
 
-def main_table(rn: Runner, res: dict) -> dict:
+def tune_thresholds(rn: Runner) -> dict:
+    """Per policy, the threshold of cfg.thresholds with the best average length on the held-out
+    chains (seen instructions, the headline protocol); all policies and thresholds in one batch."""
     c = rn.cfg
     k = c.num_policy + c.num_samples
     held = 1000 + np.arange(c.tune_chains)
-    evalc = np.arange(c.chains)
-    arms, tuning, records = {}, {}, {}
+    arms = [(p, t) for p in c.policies for t in c.thresholds]
+    kn = R.cat_knobs([R.knobs_for(len(held), t, k) for _, t in arms])
+    which = np.concatenate([np.full(len(held), c.policies.index(p)) for p, _ in arms])
+    rec = rn.tap_all(np.tile(held, len(arms)), kn, which, c.seed + 100, splits=np.zeros(len(held) * len(arms), int))
+    lens = {arm: float(x.mean()) for arm, x in zip(arms, _arms(rec, [len(held)] * len(arms)))}
+    out = {}
     for p in c.policies:
-        kn = R.cat_knobs([R.knobs_for(len(held), t, k) for t in c.thresholds])
-        rec = rn.tap(p, np.tile(held, len(c.thresholds)), kn, c.seed + 100)
-        lens = {t: float(x.mean()) for t, x in zip(c.thresholds, _arms(rec, [len(held)] * len(c.thresholds)))}
-        best = max(c.thresholds, key=lambda t: (lens[t], -t))
-        tuning[p] = {"held_out_chains": len(held), "avg_len": {str(t): v for t, v in lens.items()}, "threshold": best}
-        base = rn.base(p, evalc, c.seed)
-        tap = rn.tap(p, evalc, R.knobs_for(len(evalc), best, k), c.seed)
-        records[p] = {"base": base, "tap": tap}
-        arms[p] = stats.chain_stats(base.completed)
-        arms[f"{p}+tapsampling"] = dict(stats.chain_stats(tap.completed), threshold=best,
-                                        mean_kept=_mean_live(tap.aux["num_kept"], tap, c.execute),
-                                        mean_spread=_mean_live(tap.aux["spread"], tap, c.execute))
+        best = max(c.thresholds, key=lambda t: (lens[(p, t)], -t))
+        out[p] = {"held_out_chains": len(held), "split": "train", "protocol": c.protocol,
+                  "avg_len": {str(t): lens[(p, t)] for t in c.thresholds}, "threshold": best}
+    return out
+
+
+def main_table(rn: Runner, res: dict) -> dict:
+    """Every policy x seen / held-out paraphrases x {base, the paper's 0.08, tuned}, `chains` chains
+    per arm, all in one batch (the headline protocol); the second protocol as a second row (seen
+    paraphrases, its own batch). Gains are paired (same chains, same reset keys)."""
+    c = rn.cfg
+    k = c.num_policy + c.num_samples
+    n = c.chains
+    evalc = np.arange(n)
+    tuning = tune_thresholds(rn)
+    rows, records = {}, {}
+    protocols = [c.protocol] + ([c.second_protocol] if c.second_protocol else [])
+    for proto in protocols:
+        splits = SPLITS if proto == c.protocol else ("train",)
+        cells = [(p, s, arm, thr) for p in c.policies for s in splits
+                 for arm, thr in (("base", None), ("tap_0.08", PAPER_THRESHOLD), ("tap_tuned", tuning[p]["threshold"]))]
+        kn = R.cat_knobs([base_knobs(n, k) if thr is None else R.knobs_for(n, thr, k) for _, _, _, thr in cells])
+        which = np.concatenate([np.full(n, c.policies.index(p)) for p, _, _, _ in cells])
+        sp = np.concatenate([np.full(n, SPLITS.index(s)) for _, s, _, _ in cells])
+        rec = rn.tap_all(np.tile(evalc, len(cells)), kn, which, c.seed, protocol=proto, splits=sp)
+        got = dict(zip([(p, s, arm) for p, s, arm, _ in cells], _arms(rec, [n] * len(cells))))
+        for p in c.policies:
+            for s in splits:
+                inst = "seen" if s == "train" else "held-out"
+                row = {"policy": p, "protocol": proto, "instructions": inst, "threshold_tuned": tuning[p]["threshold"]}
+                for arm in ("base", "tap_0.08", "tap_tuned"):
+                    row[arm] = stats.chain_stats(got[(p, s, arm)])
+                for arm in ("tap_0.08", "tap_tuned"):
+                    row[f"gain_{arm}"] = stats.paired_gain(got[(p, s, "base")], got[(p, s, arm)])
+                rows[f"{p}/{proto}/{inst}"] = row
+                if proto == c.protocol and s == "train":
+                    records[p] = {"base": got[(p, s, "base")], "tap": got[(p, s, "tap_tuned")]}
     res["_records"] = records
     res["_thresholds"] = {p: tuning[p]["threshold"] for p in c.policies}
-    return {"arms": arms, "tuning": tuning, "num_policy": c.num_policy, "num_samples": c.num_samples,
-            "execute": c.execute, "ensemble": c.ensemble}
-
-
-def _mean_live(x: np.ndarray, rec: R.Record, execute: int) -> float:
-    """Mean of a (D, B) per-decision record over the decisions each environment actually took."""
-    taken = np.arange(x.shape[0])[:, None] < -(-rec.steps_at.sum(1)[None, :] // execute)
-    return float(x[taken].mean()) if taken.any() else float("nan")
+    return {"rows": rows, "tuning": tuning, "num_policy": c.num_policy, "num_samples": c.num_samples,
+            "protocol": c.protocol, "second_protocol": c.second_protocol, "chains": n,
+            "timings_s": dict(rn.timings)}
 
 
 def _threshold(res: dict, rn: Runner, p: str) -> float:
     return res.get("_thresholds", {}).get(p, rn.cfg.thresholds[min(2, len(rn.cfg.thresholds) - 1)])
 
 
-def _base_records(res: dict, rn: Runner, p: str, n: int):
+def _base_records(res: dict, rn: Runner, p: str, n: int) -> np.ndarray:
     rec = res.get("_records", {}).get(p, {}).get("base")
-    if rec is not None and len(rec.completed) >= n:
-        return rec.completed[:n]
-    return rn.base(p, np.arange(n), rn.cfg.seed).completed
+    if rec is not None and len(rec) >= n:
+        return rec[:n]
+    return rn.tap(p, np.arange(n), base_knobs(n, rn.cfg.num_policy + rn.cfg.num_samples), rn.cfg.seed).completed
 
 
 def sampling_ablation(rn: Runner, res: dict) -> dict:
@@ -241,42 +285,38 @@ def sampling_ablation(rn: Runner, res: dict) -> dict:
     k = c.num_policy + c.num_samples
     thr = _threshold(res, rn, p)
     idx = np.arange(n)
-    kn = R.cat_knobs([R.knobs_for(n, thr, k, "gaussian"), R.knobs_for(n, thr, k, "posterior")])
-    g, post = _arms(rn.tap(p, np.tile(idx, 2), kn, c.seed), [n, n])
-    pol = rn.tap(p, idx, R.knobs_for(n, thr, k), c.seed, m_extra=c.num_samples, extra="policy").completed
+    kn = R.cat_knobs([R.knobs_for(n, thr, k, sampler=0), R.knobs_for(n, thr, k, sampler=1)])
+    g, post = _arms(rn.tap(p, np.tile(idx, 2), kn, c.seed, strategy=("gaussian", "posterior")), [n, n])
+    pol = rn.tap(p, idx, R.knobs_for(n, thr, k), c.seed, strategy="policy").completed
     none = _base_records(res, rn, p, n)
     lat = decision_latency(rn, p)
     arms = {"none": none, "gaussian": g, "posterior": post, "policy": pol}
     return {"policy": p, "threshold": thr, "candidates": k,
-            "arms": {a: dict(stats.chain_stats(v), latency_ms=lat[a]) for a, v in arms.items()}}
+            "arms": {a: dict(stats.chain_stats(v), latency_ms=lat[a]) for a, v in arms.items()},
+            "gains": {a: stats.paired_gain(none, v) for a, v in arms.items() if a != "none"}}
 
 
-def decision_latency(rn: Runner, p: str, b: int = 1) -> dict[str, dict]:
-    """Per-decision latency (one environment) of each sampling strategy: the decider alone, jitted."""
-    c = rn.cfg
+def decision_latency(rn: Runner, p: str, b: int = 1) -> dict[str, float]:
+    """Per-decision latency (one environment) of each sampling strategy, each compiled alone."""
     m = rn.models.policies[p]
-    k = c.num_policy + c.num_samples
     env = rn.chain_env
     s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), b), jnp.zeros((b,), jnp.int32))
-    obs, tok = s.obs["state"], s.obs["tokens"]
+    obs, ins = s.obs["state"], s.obs["instruction"]
     out = {}
     base = jax.jit(lambda pm, o, t, key: R.policy_decider(m.config)(pm, o, t, key)[0])
-    out["none"] = timing.time_fn(base, m, obs, tok, jax.random.key(1))
-    for name, extra, sampler in (("gaussian", "mixed", "gaussian"), ("posterior", "mixed", "posterior"),
-                                 ("policy", "policy", "posterior")):
-        dec = R.arm_decider(m.config, c.num_policy, c.num_samples, extra)
-        kn = jax.tree.map(jnp.asarray, R.knobs_for(b, 0.0, k, sampler))
+    out["none"] = timing.time_fn(base, m, obs, ins, jax.random.key(1))["median_ms"]
+    for strategy in ("gaussian", "posterior", "policy"):
+        dec = R.tap_decider(rn.sampler(strategy=strategy), m.config)
+        kn = jax.tree.map(jnp.asarray, R.knobs_for(b, 0.0, dec.num_candidates))
         fn = jax.jit(lambda params, o, t, key, kn, dec=dec: dec(params, o, t, key, kn)[0])
-        out[name] = timing.time_fn(fn, (m, rn.models.tap), obs, tok, jax.random.key(1), kn)
-    return {a: v["median_ms"] for a, v in out.items()}
+        out[strategy] = timing.time_fn(fn, (m, rn.models.tap), obs, ins, jax.random.key(1), kn)["median_ms"]
+    return out
 
 
 def _held_arrays(cfg: ExperimentConfig, vc):
-    from train import common
-
-    eps = common.load_episodes(cfg.data, vc.horizon)
-    _, val = split_episodes(eps, 0.1, 0)  # the verifier's own split (train.verifier's defaults): held out
-    return val, jax.tree.map(jnp.asarray, episode_arrays(val, vc.max_instruction_len))
+    eps = train_data.load_episodes(cfg.data, vc.horizon)
+    _, val = split_episodes(eps, 0.1, 0)  # the verifier's own split (its trainer's defaults): held out
+    return val, jax.tree.map(jnp.asarray, episode_arrays(val, vc.backbone.encoder))
 
 
 def _action_pool(cfg: ExperimentConfig, vc) -> jax.Array:
@@ -286,7 +326,7 @@ def _action_pool(cfg: ExperimentConfig, vc) -> jax.Array:
 
 
 def ood_chunks(cfg: ExperimentConfig, vc, per: int = 16):
-    """(obs (S, O), tokens (S, L), ProgressSamples, OODChunks) on the held-out demonstrations:
+    """(obs (S, O), instruction (S, E), ProgressSamples, OODChunks) on the held-out demonstrations:
     `per` progress samples per episode and their `progress.ood_variants`."""
     val, arr = _held_arrays(cfg, vc)
 
@@ -298,19 +338,19 @@ def ood_chunks(cfg: ExperimentConfig, vc, per: int = 16):
     obs = flat(jnp.take_along_axis(arr["obs"], s.start[..., None], axis=1))
     s = progress.ProgressSamples(*(flat(x) for x in s))
     ood = progress.ood_variants(s, jax.random.key(cfg.seed + 1), _action_pool(cfg, vc))
-    return obs, jnp.repeat(arr["tokens"], per, axis=0), s, ood
+    return obs, jnp.repeat(arr["instruction"], per, axis=0), s, ood
 
 
 def ood_verification(rn: Runner, res: dict) -> dict:
     c = rn.cfg
     ver = rn.models.tap.verifier
-    obs, tok, s, ood = ood_chunks(c, ver.config)
+    obs, ins, s, ood = ood_chunks(c, ver.config)
     score = jax.jit(lambda m, o, t, a: m.module()(o, t, a[:, None], "shared")[:, 0])
-    thr = _threshold(res, rn, c.policies[0])
+    thr = PAPER_THRESHOLD
     out = {"mean": {}, "histogram": {}, "above_threshold": {}, "samples": int(obs.shape[0])}
     edges = np.array([-np.inf] + OOD_BINS + [np.inf])
     for name in progress.OODChunks._fields:
-        v = np.asarray(score(ver, obs, tok, getattr(ood, name)))
+        v = np.asarray(score(ver, obs, ins, getattr(ood, name)))
         out["mean"][name] = float(v.mean())
         h, _ = np.histogram(v, edges)
         out["histogram"][name] = (h / len(v)).tolist()
@@ -324,6 +364,8 @@ def ood_verification(rn: Runner, res: dict) -> dict:
 
 
 def mmd_experiment(rn: Runner, res: dict) -> dict:
+    """MMD of each sampler's draws (built on N policy chunks, through `sample_and_select`) to fresh
+    policy samples, on held-out demonstration states."""
     c = rn.cfg
     p = c.policies[0]
     m = rn.models.policies[p]
@@ -333,34 +375,34 @@ def mmd_experiment(rn: Runner, res: dict) -> dict:
     rng = np.random.default_rng(c.seed)
     e = rng.integers(0, len(val), c.mmd_states)
     t = (rng.random(c.mmd_states) * (arr["length"][e] - 1)).astype(int)
-    obs, tok = jnp.asarray(arr["obs"][e, t]), jnp.asarray(arr["tokens"][e])
+    obs, ins = jnp.asarray(arr["obs"][e, t]), jnp.asarray(arr["instruction"][e])
     stats_ = rn.models.meta[f"policy-{p}"].get("extra", {}).get("action_stats")
     mean = jnp.asarray(stats_["mean"]) if stats_ else 0.0
     std = jnp.maximum(jnp.asarray(stats_["std"]), 1e-3) if stats_ else 1.0
     n = c.mmd_samples
     gammas = [2.0, 4.0, 6.0, 8.0, 10.0]
     fn = pol_lib.policy_fn(m.config)
-    vae = rn.models.tap.vae
+    sas = make_sample_and_select(SamplerConfig(num_policy=c.num_policy, num_samples=n, strategy=("gaussian", "posterior"),
+                                               gripper_dims=()), fn)
 
     @jax.jit
-    def per_state(pm, vm, o, tk, key):
-        k1, k2, k3 = jax.random.split(key, 3)
+    def per_state(pm, tap, o, tk, key):
+        k1, k2 = jax.random.split(key)
         ref = sample_policy(fn, pm, o[None], tk[None], k1, n)[0]  # (n, H, A): the reference policy samples
-        first = ref[:c.num_policy]  # both samplers are built on the first N policy chunks
-        g = gaussian_sample(k2, first, n)
-        mu, lv = vm.module().encode(first)
-        post = vm.module().decode(mixture_posterior_sample(k3, mu, lv, n))
+        first = ref[None, :c.num_policy]  # both samplers are built on the first N policy chunks
+        draw = lambda which: sas(tap, o[None], tk[None], k2, first, pm, jax.tree.map(  # noqa: E731
+            jnp.asarray, R.knobs_for(1, 0.0, c.num_policy + n, sampler=which))).candidates[0, c.num_policy:]
         # Normalised chunks: each dim standardised by the training actions' statistics, and the
         # squared distance averaged over the H x A entries (so gamma reads per entry).
         norm = lambda x: ((x - mean) / std).reshape(n, -1) / jnp.sqrt(x.shape[1] * x.shape[2])  # noqa: E731
-        r, gg, pp = norm(ref), norm(g), norm(post)
+        r, gg, pp = norm(ref), norm(draw(0)), norm(draw(1))
         ref2 = norm(sample_policy(fn, pm, o[None], tk[None], jax.random.fold_in(k1, 7), n)[0])
         return (jnp.stack([metrics.mmd(gg, r, gm) for gm in gammas]),
                 jnp.stack([metrics.mmd(pp, r, gm) for gm in gammas]),
                 jnp.stack([metrics.mmd(ref2, r, gm) for gm in gammas]))
 
     keys = jax.random.split(jax.random.key(c.seed + 5), c.mmd_states)
-    g, post, floor = (np.asarray(x) for x in jax.lax.map(lambda a: per_state(m, vae, *a), (obs, tok, keys)))
+    g, post, floor = (np.asarray(x) for x in jax.lax.map(lambda a: per_state(m, rn.models.tap, *a), (obs, ins, keys)))
     return {"gamma": gammas, "gaussian": g.mean(0).tolist(), "posterior": post.mean(0).tolist(),
             "policy_vs_policy": floor.mean(0).tolist(), "states": int(c.mmd_states), "samples": int(n),
             "policy": p, "states_from": "held-out demonstration frames"}
@@ -370,12 +412,11 @@ def step_count(rn: Runner, res: dict) -> dict:
     c = rn.cfg
     p = c.policies[0]
     n = c.ablation_chains
-    k = c.num_policy + c.num_samples
     idx = np.arange(n)
     kn = R.cat_knobs([R.knobs_for(n, R.NEVER, c.step_count_k, sign=1.0),
                       R.knobs_for(n, R.NEVER, c.step_count_k, sign=-1.0)])
-    rec = rn.tap(p, np.tile(idx, 2), kn, c.seed, m_extra=c.num_samples, extra="policy")
-    out = {"policy": p, "k": c.step_count_k, "candidates_compiled": k}
+    rec = rn.tap(p, np.tile(idx, 2), kn, c.seed, strategy="policy")
+    out = {"policy": p, "k": c.step_count_k, "candidates_compiled": c.num_policy + c.num_samples}
     for j, arm in enumerate(("high", "low")):
         sl = slice(j * n, (j + 1) * n)
         comp, steps = rec.completed[sl], rec.steps_at[sl]
@@ -410,8 +451,7 @@ def num_samples(rn: Runner, res: dict) -> dict:
 
 
 def latent_dim(rn: Runner, res: dict) -> dict:
-    from train import vae as vae_train
-    import configs
+    from tapjax.training import vae as vae_train
 
     c = rn.cfg
     p = c.policies[0]
@@ -423,7 +463,9 @@ def latent_dim(rn: Runner, res: dict) -> dict:
     base_cfg = configs.training("vae", c.preset)
     for d in c.latents:
         sub = root / f"latent_{d}"
-        if checkpoint.latest_step(sub / "checkpoints") is None:
+        if (sub / "summary.json").exists():
+            summary = json.loads((sub / "summary.json").read_text())
+        else:
             tc = dataclasses.replace(base_cfg, data=c.data, out=sub, model=dataclasses.replace(base_cfg.model, latent_dim=d),
                                      optim=dataclasses.replace(base_cfg.optim, steps=c.latent_steps,
                                                                steps_per_call=math.gcd(base_cfg.optim.steps_per_call,
@@ -433,8 +475,6 @@ def latent_dim(rn: Runner, res: dict) -> dict:
                                                                eval_every=c.latent_steps,
                                                                checkpoint_every=c.latent_steps))
             summary = vae_train.train(tc)
-        else:
-            summary = json.loads((sub / "summary.json").read_text())
         vae, _ = checkpoint.load_model(sub / "checkpoints")
         comp = rn.tap(p, np.arange(n), R.knobs_for(n, thr, k), c.seed, vae=vae).completed
         st = stats.chain_stats(comp)
@@ -453,8 +493,10 @@ def retry_bound(rn: Runner, res: dict) -> dict:
     p = c.policies[0]
     n = c.ablation_chains
     idx = np.arange(n)
+    k = c.num_policy + c.num_samples
     attempts = [_base_records(res, rn, p, n)]
-    rec = rn.base(p, np.tile(idx, c.retries), 1000 + np.repeat(np.arange(c.retries), n) + c.seed)
+    rec = rn.tap(p, np.tile(idx, c.retries), base_knobs(n * c.retries, k), c.seed + 1000,
+                 reset_ids=np.tile(idx, c.retries) + 10_000 * np.repeat(np.arange(1, c.retries + 1), n))
     attempts += _arms(rec, [n] * c.retries)
     a = np.stack(attempts)  # (retries + 1, n)
     best = np.maximum.accumulate(a, axis=0)
@@ -483,15 +525,14 @@ def diagnosis(rn: Runner, res: dict) -> dict:
     task_ids = np.arange(s) % tasks
     reps = k + 1
     group = np.repeat(np.arange(s), reps)
-    kn = {"group": group.astype(np.int32), "replica": np.tile(np.arange(reps), s).astype(np.int32),
-          "force_at": np.full(s * reps, c.diagnosis_at, np.int32), "n": np.full(s * reps, k, np.int32),
-          "sampler": np.full(s * reps, R.SAMPLERS["posterior"], np.int32),
-          "threshold": np.full(s * reps, thr, np.float32)}
-    tap = R.arm_decider(m.config, c.num_policy, c.num_samples)
-    dec = R.probe_decider(m.config, tap)
+    base = R.knobs_for(s * reps, thr, k)
+    kn = {**base._asdict(), "group": group.astype(np.int32), "replica": np.tile(np.arange(reps), s).astype(np.int32),
+          "force_at": np.full(s * reps, c.diagnosis_at, np.int32)}
+    tap = R.tap_decider(rn.sampler(), m.config)
+    dec = R.probe_decider(tap, m.config)
     # The K + 1 copies of a state share its reset key (reset id = its group) and one batch.
     rec = rn.run(f"probe-{p}", dec, (m, rn.models.tap), np.repeat(task_ids, reps), np.full(s * reps, c.seed + 77),
-                 kn, env="task", batch=s * reps, reset_ids=group)
+                 kn, env="task", batch=s * reps, reset_ids=group, protocol="chunk")
     ok = rec.success.reshape(s, reps).astype(float)
     sc = rec.aux["forced_scores"].sum(0).reshape(s, reps, k)[:, 0]  # (S, K): the same in every copy
     cand_ok, sel_ok = ok[:, :k], ok[:, k]
@@ -522,7 +563,8 @@ def soak(rn: Runner, res: dict) -> dict:
     while done < c.soak_chains:
         n = min(per_batch, c.soak_chains - done)
         idx = (done + np.arange(n)) % 1000
-        rec = rn.tap(p, idx, R.knobs_for(n, thr, k), c.seed + 1 + done // 1000)
+        rec = rn.tap(p, idx, R.knobs_for(n, thr, k), c.seed + 1 + done // 1000,
+                     reset_ids=idx + 10_000 * (done // 1000))
         mem = (dev.memory_stats() or {}) if hasattr(dev, "memory_stats") else {}
         out["batches"].append({"chains": int(n), "avg_len": float(rec.completed.mean()),
                                "nonfinite_steps": int(rec.nonfinite.sum()),
@@ -558,26 +600,19 @@ def run(cfg: ExperimentConfig) -> dict:
         res["_thresholds"] = {p: a["threshold"] for p, a in json.loads(prev.read_text()).get("tuning", {}).items()}
     device = f"{jax.devices()[0].device_kind} x{len(jax.devices())} ({jax.devices()[0].platform}), jax {jax.__version__}"
     written = {}
-    for name in tqdm_iter(names):
+    for name in names:
         t0 = time.perf_counter()
         print(f"== {name}", flush=True)
         out = RUNNERS[name](rn, res)
         out["wall_s"] = time.perf_counter() - t0
         out["device"] = device
+        out["physics"] = rn.chain_env.physics
         out["preset"] = cfg.preset
         out["config"] = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
         report.write_experiment(cfg.out, name, out)
         written[name] = out
         print(report.markdown(name, out), flush=True)
     return written
-
-
-def tqdm_iter(names):
-    try:
-        from tqdm import tqdm
-        return tqdm(names, desc="experiments", unit="exp")
-    except ImportError:  # tqdm is a dependency; this keeps a bare device image working
-        return names
 
 
 if __name__ == "__main__":

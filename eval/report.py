@@ -12,6 +12,7 @@ import dataclasses
 import json
 import pathlib
 
+import numpy as np
 import tyro
 
 # The paper's numbers (CALVIN ABC->D unless noted) beside ours; the simulator differs.
@@ -37,16 +38,29 @@ def _ci(ci):
 def markdown(name: str, r: dict) -> str:
     lines = [f"### {name}", ""]
     if name == "main_table":
-        lines += ["| arm | avg len (95% CI) | task 1 | 2 | 3 | 4 | 5 | chains | paper |", "|---|---|---|---|---|---|---|---|---|"]
-        for arm, a in r["arms"].items():
-            pol = arm.split("+")[0]
-            pp = PAPER["main_table"].get(pol)
-            paper = "" if pp is None else f"{pp[0]} {pp[2] if '+' in arm else pp[1]:.2f}"
-            lines.append(f"| {arm} | {a['avg_len']:.2f} {_ci(a['avg_len_ci'])} | "
-                         + " | ".join(f"{100 * s:.1f}" for s in a["success_at"]) + f" | {a['episodes']} | {paper} |")
-        lines += ["", "Thresholds tuned on held-out chains: " + ", ".join(
-            f"{p}: {t['threshold']} (avg len " + ", ".join(f"{k}: {v:.2f}" for k, v in t["avg_len"].items()) + ")"
-            for p, t in r["tuning"].items())]
+        lines += [f"Average length over {r['chains']} five-task chains (95% bootstrap CI); gains paired (same chains, "
+                  f"same reset keys) with paired-bootstrap 95% CIs. N = {r['num_policy']} policy draws + M = "
+                  f"{r['num_samples']} posterior samples. Protocol `{r['protocol']}` is the headline"
+                  + (f", `{r['second_protocol']}` the second row." if r.get("second_protocol") else "."), "",
+                  "| policy | protocol | instructions | base | + TapSampling 0.08 | gain | + TapSampling tuned (thr) | gain "
+                  "| paper base -> + TapSampling |", "|---|---|---|---|---|---|---|---|---|"]
+        for key, row in r["rows"].items():
+            pp = PAPER["main_table"].get(row["policy"])
+            paper = "" if pp is None else f"{pp[0]} {pp[1]:.2f} -> {pp[2]:.2f}"
+            cell = lambda a: f"{a['avg_len']:.2f} {_ci(a['avg_len_ci'])}"  # noqa: E731
+            gain = lambda g: f"{g['gain']:+.2f} {_ci(g['gain_ci'])}"  # noqa: E731
+            lines.append(f"| {row['policy']} | {row['protocol']} | {row['instructions']} | {cell(row['base'])} | "
+                         f"{cell(row['tap_0.08'])} | {gain(row['gain_tap_0.08'])} | {cell(row['tap_tuned'])} "
+                         f"({row['threshold_tuned']}) | {gain(row['gain_tap_tuned'])} | {paper} |")
+        lines += ["", "Success rate (%) at subtask 1..5:", "", "| policy / protocol / instructions | arm | 1 | 2 | 3 | 4 | 5 |",
+                  "|---|---|---|---|---|---|---|"]
+        for key, row in r["rows"].items():
+            for arm in ("base", "tap_0.08", "tap_tuned"):
+                lines.append(f"| {key} | {arm} | " + " | ".join(f"{100 * x:.1f}" for x in row[arm]["success_at"]) + " |")
+        lines += ["", "Thresholds tuned on held-out chains (indices >= 1000, seen instructions, headline protocol): "
+                  + "; ".join(f"{p}: {t['threshold']} (avg len " + ", ".join(f"{k}: {v:.2f}" for k, v in
+                                                                            t["avg_len"].items()) + ")"
+                              for p, t in r["tuning"].items())]
     elif name == "sampling_ablation":
         lines += [f"Policy `{r['policy']}`, {r['candidates']} candidates, threshold {r['threshold']}.", "",
                   "| strategy | avg len (95% CI) | task 5 | latency ms / decision | paper avg len | paper latency ms |",
@@ -124,9 +138,15 @@ def plot(name: str, r: dict, path: pathlib.Path) -> None:
 
     fig, ax = plt.subplots(figsize=(5.5, 3.5))
     if name == "main_table":
-        for arm, a in r["arms"].items():
-            ax.plot(range(1, 6), [100 * s for s in a["success_at"]], marker="o", label=arm)
-        ax.set(xlabel="subtask", ylabel="success (%)", title="Five-task chains")
+        keys = list(r["rows"])
+        x = np.arange(len(keys))
+        for j, arm in enumerate(("base", "tap_0.08", "tap_tuned")):
+            v = [r["rows"][k][arm]["avg_len"] for k in keys]
+            lo = [r["rows"][k][arm]["avg_len"] - r["rows"][k][arm]["avg_len_ci"][0] for k in keys]
+            hi = [r["rows"][k][arm]["avg_len_ci"][1] - r["rows"][k][arm]["avg_len"] for k in keys]
+            ax.bar(x + (j - 1) * 0.27, v, 0.27, yerr=[lo, hi], capsize=2, label=arm.replace("_", " "))
+        ax.set_xticks(x, [k.replace("/", "\n") for k in keys], fontsize=6)
+        ax.set(ylabel="average length (of 5)", title="Base policy vs + TapSampling")
     elif name in ("sampling_ablation",):
         arms = list(r["arms"])
         ax.bar(arms, [r["arms"][a]["avg_len"] for a in arms],

@@ -49,3 +49,14 @@ def rank_corr(x, y) -> float:
     if rx.std() == 0 or ry.std() == 0:
         return float("nan")
     return float(np.corrcoef(rx, ry)[0, 1])
+
+
+def paired_gain(base, treated, seed: int = 0) -> dict:
+    """The mean gain of `treated` over `base` on the same episodes (paired: row i of both is one
+    chain with one reset key) with its paired-bootstrap 95% CI: episodes are resampled together."""
+    b, t = np.asarray(base, np.float64), np.asarray(treated, np.float64)
+    if b.shape != t.shape or b.ndim != 1:
+        raise ValueError(f"paired_gain: expected two (n,) arrays of the same episodes, got {b.shape} and {t.shape}")
+    d = t - b
+    return {"gain": float(d.mean()), "gain_ci": list(bootstrap_ci(d, seed=seed)), "episodes": int(len(d)),
+            "improved": float((d > 0).mean()), "worsened": float((d < 0).mean())}

@@ -62,11 +62,9 @@ def main(args: Args) -> tapjax.SampleSelectOutput:
     policy = TorchStylePolicy(verifier.config.obs_dim)
     chunks = PrecomputedChunks(policy(np.repeat(obs[None], args.num_policy, axis=0))).sample()  # (N, H, A)
 
-    from tapjax.envs import language
-
-    tokens = language.tokenize(args.instruction, verifier.config.max_instruction_len)
+    instruction = tapjax.language.embed([args.instruction], verifier.config.backbone.encoder)  # (1, E)
     config = tapjax.SamplerConfig(num_policy=args.num_policy, num_samples=args.num_samples, gripper_dims=(-1,))
-    out = tapjax.sample_and_select(models, jnp.asarray(obs[None]), jnp.asarray(tokens[None]), jax.random.key(0),
+    out = tapjax.sample_and_select(models, jnp.asarray(obs[None]), jnp.asarray(instruction), jax.random.key(0),
                                    config, policy_chunks=jnp.asarray(chunks[None]))
     print(f"{args.num_policy} policy chunks + {args.num_samples} posterior samples scored; "
           f"{int(out.kept[0].sum())} above the threshold; executing a chunk of shape {tuple(out.action[0].shape)}")

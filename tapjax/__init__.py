@@ -5,12 +5,13 @@ The public API, flat:
              `Model`, `TapModels`; checkpoints (`tapjax.checkpoint`)
   sampling   mixture_posterior_sample, gaussian_sample, sample_policy
   selection  select
-  inference  sample_and_select, make_sample_and_select
+  inference  sample_and_select, make_sample_and_select, Knobs (per-environment settings), default_knobs
+  language   embed: instructions -> sentence embeddings (the models' instruction input)
   data       progress_samples, ood_variants
   metrics    mmd
 """
 
-from tapjax import backbones, checkpoint, policies, vae, verifier
+from tapjax import backbones, checkpoint, language, policies, vae, verifier
 from tapjax.config import (
     PolicyConfig,
     QwenBackboneConfig,
@@ -19,17 +20,18 @@ from tapjax.config import (
     VAEConfig,
     VerifierConfig,
 )
-from tapjax.inference import SampleSelectOutput, TapModels, make_sample_and_select, sample_and_select
+from tapjax.inference import Knobs, SampleSelectOutput, TapModels, default_knobs, make_sample_and_select, sample_and_select
 from tapjax.metrics import mmd
 from tapjax.model import Model
 from tapjax.progress import OODChunks, ProgressSamples, ood_variants, progress_samples
 from tapjax.sampling import PolicyFn, gaussian_sample, mixture_posterior_sample, sample_policy
 from tapjax.selection import Selection, select
-from tapjax.training import TrainState, ema_update, init_train_state, make_update
+from tapjax.training.state import TrainState, ema_update, init_train_state, make_update
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "Knobs",
     "Model",
     "OODChunks",
     "PolicyConfig",
@@ -46,9 +48,11 @@ __all__ = [
     "VerifierConfig",
     "backbones",
     "checkpoint",
+    "default_knobs",
     "ema_update",
     "gaussian_sample",
     "init_train_state",
+    "language",
     "make_sample_and_select",
     "make_update",
     "mixture_posterior_sample",

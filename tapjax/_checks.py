@@ -66,15 +66,21 @@ def check_int(name: str, v, *, minimum: int) -> None:
         raise ValueError(f"{name}: expected an int >= {minimum}, got {v!r}")
 
 
-def check_threshold(name: str, v) -> None:
-    """A selection threshold: a finite number >= 0 (checked when concrete)."""
+def check_threshold(name: str, v, shape: tuple[int, ...] = ()) -> None:
+    """A selection threshold: a scalar or an array of `shape`, finite and >= 0 (values checked when
+    concrete)."""
+    if not hasattr(v, "shape"):
+        v = np.asarray(v)
+    if v.ndim and tuple(v.shape) != tuple(shape):
+        raise ValueError(f"{name}: expected a scalar or shape {tuple(shape)}, got shape {tuple(v.shape)}")
     if isinstance(v, jax.core.Tracer):
         return
     arr = np.asarray(v)
-    if arr.ndim != 0 or not np.issubdtype(arr.dtype, np.number):
-        raise ValueError(f"{name}: expected a scalar number, got {v!r}")
-    if not np.isfinite(arr) or arr < 0:
-        raise ValueError(f"{name}: expected a finite number >= 0, got {float(arr)!r}")
+    if arr.dtype == bool or not np.issubdtype(arr.dtype, np.number):
+        raise ValueError(f"{name}: expected a number, got {v!r}")
+    if not np.all(np.isfinite(arr)) or np.any(arr < 0):
+        bad = arr.reshape(-1)[np.argmax(~np.isfinite(arr.reshape(-1)) | (arr.reshape(-1) < 0))]
+        raise ValueError(f"{name}: expected finite numbers >= 0, got {float(bad)!r}")
 
 
 def check_dims(name: str, dims: Sequence[int], size: int) -> tuple[int, ...]:

@@ -1,7 +1,8 @@
-"""Verifier backbones: read (observation, instruction tokens) once, return feature tokens.
+"""Backbones: read (observation, instruction) once, return feature tokens.
 
-One interface: `backbone(obs, tokens) -> (features, mask)` with
-  obs: (B, O) float, tokens: (B, L) int (pad_id = padding)
+One interface: `backbone(obs, instruction) -> (features, mask)` with
+  obs: (B, O) float; instruction: (B, E) float, a sentence embedding (state backbone), or
+  (B, L) int token ids (Qwen-shaped backbone, pad_id = padding)
   features: (B, T, width), mask: (B, T) bool (True = a real token).
 """
 
@@ -9,17 +10,20 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
+from tapjax import _checks
 from tapjax.config import QwenBackboneConfig, StateBackboneConfig
 from tapjax.nn import PreNormBlock, QwenBlock
 
 
 class StateTokenBackbone(nnx.Module):
-    """Each observation group (proprioception, an object's pose, ...) and each instruction word is a token.
+    """Each observation group (proprioception, an object's pose, ...) is a token, and the
+    instruction's sentence embedding is projected to `instruction_tokens` more.
 
     Group g of size s_g is zero-padded to max(s) and mapped by its own linear layer to the width, so
-    tokens carry their identity; words get an embedding plus a learned position.
+    tokens carry their identity.
     """
 
     def __init__(self, config: StateBackboneConfig, rngs: nnx.Rngs):
@@ -30,8 +34,7 @@ class StateTokenBackbone(nnx.Module):
         init = nnx.initializers.lecun_normal()
         self.obs_kernel = nnx.Param(init(rngs.params(), (g, smax, d)))  # per-group linear maps
         self.obs_bias = nnx.Param(jnp.zeros((g, d)))
-        self.embed = nnx.Embed(c.vocab_size, d, rngs=rngs)
-        self.word_pos = nnx.Param(nnx.initializers.normal(0.02)(rngs.params(), (c.max_instruction_len, d)))
+        self.instruction_in = nnx.Linear(c.instruction_dim, c.instruction_tokens * d, rngs=rngs)
         self.blocks = nnx.List(
             [PreNormBlock(d, c.mlp_dim, c.num_heads, dtype=self.dtype, rngs=rngs) for _ in range(c.num_layers)]
         )
@@ -41,7 +44,7 @@ class StateTokenBackbone(nnx.Module):
     def width(self) -> int:
         return self.config.width
 
-    def __call__(self, obs: jax.Array, tokens: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def __call__(self, obs: jax.Array, instruction: jax.Array) -> tuple[jax.Array, jax.Array]:
         c = self.config
         if c.obs_mean is not None:
             obs = (obs - jnp.asarray(c.obs_mean, obs.dtype)) / jnp.asarray(c.obs_std, obs.dtype)
@@ -52,11 +55,10 @@ class StateTokenBackbone(nnx.Module):
             start += s
         groups = jnp.stack(groups, axis=-2)  # (B, G, smax)
         obs_tok = jnp.einsum("...gs,gsd->...gd", groups, self.obs_kernel[...]) + self.obs_bias[...]
-        words = self.embed(tokens) + self.word_pos[...][: tokens.shape[-1]]
+        words = self.instruction_in(instruction.astype(jnp.float32))
+        words = words.reshape(words.shape[:-1] + (c.instruction_tokens, c.width))
         x = jnp.concatenate([obs_tok, words], axis=-2).astype(self.dtype)
-        mask = jnp.concatenate(
-            [jnp.ones(obs_tok.shape[:-1], bool), tokens != c.pad_id], axis=-1
-        )  # (B, G + L)
+        mask = jnp.ones(x.shape[:-1], bool)  # (B, G + instruction_tokens)
         for blk in self.blocks:
             x = blk(x, mask)
         return self.norm(x), mask
@@ -87,8 +89,9 @@ class QwenShapedBackbone(nnx.Module):
     def width(self) -> int:
         return self.config.width
 
-    def __call__(self, obs: jax.Array, tokens: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def __call__(self, obs: jax.Array, instruction: jax.Array) -> tuple[jax.Array, jax.Array]:
         c = self.config
+        tokens = instruction
         vis = self.obs_tokens[...].astype(self.dtype) + self.obs_in(obs)[..., None, :]  # (B, P, d)
         x = jnp.concatenate([vis, self.embed(tokens)], axis=-2)
         mask = jnp.concatenate([jnp.ones(vis.shape[:-1], bool), tokens != c.pad_id], axis=-1)
@@ -103,3 +106,20 @@ def make_backbone(config: StateBackboneConfig | QwenBackboneConfig, rngs: nnx.Rn
     if isinstance(config, QwenBackboneConfig):
         return QwenShapedBackbone(config, rngs)
     raise ValueError(f"backbone: unknown config type {type(config).__name__}")
+
+
+def check_instruction(config: StateBackboneConfig | QwenBackboneConfig, instruction, batch: int | None) -> None:
+    """The instruction a backbone reads: (B, E) finite floats (a sentence embedding, state backbone)
+    or (B, L) token ids with L <= max_instruction_len in [0, vocab_size) (Qwen-shaped backbone)."""
+    if config.instruction_kind == "float":
+        _checks.check_array("instruction", instruction, shape=(batch, config.instruction_dim), finite=True)
+        return
+    _checks.check_array("instruction", instruction, shape=(batch, None), kind="int")
+    if instruction.shape[1] > config.max_instruction_len:
+        raise ValueError(f"instruction: expected at most max_instruction_len={config.max_instruction_len} token ids, "
+                         f"got {instruction.shape[1]}")
+    if _checks.is_concrete(instruction) and instruction.size:
+        ids = np.asarray(instruction)
+        lo, hi = int(ids.min()), int(ids.max())
+        if lo < 0 or hi >= config.vocab_size:
+            raise ValueError(f"instruction: token ids must lie in [0, {config.vocab_size}), got range [{lo}, {hi}]")

@@ -9,7 +9,8 @@ the previous step loadable). Each step holds:
     save(directory, step, state, key, meta)
     state, key, meta = restore(directory, like_state)        # the latest step
     model, meta = load_model(directory)                       # EMA weights if present, for inference
-    export_model(out_dir, model, meta)                        # weights + configs only (a few MB to ship)
+
+Inference-only single-file models (what ships) are `tapjax.pretrained`.
 """
 
 from __future__ import annotations
@@ -78,7 +79,7 @@ def _manager(directory: str | os.PathLike, keep: int = 2, create: bool = True) -
     return ocp.CheckpointManager(pathlib.Path(directory).absolute(), options=options)
 
 
-def _jsonable(meta: dict) -> dict:
+def jsonable(meta: dict) -> dict:
     return json.loads(json.dumps(meta, default=lambda o: o.item() if isinstance(o, np.generic) else str(o)))
 
 
@@ -87,7 +88,7 @@ def save(directory, step: int, state, key: jax.Array, meta: dict, keep: int = 2)
     with _manager(directory, keep) as mngr:
         tree = {"train_state": state, "key": jax.random.key_data(key)}
         mngr.save(int(step), args=ocp.args.Composite(state=ocp.args.StandardSave(tree),
-                                                     meta=ocp.args.JsonSave(_jsonable(meta))))
+                                                     meta=ocp.args.JsonSave(jsonable(meta))))
         mngr.wait_until_finished()
 
 
@@ -155,17 +156,6 @@ def load_model(directory, step: int | None = None, use_ema: bool = True) -> tupl
     model = model.replace(params=jax.tree.map(jax.numpy.asarray, params))
     check(f"checkpoint {directory}", model)
     return model, meta
-
-
-def export_model(directory, model, meta: dict, step: int = 0) -> None:
-    """Writes an inference-only checkpoint (the model's weights and `meta`, no optimizer state) that
-    `load_model` reads like a training checkpoint; written atomically like `save`."""
-    meta = dict(meta, extra=dict(meta.get("extra", {}), has_ema=False, exported=True))
-    params = jax.tree.map(np.asarray, nnx.to_pure_dict(model.params))
-    with _manager(directory, keep=1) as mngr:
-        mngr.save(int(step), args=ocp.args.Composite(state=ocp.args.StandardSave({"train_state": {"params": params}}),
-                                                     meta=ocp.args.JsonSave(_jsonable(meta))))
-        mngr.wait_until_finished()
 
 
 def _unwrap_values(tree):

@@ -11,6 +11,8 @@ import dataclasses
 import math
 from typing import Literal
 
+from tapjax.language import ENCODERS
+
 DType = Literal["float32", "bfloat16", "float16"]
 
 
@@ -53,20 +55,21 @@ class VAEConfig:
 
 @dataclasses.dataclass(frozen=True)
 class StateBackboneConfig:
-    """Small transformer over state tokens: each observation group and each instruction word is a token.
+    """Small transformer over state tokens and the instruction's sentence embedding.
 
     The flat observation vector (O,) is cut into consecutive groups of `obs_token_sizes` (e.g. the
     proprioception, then each object's pose, then the articulation states); O = sum(obs_token_sizes).
+    Each group is a token, and the instruction, a (E,) vector of the sentence encoder `encoder`
+    (`tapjax.language`), is projected to `instruction_tokens` more.
     """
 
-    obs_token_sizes: tuple[int, ...] = (15, 7, 7, 7, 6)  # the tabletop suite: proprio, 3 blocks, articulations
-    vocab_size: int = 256
-    max_instruction_len: int = 16
+    obs_token_sizes: tuple[int, ...] = (15, 10, 10, 10, 18)  # the tabletop suite: proprio, 3 blocks, fixtures
+    encoder: str = "all-MiniLM-L6-v2"  # the instruction encoder the model reads (tapjax.language.ENCODERS)
+    instruction_tokens: int = 1
     width: int = 256
     mlp_dim: int = 512
     num_heads: int = 4
     num_layers: int = 4
-    pad_id: int = 0
     dtype: DType = "float32"
     # A fixed input normalisation (obs - mean) / std, set by the trainers from the data's statistics
     # so that it travels with the model in its config; None = the identity.
@@ -77,17 +80,26 @@ class StateBackboneConfig:
     def obs_dim(self) -> int:
         return sum(self.obs_token_sizes)
 
+    @property
+    def instruction_dim(self) -> int:
+        """E: the size of the instruction vector."""
+        return ENCODERS[self.encoder]
+
+    @property
+    def instruction_kind(self) -> str:
+        return "float"
+
     def __post_init__(self):
         n = type(self).__name__
         _check(
             len(self.obs_token_sizes) >= 1 and all(isinstance(s, int) and s >= 1 for s in self.obs_token_sizes),
             n, "obs_token_sizes", "a non-empty tuple of positive ints", self.obs_token_sizes,
         )
-        for f in ("vocab_size", "max_instruction_len", "width", "mlp_dim", "num_heads", "num_layers"):
+        _check(self.encoder in ENCODERS, n, "encoder", f"one of {sorted(ENCODERS)}", self.encoder)
+        for f in ("instruction_tokens", "width", "mlp_dim", "num_heads", "num_layers"):
             v = getattr(self, f)
             _check(isinstance(v, int) and v >= 1, n, f, "a positive int", v)
         _check(self.width % self.num_heads == 0, n, "width", f"a multiple of num_heads={self.num_heads}", self.width)
-        _check(0 <= self.pad_id < self.vocab_size, n, "pad_id", f"in [0, vocab_size={self.vocab_size})", self.pad_id)
         for f in ("obs_mean", "obs_std"):
             v = getattr(self, f)
             _check(v is None or (isinstance(v, tuple) and len(v) == self.obs_dim
@@ -107,7 +119,7 @@ class QwenBackboneConfig:
     the 600 tokens VLA-Adapter feeds its Qwen backbone).
     """
 
-    obs_dim: int = 42  # the tabletop suite's flat observation
+    obs_dim: int = 63  # the tabletop suite's flat observation
     num_obs_tokens: int = 576
     vocab_size: int = 151_936
     max_instruction_len: int = 24
@@ -119,6 +131,15 @@ class QwenBackboneConfig:
     rope_theta: float = 1_000_000.0
     pad_id: int = 0
     dtype: DType = "float32"
+
+    @property
+    def instruction_dim(self) -> int:
+        """L: at most this many instruction token ids."""
+        return self.max_instruction_len
+
+    @property
+    def instruction_kind(self) -> str:
+        return "int"
 
     def __post_init__(self):
         n = type(self).__name__
@@ -154,8 +175,8 @@ class VerifierConfig:
         return self.backbone.obs_dim
 
     @property
-    def max_instruction_len(self) -> int:
-        return self.backbone.max_instruction_len
+    def instruction_dim(self) -> int:
+        return self.backbone.instruction_dim
 
     def __post_init__(self):
         n = type(self).__name__
@@ -215,6 +236,7 @@ class PolicyConfig:
                self.temperature)
 
 
+STRATEGIES = ("posterior", "gaussian", "policy")  # the samplers of `tapjax.inference.SAMPLERS`
 Strategy = Literal["posterior", "gaussian", "policy"]
 Rule = Literal["threshold", "greedy", "softmax"]
 Scoring = Literal["shared", "per_candidate"]
@@ -227,12 +249,14 @@ class SamplerConfig:
     The candidate pool is the N policy chunks followed by M more (K = N + M), drawn by `strategy`:
     "posterior" (Action-VAE mixture posterior, the paper's method), "gaussian" (RoboMonkey's diagonal
     Gaussian fit to the N chunks) or "policy" (M more policy draws). M = 0 verifies the N policy
-    chunks alone.
+    chunks alone. A tuple of strategies compiles each of them, and the per-environment knob
+    `Knobs.sampler` picks one (an index into the tuple); a single one compiles only it.
+    `threshold` is the default of the per-environment knob `Knobs.threshold`.
     """
 
     num_policy: int = 4  # N
     num_samples: int = 20  # M
-    strategy: Strategy = "posterior"
+    strategy: Strategy | tuple[Strategy, ...] = "posterior"
     threshold: float = 0.08
     rule: Rule = "threshold"
     temperature: float = 0.05  # softmax rule only
@@ -244,19 +268,28 @@ class SamplerConfig:
     def num_candidates(self) -> int:
         return self.num_policy + self.num_samples
 
+    @property
+    def strategies(self) -> tuple[str, ...]:
+        return (self.strategy,) if isinstance(self.strategy, str) else tuple(self.strategy)
+
     def __post_init__(self):
         n = type(self).__name__
         _check(isinstance(self.num_policy, int) and self.num_policy >= 1, n, "num_policy", "an int >= 1 (N)", self.num_policy)
         _check(isinstance(self.num_samples, int) and self.num_samples >= 0, n, "num_samples", "an int >= 0 (M)",
                self.num_samples)
-        _check(self.strategy in ("posterior", "gaussian", "policy"), n, "strategy",
-               "'posterior', 'gaussian' or 'policy'", self.strategy)
+        _check((isinstance(self.strategy, str) and self.strategy in STRATEGIES)
+               or (isinstance(self.strategy, tuple) and len(self.strategy) >= 1
+                   and all(x in STRATEGIES for x in self.strategy) and len(set(self.strategy)) == len(self.strategy)),
+               n, "strategy", f"one of {STRATEGIES} or a tuple of distinct ones", self.strategy)
         _check(self.rule in ("threshold", "greedy", "softmax"), n, "rule", "'threshold', 'greedy' or 'softmax'", self.rule)
         _check(self.scoring in ("shared", "per_candidate"), n, "scoring", "'shared' or 'per_candidate'", self.scoring)
         _check(isinstance(self.threshold, (int, float)) and math.isfinite(self.threshold) and self.threshold >= 0,
                n, "threshold", "a finite number >= 0", self.threshold)
         _check(self.temperature > 0 and math.isfinite(self.temperature), n, "temperature", "a finite number > 0",
                self.temperature)
-        _check(all(isinstance(d, int) for d in self.gripper_dims), n, "gripper_dims", "a tuple of ints",
-               self.gripper_dims)
-        _check(self.gaussian_std_floor > 0, n, "gaussian_std_floor", "> 0", self.gaussian_std_floor)
+        _check(isinstance(self.gripper_dims, tuple) and all(isinstance(d, int) and not isinstance(d, bool)
+                                                            for d in self.gripper_dims),
+               n, "gripper_dims", "a tuple of ints (hashable: a static argument)", self.gripper_dims)
+        _check(isinstance(self.gaussian_std_floor, (int, float)) and math.isfinite(self.gaussian_std_floor)
+               and self.gaussian_std_floor > 0, n, "gaussian_std_floor", "a finite number > 0",
+               self.gaussian_std_floor)

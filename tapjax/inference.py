@@ -3,24 +3,31 @@
     policy chunks (B, N, H, A) ──► VAE encoder ──► (B, N) posteriors ──► mixture ──► (B, M) latents ──► decoder
           │                                                                                            │
           └──────────────────────────── candidates (B, K = N + M, H, A) ◄─────────────────────────────┘
-    obs, tokens ──► verifier backbone (once per env) ──► head over all K candidates ──► scores (B, K)
+    obs, instruction ──► verifier backbone (once per env) ──► head over all K candidates ──► scores (B, K)
                                                                                select ──► action (B, H, A)
 
-There is no Python loop over B or K: the samplers are vmapped over environments, the VAE and the
-verifier head are batched over candidates. Static settings live in a `SamplerConfig`.
+`_pipeline` reads as the paper's three parts: 1. sampling (N policy chunks, then M more from the
+configured sampler), 2. verification (the shared-backbone verifier scores all K), 3. selection
+(threshold, score-weighted mean, or the best). There is no Python loop over B or K: the samplers
+are vmapped over environments, the VAE and the verifier head are batched over candidates.
+
+Static settings (shapes, the compiled samplers) live in a `SamplerConfig`; per-environment
+settings that experiments vary inside one batch are traced `Knobs` (threshold, how many candidates
+count, which compiled sampler, the sign of the scores), so ablation arms share one compiled call.
 """
 
 from __future__ import annotations
 
 import functools
-from typing import Any, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from tapjax import _checks, vae as vae_lib, verifier as verifier_lib
-from tapjax.config import SamplerConfig
+from tapjax.config import STRATEGIES, SamplerConfig
 from tapjax.model import Model
 from tapjax.sampling import PolicyFn, gaussian_sample, mixture_posterior_sample, sample_policy
 from tapjax.selection import select
@@ -28,62 +35,139 @@ from tapjax.selection import select
 
 @struct.dataclass
 class TapModels:
-    """The trained pieces of TapSampling. `vae` may be None unless strategy == "posterior"."""
+    """The trained pieces of TapSampling. `vae` may be None unless a strategy is "posterior"."""
 
     verifier: Model
     vae: Model | None = None
 
 
+class Knobs(NamedTuple):
+    """Per-environment settings, traced (one compiled call serves any values). Each (B,)."""
+
+    threshold: jax.Array  # float: candidates scoring above it are kept
+    active: jax.Array  # int in [1, K]: only the first `active` candidates count (the rest are invalid)
+    sampler: jax.Array  # int: index into config.strategies of the sampler that draws the M extra chunks
+    sign: jax.Array  # float: +1 selects high scores (the paper); -1 selects the lowest (the step-count study)
+
+
+def default_knobs(config: SamplerConfig, batch: int, **overrides) -> Knobs:
+    """Knobs for B environments: config.threshold, all K candidates, the first strategy, sign +1;
+    keyword overrides (scalars or (B,) arrays) replace fields, e.g. `default_knobs(c, 8, threshold=0.0)`."""
+    bad = sorted(set(overrides) - set(Knobs._fields))
+    if bad:
+        raise ValueError(f"knobs: unknown field(s) {bad}; known: {list(Knobs._fields)}")
+    base = {"threshold": config.threshold, "active": config.num_candidates, "sampler": 0, "sign": 1.0, **overrides}
+    if isinstance(base["sampler"], str):
+        if base["sampler"] not in config.strategies:
+            raise ValueError(f"knobs.sampler: {base['sampler']!r} is not compiled in; config.strategy = "
+                             f"{config.strategies}")
+        base["sampler"] = config.strategies.index(base["sampler"])
+    dtypes = {"threshold": np.float32, "active": np.int32, "sampler": np.int32, "sign": np.float32}
+    return Knobs(**{k: np.broadcast_to(np.asarray(v, dtypes[k]), (batch,)).copy() for k, v in base.items()})
+
+
 class SampleSelectOutput(NamedTuple):
     action: jax.Array  # (B, H, A)
     candidates: jax.Array  # (B, K, H, A): the N policy chunks, then the M sampled ones
-    scores: jax.Array  # (B, K)
+    scores: jax.Array  # (B, K) the verifier's scores (NaN where a candidate is not active)
     kept: jax.Array  # (B, K) bool
     valid: jax.Array  # (B,) bool
 
 
-def _pipeline(models: TapModels, obs, tokens, key, policy_chunks, policy_params, *, config: SamplerConfig,
-              policy: PolicyFn | None) -> SampleSelectOutput:
-    b = obs.shape[0]
+class _Draw(NamedTuple):
+    """What a sampler sees: the N policy chunks and what drew them."""
+
+    models: TapModels
+    policy: PolicyFn | None
+    policy_params: Any
+    obs: jax.Array  # (B, O)
+    instruction: jax.Array  # (B, E)
+    chunks: jax.Array  # (B, N, H, A)
+    config: SamplerConfig
+
+
+def _posterior(d: _Draw, key, m):
+    """The paper's sampler: each chunk's Action-VAE posterior, their equal mixture, M decoded draws."""
+    vae = d.models.vae.module()
+    mu, logvar = vae.encode(d.chunks)  # (B, N, D) each
+    z = jax.vmap(mixture_posterior_sample, in_axes=(0, 0, 0, None))(jax.random.split(key, mu.shape[0]), mu, logvar, m)
+    return vae.decode(z)
+
+
+def _gaussian(d: _Draw, key, m):
+    """RoboMonkey's sampler: a diagonal Gaussian fitted to the N chunks; the gripper by majority vote."""
+    return jax.vmap(gaussian_sample, in_axes=(0, 0, None, None, None))(
+        jax.random.split(key, d.chunks.shape[0]), d.chunks, m, d.config.gaussian_std_floor, d.config.gripper_dims)
+
+
+def _policy(d: _Draw, key, m):
+    """M more draws from the policy itself."""
+    return sample_policy(d.policy, d.policy_params, d.obs, d.instruction, key, m)
+
+
+SAMPLERS: dict[str, Callable] = {"posterior": _posterior, "gaussian": _gaussian, "policy": _policy}
+assert tuple(SAMPLERS) == STRATEGIES
+
+
+def _sample_more(d: _Draw, key, which) -> jax.Array:
+    """(B, M, H, A) from the compiled samplers, each environment taking the one `which` (B,) names."""
+    m = d.config.num_samples
+    if m == 0:
+        return d.chunks[:, :0]
+    draws = [SAMPLERS[s](d, key, m).astype(d.chunks.dtype) for s in d.config.strategies]
+    out = draws[0]
+    for i, x in enumerate(draws[1:], start=1):
+        out = jnp.where((which == i)[:, None, None, None], x, out)
+    return out
+
+
+def _pipeline(models: TapModels, obs, instruction, key, policy_chunks, policy_params, knobs: Knobs, *,
+              config: SamplerConfig, policy: PolicyFn | None) -> SampleSelectOutput:
     k_policy, k_sample, k_select = jax.random.split(key, 3)
+    # 1. Sampling: N chunks from the policy, M more from the sampler of each environment.
     if policy_chunks is None:
-        chunks = sample_policy(policy, policy_params, obs, tokens, k_policy, config.num_policy)
+        chunks = sample_policy(policy, policy_params, obs, instruction, k_policy, config.num_policy)
     else:
         chunks = policy_chunks
-    m = config.num_samples
-    if m == 0:
-        extra = chunks[:, :0]
-    elif config.strategy == "posterior":
-        vae = models.vae.module()
-        mu, logvar = vae.encode(chunks)  # (B, N, D) each
-        z = jax.vmap(mixture_posterior_sample, in_axes=(0, 0, 0, None))(jax.random.split(k_sample, b), mu, logvar, m)
-        extra = vae.decode(z)  # (B, M, H, A)
-    elif config.strategy == "gaussian":
-        extra = jax.vmap(gaussian_sample, in_axes=(0, 0, None, None))(
-            jax.random.split(k_sample, b), chunks, m, config.gaussian_std_floor
-        )
-    else:  # "policy"
-        extra = sample_policy(policy, policy_params, obs, tokens, k_sample, m)
-    candidates = jnp.concatenate([chunks, extra.astype(chunks.dtype)], axis=1)
-    scores = models.verifier.module()(obs, tokens, candidates, config.scoring)
-    sel = select(
-        candidates, scores, config.threshold, gripper_dims=config.gripper_dims, rule=config.rule,
-        temperature=config.temperature, key=k_select if config.rule == "softmax" else None,
-    )
+    draw = _Draw(models, policy, policy_params, obs, instruction, chunks, config)
+    candidates = jnp.concatenate([chunks, _sample_more(draw, k_sample, knobs.sampler)], axis=1)  # (B, K, H, A)
+    # 2. Verification: the backbone reads (obs, instruction) once; the head scores all K candidates.
+    scores = models.verifier.module()(obs, instruction, candidates, config.scoring)  # (B, K)
+    # 3. Selection, on the active candidates, by signed score.
+    active = jnp.arange(config.num_candidates)[None, :] < knobs.active[:, None]
+    scores = jnp.where(active, scores, jnp.nan)
+    sel = select(candidates, knobs.sign[:, None] * scores, knobs.threshold, gripper_dims=config.gripper_dims,
+                 rule=config.rule, temperature=config.temperature, key=k_select if config.rule == "softmax" else None)
     return SampleSelectOutput(sel.action, candidates, scores, sel.kept, sel.valid)
 
 
 _jitted = jax.jit(_pipeline, static_argnames=("config", "policy"))
 
 
-def _validate(models, obs, tokens, key, config, policy_chunks, policy, check_values):
+def check_knobs(knobs: Knobs, config: SamplerConfig, batch: int) -> None:
+    if not isinstance(knobs, Knobs):
+        raise ValueError(f"knobs: expected a tapjax.Knobs (see default_knobs), got {type(knobs).__name__}")
+    for name, kind in (("threshold", "float"), ("active", "int"), ("sampler", "int"), ("sign", "float")):
+        _checks.check_array(f"knobs.{name}", getattr(knobs, name), shape=(batch,), kind=kind, finite=kind == "float")
+    if _checks.is_concrete(knobs.threshold):
+        _checks.check_threshold("knobs.threshold", knobs.threshold, shape=(batch,))
+    for name, lo, hi in (("active", 1, config.num_candidates), ("sampler", 0, len(config.strategies) - 1)):
+        v = getattr(knobs, name)
+        if _checks.is_concrete(v) and batch and (int(np.min(v)) < lo or int(np.max(v)) > hi):
+            raise ValueError(f"knobs.{name}: expected values in [{lo}, {hi}], got range "
+                             f"[{int(np.min(v))}, {int(np.max(v))}]")
+    if _checks.is_concrete(knobs.sign) and batch and not np.all(np.abs(np.asarray(knobs.sign)) == 1):
+        raise ValueError(f"knobs.sign: expected +1 or -1 per environment, got {np.unique(np.asarray(knobs.sign))}")
+
+
+def _validate(models, obs, instruction, key, config, policy_chunks, policy, knobs, check_values):
     if not isinstance(config, SamplerConfig):
         raise ValueError(f"config: expected a SamplerConfig, got {type(config).__name__}")
     if not isinstance(models, TapModels):
         raise ValueError(f"models: expected a TapModels, got {type(models).__name__}")
     verifier_lib.check("models.verifier", models.verifier)
     vc = models.verifier.config
-    if config.strategy == "posterior" and config.num_samples > 0:
+    if "posterior" in config.strategies and config.num_samples > 0:
         if models.vae is None:
             raise ValueError("models.vae: the 'posterior' strategy needs an Action-VAE, got None")
         vae_lib.check("models.vae", models.vae)
@@ -94,20 +178,23 @@ def _validate(models, obs, tokens, key, config, policy_chunks, policy, check_val
                 f"scores {(vc.horizon, vc.action_dim)}"
             )
     if check_values:
-        verifier_lib.check_inputs(vc, obs, tokens)
+        verifier_lib.check_inputs(vc, obs, instruction)
     else:
         _checks.check_array("obs", obs, shape=(None, vc.obs_dim))
-        _checks.check_array("tokens", tokens, shape=(obs.shape[0], None), kind="int")
+        _checks.check_array("instruction", instruction, shape=(obs.shape[0], None),
+                            kind=vc.backbone.instruction_kind)
     b = obs.shape[0]
+    if b < 1:
+        raise ValueError(f"obs: expected at least one environment (B >= 1), got shape {tuple(obs.shape)}")
     if not (hasattr(key, "dtype") and (jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
                                         or (key.dtype == jnp.uint32 and key.shape == (2,)))):
         raise ValueError(f"key: expected a PRNG key (jax.random.key or PRNGKey), got {getattr(key, 'dtype', key)!r}")
-    needs_policy = policy_chunks is None or (config.strategy == "policy" and config.num_samples > 0)
+    needs_policy = policy_chunks is None or ("policy" in config.strategies and config.num_samples > 0)
     if needs_policy and policy is None:
         why = "policy_chunks is None" if policy_chunks is None else "the 'policy' strategy draws M more chunks"
         raise ValueError(f"policy: a policy callable is needed ({why})")
     if policy is not None and not callable(policy):
-        raise ValueError(f"policy: expected a callable (params, obs, tokens, key) -> (B, H, A), got {policy!r}")
+        raise ValueError(f"policy: expected a callable (params, obs, instruction, key) -> (B, H, A), got {policy!r}")
     if policy_chunks is not None:
         _checks.check_array("policy_chunks", policy_chunks, shape=(b, None, vc.horizon, vc.action_dim))
         if policy_chunks.shape[1] != config.num_policy:
@@ -116,46 +203,52 @@ def _validate(models, obs, tokens, key, config, policy_chunks, policy, check_val
                 f"got {policy_chunks.shape[1]} (shape {tuple(policy_chunks.shape)})"
             )
     _checks.check_dims("config.gripper_dims", config.gripper_dims, vc.action_dim)
+    if knobs is not None:
+        check_knobs(knobs, config, b)
 
 
 def sample_and_select(
     models: TapModels,
     obs: jax.Array,
-    tokens: jax.Array,
+    instruction: jax.Array,
     key: jax.Array,
     config: SamplerConfig = SamplerConfig(),
     *,
     policy_chunks: jax.Array | None = None,
     policy: PolicyFn | None = None,
     policy_params: Any = None,
+    knobs: Knobs | None = None,
     check_values: bool = True,
 ) -> SampleSelectOutput:
     """Samples, scores and selects one action chunk for each of B environments, in one compiled call.
 
     Args:
       models: TapModels(verifier, vae).
-      obs: (B, O) observations; tokens: (B, L) instruction token ids.
+      obs: (B, O) observations; instruction: (B, E) instruction embeddings (`tapjax.language.embed`).
       key: PRNG key.
-      config: static settings (N, M, strategy, threshold, rule, scoring mode, gripper dims).
+      config: static settings (N, M, strategies, default threshold, rule, scoring mode, gripper dims).
       policy_chunks: (B, N, H, A) chunks already drawn from the policy, or None to draw them with
-        `policy(policy_params, obs, tokens, key)` (one chunk per env per key, N split keys).
+        `policy(policy_params, obs, instruction, key)` (one chunk per env per key, N split keys).
       policy: the policy function; needed when policy_chunks is None or strategy == "policy".
       policy_params: the policy's parameters (any pytree).
-      check_values: also check obs for NaN and token ids for range (a host sync); shapes, dtypes
-        and configs are always checked.
+      knobs: per-environment `Knobs` (default: `default_knobs(config, B)`).
+      check_values: also check obs and instruction for NaN and the knobs' ranges (a host sync);
+        shapes, dtypes and configs are always checked.
     Returns:
       SampleSelectOutput(action (B, H, A), candidates (B, K, H, A), scores (B, K), kept (B, K), valid (B,)).
       Invalid candidates (non-finite entries or score) follow the NaN rules of `tapjax.select`.
     """
-    _validate(models, obs, tokens, key, config, policy_chunks, policy, check_values)
-    return _jitted(models, obs, tokens, key, policy_chunks, policy_params, config=config, policy=policy)
+    _validate(models, obs, instruction, key, config, policy_chunks, policy, knobs, check_values)
+    if knobs is None:
+        knobs = default_knobs(config, obs.shape[0])
+    return _jitted(models, obs, instruction, key, policy_chunks, policy_params, knobs, config=config, policy=policy)
 
 
 def make_sample_and_select(config: SamplerConfig = SamplerConfig(), policy: PolicyFn | None = None):
-    """A jitted `fn(models, obs, tokens, key, policy_chunks=None, policy_params=None)` for this config.
+    """A jitted `fn(models, obs, instruction, key, policy_chunks=None, policy_params=None, knobs=None)`.
 
     No boundary checks on the call (use `sample_and_select` once to validate shapes); the closure
-    can be vmapped, scanned or jitted further inside a rollout.
+    can be vmapped, scanned or jitted further inside a rollout. knobs=None: `default_knobs`.
     """
     if not isinstance(config, SamplerConfig):
         raise ValueError(f"config: expected a SamplerConfig, got {type(config).__name__}")
@@ -164,7 +257,9 @@ def make_sample_and_select(config: SamplerConfig = SamplerConfig(), policy: Poli
     fn = functools.partial(_pipeline, config=config, policy=policy)
 
     @jax.jit
-    def sample_and_select_fn(models, obs, tokens, key, policy_chunks=None, policy_params=None):
-        return fn(models, obs, tokens, key, policy_chunks, policy_params)
+    def sample_and_select_fn(models, obs, instruction, key, policy_chunks=None, policy_params=None, knobs=None):
+        if knobs is None:
+            knobs = jax.tree.map(jnp.asarray, default_knobs(config, obs.shape[0]))
+        return fn(models, obs, instruction, key, policy_chunks, policy_params, knobs)
 
     return sample_and_select_fn

@@ -196,3 +196,35 @@ class HeadBlock(nnx.Module):
         out = jnp.einsum("bknsj,bkjnh->bksnh", w[..., :s], vs) + jnp.einsum("bknst,btnh->bksnh", w[..., s:], vm)
         x = x + self.o(out.reshape(b, k, s, d))
         return x + self.mlp(self.norm2(x))
+
+    def memory_kv(self, mem):
+        """Keys and values of the memory tokens, (B, T, heads, dh) each: computed once per observation."""
+        b = mem.shape[0]
+        nh, dh = self.num_heads, mem.shape[-1] // self.num_heads
+        return self.k(mem).reshape(b, -1, nh, dh), self.v(mem).reshape(b, -1, nh, dh)
+
+    def decode_step(self, x, mem_kv, mem_mask, cache, i):
+        """One causal step with a key/value cache: the same output as `__call__(causal=True)` gives
+        at position i, at the cost of one token.
+
+        x: (B, K, 1, d) the token at position i; mem_kv: `memory_kv(mem)`; cache: (keys, values),
+        each (B, K, S, heads, dh), positions < i filled. Returns (x out (B, K, 1, d), cache with i).
+        """
+        b, k, _, d = x.shape
+        nh, dh = self.num_heads, d // self.num_heads
+        ck, cv = cache
+        s = ck.shape[2]
+        h = self.norm1(x)
+        q = self.q(h).reshape(b, k, 1, nh, dh) * dh**-0.5
+        ck = jax.lax.dynamic_update_slice_in_dim(ck, self.k(h).reshape(b, k, 1, nh, dh).astype(ck.dtype), i, axis=2)
+        cv = jax.lax.dynamic_update_slice_in_dim(cv, self.v(h).reshape(b, k, 1, nh, dh).astype(cv.dtype), i, axis=2)
+        km, vm = mem_kv
+        logits_self = jnp.einsum("bksnh,bkjnh->bknsj", q, ck)
+        logits_self = jnp.where((jnp.arange(s) <= i)[None, None, None, None, :], logits_self,
+                                jnp.finfo(logits_self.dtype).min)
+        logits_mem = jnp.einsum("bksnh,btnh->bknst", q, km)
+        logits_mem = jnp.where(mem_mask[:, None, None, None, :], logits_mem, jnp.finfo(logits_mem.dtype).min)
+        w = jax.nn.softmax(jnp.concatenate([logits_self, logits_mem], axis=-1), axis=-1)
+        out = jnp.einsum("bknsj,bkjnh->bksnh", w[..., :s], cv) + jnp.einsum("bknst,btnh->bksnh", w[..., s:], vm)
+        x = x + self.o(out.reshape(b, k, 1, d))
+        return x + self.mlp(self.norm2(x)), (ck, cv)

@@ -10,8 +10,8 @@ one backbone pass:
            sampled one at a time with temperature; trained by next-token cross-entropy.
 
     model = policies.init_model(PolicyConfig(kind="flow"), key)
-    chunks = policies.sample(model, obs, tokens, key, num_samples=4)       # (B, 4, H, A)
-    fn = policies.policy_fn(model.config)   # a tapjax PolicyFn: fn(model, obs, tokens, key) -> (B, H, A)
+    chunks = policies.sample(model, obs, instruction, key, num_samples=4)    # (B, 4, H, A)
+    fn = policies.policy_fn(model.config)   # a tapjax PolicyFn: fn(model, obs, instruction, key) -> (B, H, A)
 """
 
 from __future__ import annotations
@@ -24,22 +24,22 @@ import jax.numpy as jnp
 from flax import nnx
 
 from tapjax import _checks
-from tapjax.backbones import StateTokenBackbone
+from tapjax.backbones import StateTokenBackbone, check_instruction
 from tapjax.config import PolicyConfig
 from tapjax.model import Model, check_model
 from tapjax.nn import MLP, HeadBlock
 
 
 class _Encoder(nnx.Module):
-    """Backbone tokens projected to the decoder width: obs (B, O), tokens (B, L) -> (B, T, d), (B, T)."""
+    """Backbone tokens projected to the decoder width: obs (B, O), instruction (B, E) -> (B, T, d), (B, T)."""
 
     def __init__(self, c: PolicyConfig, rngs: nnx.Rngs):
         self.backbone = StateTokenBackbone(c.backbone, rngs)
         self.proj = nnx.Linear(c.backbone.width, c.width, rngs=rngs)
         self.norm = nnx.LayerNorm(c.width, rngs=rngs)
 
-    def __call__(self, obs, tokens):
-        feats, mask = self.backbone(obs, tokens)
+    def __call__(self, obs, instruction):
+        feats, mask = self.backbone(obs, instruction)
         return self.norm(self.proj(feats.astype(jnp.float32))), mask
 
 
@@ -73,9 +73,9 @@ class FlowPolicy(nnx.Module):
             h = blk(h, mem, mask)
         return self.out(self.out_norm(h[:, :, 1:]))
 
-    def sample(self, obs, tokens, key, num_samples: int):
+    def sample(self, obs, instruction, key, num_samples: int):
         c = self.config
-        mem, mask = self.encoder(obs, tokens)
+        mem, mask = self.encoder(obs, instruction)
         b = obs.shape[0]
         x = jax.random.normal(key, (b, num_samples, c.horizon, c.action_dim))
         dt = 1.0 / c.flow_steps
@@ -87,9 +87,9 @@ class FlowPolicy(nnx.Module):
         x = jax.lax.fori_loop(0, c.flow_steps, euler, x)
         return jnp.clip(x, c.action_low, c.action_high)
 
-    def loss(self, obs, tokens, actions, key):
+    def loss(self, obs, instruction, actions, key):
         k_noise, k_t = jax.random.split(key)
-        mem, mask = self.encoder(obs, tokens)
+        mem, mask = self.encoder(obs, instruction)
         x1 = actions[:, None]  # (B, 1, H, A)
         x0 = jax.random.normal(k_noise, x1.shape)
         t = jax.random.uniform(k_t, x1.shape[:2])
@@ -127,12 +127,43 @@ class TokenPolicy(nnx.Module):
             h = blk(h, mem, mask, causal=True)
         return self.out(self.out_norm(h))
 
-    def sample(self, obs, tokens, key, num_samples: int):
+    def sample(self, obs, instruction, key, num_samples: int):
+        """The H * A tokens one at a time with a key/value cache per block (one token's work per
+        step, not a full pass); the memory's keys and values are computed once."""
         c = self.config
-        mem, mask = self.encoder(obs, tokens)
+        mem, mask = self.encoder(obs, instruction)
         b, s = obs.shape[0], c.horizon * c.action_dim
-        # seq[..., 0] is begin-of-chunk, seq[..., j + 1] the j-th sampled token; token i is read
-        # from the logits at position i of seq[..., :s].
+        kv_mem = [blk.memory_kv(mem) for blk in self.blocks]
+        nh = c.num_heads
+        empty = jnp.zeros((b, num_samples, s, nh, c.width // nh), mem.dtype)
+        caches = [(empty, empty) for _ in self.blocks]
+        pos = self.pos[...]
+
+        def step(i, carry):
+            prev, caches, out = carry  # prev: (B, K) the token before position i (begin-of-chunk at 0)
+            h = (self.embed(prev) + jax.lax.dynamic_index_in_dim(pos, i, keepdims=False))[:, :, None, :]
+            new = []
+            for blk, kv, cache in zip(self.blocks, kv_mem, caches):
+                h, cache = blk.decode_step(h, kv, mask, cache, i)
+                new.append(cache)
+            logit = self.out(self.out_norm(h))[:, :, 0]  # (B, K, num_bins)
+            if c.temperature == 0:
+                tok = jnp.argmax(logit, axis=-1)
+            else:
+                tok = jax.random.categorical(jax.random.fold_in(key, i), logit / c.temperature)
+            return tok.astype(jnp.int32), new, out.at[:, :, i].set(tok.astype(jnp.int32))
+
+        start = jnp.full((b, num_samples), c.num_bins, jnp.int32)
+        out = jnp.zeros((b, num_samples, s), jnp.int32)
+        _, _, out = jax.lax.fori_loop(0, s, step, (start, caches, out))
+        return from_bins(out.reshape(b, num_samples, c.horizon, c.action_dim), c)
+
+    def sample_full_passes(self, obs, instruction, key, num_samples: int):
+        """The same draw without a cache: a full causal pass per token (H * A passes; kept as the
+        reference the cached sampler is tested and benchmarked against)."""
+        c = self.config
+        mem, mask = self.encoder(obs, instruction)
+        b, s = obs.shape[0], c.horizon * c.action_dim
         seq = jnp.full((b, num_samples, s + 1), c.num_bins, jnp.int32)
 
         def step(i, seq):
@@ -146,10 +177,10 @@ class TokenPolicy(nnx.Module):
         out = jax.lax.fori_loop(0, s, step, seq)[:, :, 1:]
         return from_bins(out.reshape(b, num_samples, c.horizon, c.action_dim), c)
 
-    def loss(self, obs, tokens, actions, key):
+    def loss(self, obs, instruction, actions, key):
         del key
         c = self.config
-        mem, mask = self.encoder(obs, tokens)
+        mem, mask = self.encoder(obs, instruction)
         target = to_bins(actions, c).reshape(actions.shape[0], 1, -1)  # (B, 1, S)
         inputs = jnp.concatenate([jnp.full(target.shape[:2] + (1,), c.num_bins), target[..., :-1]], axis=-1)
         logp = jax.nn.log_softmax(self.logits(mem, mask, inputs), axis=-1)
@@ -171,16 +202,16 @@ def check(name: str, model: Model) -> None:
 
 
 @functools.partial(jax.jit, static_argnames="num_samples")
-def _sample(model: Model, obs, tokens, key, num_samples):
-    return model.module().sample(obs, tokens, key, num_samples)
+def _sample(model: Model, obs, instruction, key, num_samples):
+    return model.module().sample(obs, instruction, key, num_samples)
 
 
-def sample(model: Model, obs: jax.Array, tokens: jax.Array, key: jax.Array, num_samples: int = 1) -> jax.Array:
+def sample(model: Model, obs: jax.Array, instruction: jax.Array, key: jax.Array, num_samples: int = 1) -> jax.Array:
     """`num_samples` chunks per observation, one backbone pass.
 
     Args:
       model: a policy `Model`.
-      obs: (B, O) observations; tokens: (B, L) instruction ids.
+      obs: (B, O) observations; instruction: (B, E) instruction embeddings (`tapjax.language.embed`).
       key: PRNG key.
     Returns:
       (B, num_samples, H, A) chunks in [action_low, action_high].
@@ -188,13 +219,13 @@ def sample(model: Model, obs: jax.Array, tokens: jax.Array, key: jax.Array, num_
     check(name="model", model=model)
     c = model.config
     _checks.check_array("obs", obs, shape=(None, c.obs_dim), finite=True)
-    _checks.check_array("tokens", tokens, shape=(obs.shape[0], None), kind="int")
+    check_instruction(c.backbone, instruction, obs.shape[0])
     _checks.check_int("num_samples", num_samples, minimum=1)
-    return _sample(model, obs, tokens, key, num_samples)
+    return _sample(model, obs, instruction, key, num_samples)
 
 
 def policy_fn(config: PolicyConfig) -> Callable:
-    """The `tapjax.PolicyFn` of a policy: fn(model, obs (B, O), tokens (B, L), key) -> (B, H, A).
+    """The `tapjax.PolicyFn` of a policy: fn(model, obs (B, O), instruction (B, E), key) -> (B, H, A).
 
     `sample_policy` vmaps it over keys; the backbone does not depend on the key, so under that vmap
     it still runs once per observation. The function is cached per config (a stable static argument).
@@ -204,18 +235,18 @@ def policy_fn(config: PolicyConfig) -> Callable:
 
 @functools.lru_cache(maxsize=None)
 def _policy_fn(config: PolicyConfig) -> Callable:
-    def fn(model: Model, obs, tokens, key):
-        return model.module().sample(obs, tokens, key, 1)[:, 0]
+    def fn(model: Model, obs, instruction, key):
+        return model.module().sample(obs, instruction, key, 1)[:, 0]
 
     fn.__name__ = f"{config.kind}_policy"
     return fn
 
 
 class PolicyBatch(NamedTuple):
-    """obs (B, O), tokens (B, L), actions (B, H, A): the chunk that starts at the observation."""
+    """obs (B, O), instruction (B, E), actions (B, H, A): the chunk that starts at the observation."""
 
     obs: jax.Array
-    tokens: jax.Array
+    instruction: jax.Array
     actions: jax.Array
 
 
@@ -223,7 +254,7 @@ def make_loss(graphdef: nnx.GraphDef) -> Callable:
     """`loss(params, batch: PolicyBatch, key) -> (loss, loss)`: flow matching MSE or token cross-entropy."""
 
     def loss(params, batch: PolicyBatch, key):
-        value = nnx.merge(graphdef, params).loss(batch.obs, batch.tokens, batch.actions, key)
+        value = nnx.merge(graphdef, params).loss(batch.obs, batch.instruction, batch.actions, key)
         return value, value
 
     return loss

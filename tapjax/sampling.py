@@ -5,7 +5,8 @@ All are pure functions of (key, inputs) and work unbatched; `jax.vmap` them over
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+import math
+from typing import Any, Protocol, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -14,9 +15,9 @@ from tapjax import _checks
 
 
 class PolicyFn(Protocol):
-    """A stochastic policy: (params, obs (B, O), tokens (B, L), key) -> one chunk per env (B, H, A)."""
+    """A stochastic policy: (params, obs (B, O), instruction (B, E), key) -> one chunk per env (B, H, A)."""
 
-    def __call__(self, params: Any, obs: jax.Array, tokens: jax.Array, key: jax.Array) -> jax.Array: ...
+    def __call__(self, params: Any, obs: jax.Array, instruction: jax.Array, key: jax.Array) -> jax.Array: ...
 
 
 def mixture_posterior_sample(key: jax.Array, mu: jax.Array, logvar: jax.Array, num_samples: int) -> jax.Array:
@@ -43,17 +44,21 @@ def mixture_posterior_sample(key: jax.Array, mu: jax.Array, logvar: jax.Array, n
     return mu[idx] + jnp.exp(0.5 * logvar[idx]) * eps
 
 
-def gaussian_sample(key: jax.Array, actions: jax.Array, num_samples: int, std_floor: float = 1e-3) -> jax.Array:
+def gaussian_sample(key: jax.Array, actions: jax.Array, num_samples: int, std_floor: float = 1e-3,
+                    gripper_dims: Sequence[int] = ()) -> jax.Array:
     """RoboMonkey's sampler: a per-dimension Gaussian fitted to N chunks, then M draws.
 
     The standard deviation is the population std of each (step, dim) entry over the N chunks, floored
-    at `std_floor` so that N identical chunks (or N = 1) still give a proper distribution.
+    at `std_floor` so that N identical chunks (or N = 1) still give a proper distribution. The
+    `gripper_dims` are not sampled: as in RoboMonkey, each step's gripper is the majority vote of the
+    N chunks' commands (-1 / +1 by sign, 0 and ties -> +1), the same in all M draws.
 
     Args:
       key: PRNG key.
       actions: (N, H, A) policy chunks.
       num_samples: M.
-      std_floor: minimum std per entry, > 0.
+      std_floor: minimum std per entry, finite and > 0.
+      gripper_dims: last-axis dims decided by majority vote.
     Returns:
       (M, H, A) chunks.
     """
@@ -61,22 +66,29 @@ def gaussian_sample(key: jax.Array, actions: jax.Array, num_samples: int, std_fl
     _checks.check_int("num_samples", num_samples, minimum=0)
     if actions.shape[0] < 1:
         raise ValueError(f"actions: expected at least one chunk (N >= 1), got shape {tuple(actions.shape)}")
-    if not std_floor > 0:
-        raise ValueError(f"std_floor: expected > 0, got {std_floor!r}")
+    if not (isinstance(std_floor, (int, float)) and math.isfinite(std_floor) and std_floor > 0):
+        raise ValueError(f"std_floor: expected a finite number > 0, got {std_floor!r}")
+    dims = _checks.check_dims("gripper_dims", gripper_dims, actions.shape[-1])
     mean = jnp.mean(actions, axis=0)
     std = jnp.maximum(jnp.std(actions, axis=0), std_floor)
     eps = jax.random.normal(key, (num_samples,) + actions.shape[1:], actions.dtype)
-    return mean + std * eps
+    out = mean + std * eps
+    if dims:
+        idx = jnp.asarray(dims)
+        votes = jnp.sum(jnp.where(actions[..., idx] >= 0, 1, -1), axis=0)  # (H, G)
+        vote = jnp.where(votes >= 0, 1.0, -1.0).astype(out.dtype)
+        out = out.at[..., idx].set(jnp.broadcast_to(vote, out.shape[:-1] + (len(dims),)))
+    return out
 
 
-def sample_policy(policy: PolicyFn, params: Any, obs: jax.Array, tokens: jax.Array, key: jax.Array,
+def sample_policy(policy: PolicyFn, params: Any, obs: jax.Array, instruction: jax.Array, key: jax.Array,
                   num_samples: int) -> jax.Array:
     """`num_samples` independent policy draws for each env, with split keys, in one vmapped call.
 
     Args:
       policy: the policy function (see `PolicyFn`).
       params: its parameters (any pytree).
-      obs: (B, O); tokens: (B, L).
+      obs: (B, O); instruction: (B, E).
       key: PRNG key, split into one key per draw.
       num_samples: N.
     Returns:
@@ -84,4 +96,4 @@ def sample_policy(policy: PolicyFn, params: Any, obs: jax.Array, tokens: jax.Arr
     """
     _checks.check_int("num_samples", num_samples, minimum=1)
     keys = jax.random.split(key, num_samples)
-    return jax.vmap(policy, in_axes=(None, None, None, 0), out_axes=1)(params, obs, tokens, keys)
+    return jax.vmap(policy, in_axes=(None, None, None, 0), out_axes=1)(params, obs, instruction, keys)

@@ -48,7 +48,9 @@ def _select_one(candidates, scores, threshold, rule, temperature, key):
     one_hot = (jnp.arange(scores.shape[0]) == best) & valid
     if rule == "threshold":
         kept = valid & (scores > threshold)
-        w = jnp.where(kept, scores, 0.0)
+        # Weights are the scores; a (traced) negative threshold could keep negative scores, so they are
+        # clamped at 0 and the action stays a convex combination of the kept candidates.
+        w = jnp.where(kept, jnp.maximum(scores, 0.0), 0.0)
         wsum = jnp.sum(w)
         uniform = kept / jnp.maximum(jnp.sum(kept), 1)
         w = jnp.where(wsum > 0, w / jnp.where(wsum > 0, wsum, 1.0), uniform)  # uniform if weights sum to 0
@@ -82,7 +84,9 @@ def select(
     Args:
       candidates: (..., K, H, A).
       scores: (..., K).
-      threshold: >= 0 and finite; candidates scoring strictly above it are kept ("threshold" rule).
+      threshold: >= 0 and finite, a scalar or one per batch entry (shape (...)); candidates scoring
+        strictly above it are kept ("threshold" rule). Traced thresholds are not checked: a negative
+        one keeps negative scores, which then weigh 0 (the action stays a convex combination).
       gripper_dims: last-axis dims binarised after selection (e.g. (-1,) for a -1/+1 gripper).
       rule: "threshold", "greedy" or "softmax".
       temperature: softmax temperature, > 0.
@@ -96,7 +100,7 @@ def select(
     _checks.check_array("scores", scores, shape=tuple(candidates.shape[:-2]))
     if candidates.shape[-3] < 1:
         raise ValueError(f"candidates: expected K >= 1 candidates, got shape {tuple(candidates.shape)}")
-    _checks.check_threshold("threshold", threshold)
+    _checks.check_threshold("threshold", threshold, shape=tuple(candidates.shape[:-3]))
     dims = _checks.check_dims("gripper_dims", gripper_dims, candidates.shape[-1])
     if rule not in ("threshold", "greedy", "softmax"):
         raise ValueError(f"rule: expected 'threshold', 'greedy' or 'softmax', got {rule!r}")
@@ -112,8 +116,9 @@ def select(
     flat_c = candidates.reshape((n,) + candidates.shape[-3:])
     flat_s = scores.reshape((n,) + scores.shape[-1:])
     keys = jax.random.split(key, n) if key is not None else jnp.zeros((n,), jnp.uint32)
-    fn = lambda c, s, k: _select_one(c, s, threshold, rule, temperature, k)  # noqa: E731
-    action, kept, valid = jax.vmap(fn)(flat_c, flat_s, keys)
+    thr = jnp.broadcast_to(jnp.asarray(threshold, scores.dtype), lead).reshape(n)
+    fn = lambda c, s, t, k: _select_one(c, s, t, rule, temperature, k)  # noqa: E731
+    action, kept, valid = jax.vmap(fn)(flat_c, flat_s, thr, keys)
     action = jnp.where(valid[:, None, None], binarize(action, dims), action)  # all-invalid: untouched
     return Selection(
         action.reshape(lead + action.shape[1:]), kept.reshape(lead + kept.shape[1:]), valid.reshape(lead)

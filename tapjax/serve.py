@@ -5,7 +5,8 @@ text frame).
 
     python -m tapjax.serve --vae runs/vae/checkpoints --verifier runs/verifier/checkpoints --port 8000
 
-Request: {"obs": (O,) float, "chunks": (N, H, A) float, and "tokens": (L,) int or "instruction": str}.
+Request: {"obs": (O,) float, "chunks": (N, H, A) float, and "instruction": str (embedded with the
+verifier's encoder, `tapjax.language.embed`) or "embedding": (E,) float}.
 Reply: {"action": (H, A), "scores": (K,), "kept": (K,), "valid": bool, "server_ms": float}.
 Each request is one compiled `sample_and_select` call (compiled once per request shape). Messages
 are bounded (`max_bytes`); a malformed, oversized or ill-shaped request gets a text error, and the
@@ -37,21 +38,21 @@ class TapServer:
         c = models.verifier.config
         self.metadata = {"server": "tapjax", "obs_dim": c.obs_dim, "horizon": c.horizon, "action_dim": c.action_dim,
                          "num_policy": sampler.num_policy, "num_samples": sampler.num_samples,
-                         "max_instruction_len": c.max_instruction_len, "max_bytes": max_bytes}
+                         "encoder": c.backbone.encoder, "instruction_dim": c.instruction_dim, "max_bytes": max_bytes}
 
-    def _tokens(self, req: dict) -> np.ndarray:
-        if "tokens" in req:
-            return np.asarray(req["tokens"])
+    def _instruction(self, req: dict) -> np.ndarray:
+        if "embedding" in req:
+            return np.asarray(req["embedding"], np.float32)
         if "instruction" in req:
-            from tapjax.envs import language
+            from tapjax import language
 
-            return language.tokenize(str(req["instruction"]), self.models.verifier.config.max_instruction_len)
-        raise ValueError("request: needs 'tokens' (L,) or 'instruction' (str)")
+            return language.embed([str(req["instruction"])], self.models.verifier.config.backbone.encoder)[0]
+        raise ValueError("request: needs 'instruction' (str) or 'embedding' (E,)")
 
     def handle(self, req) -> dict:
         """One request dict -> the reply dict; ValueError names what is wrong with the request."""
         if not isinstance(req, dict):
-            raise ValueError(f"request: expected a map with 'obs', 'chunks' and 'tokens' or 'instruction', got "
+            raise ValueError(f"request: expected a map with 'obs', 'chunks' and 'instruction' or 'embedding', got "
                              f"{type(req).__name__}")
         req = {k.decode() if isinstance(k, bytes) else k: v for k, v in req.items()}
         for k in ("obs", "chunks"):
@@ -59,14 +60,12 @@ class TapServer:
                 raise ValueError(f"request: missing {k!r}")
         obs = np.asarray(req["obs"], np.float32)[None]
         chunks = np.asarray(req["chunks"], np.float32)[None]
-        tokens = self._tokens(req)[None]
-        if not np.issubdtype(tokens.dtype, np.integer):
-            raise ValueError(f"tokens: expected integer ids, got dtype {tokens.dtype}")
+        instruction = self._instruction(req)[None]
         if not np.all(np.isfinite(chunks)):
             raise ValueError("chunks: contains non-finite values")
         t0 = time.perf_counter()
         self._count += 1
-        out = sample_and_select(self.models, jnp.asarray(obs), jnp.asarray(tokens.astype(np.int32)),
+        out = sample_and_select(self.models, jnp.asarray(obs), jnp.asarray(instruction),
                                 jax.random.fold_in(self._key, self._count), self.sampler,
                                 policy_chunks=jnp.asarray(chunks))
         action = np.asarray(out.action[0])

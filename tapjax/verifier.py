@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from tapjax import _checks
-from tapjax.backbones import make_backbone
+from tapjax.backbones import check_instruction, make_backbone
 from tapjax.config import VerifierConfig
 from tapjax.model import Model, check_model
 from tapjax.nn import HeadBlock
@@ -63,22 +63,22 @@ class Verifier(nnx.Module):
         self.backbone = make_backbone(config.backbone, rngs)
         self.head = ActionHead(config, self.backbone.width, rngs)
 
-    def features(self, obs, tokens):
-        """obs (B, O), tokens (B, L) -> features (B, T, d_b), mask (B, T)."""
-        return self.backbone(obs, tokens)
+    def features(self, obs, instruction):
+        """obs (B, O), instruction (B, E) (or (B, L) ids) -> features (B, T, d_b), mask (B, T)."""
+        return self.backbone(obs, instruction)
 
     def score_features(self, features, mask, candidates):
         """Scores candidates (B, K, H, A) against precomputed backbone features -> (B, K)."""
         return self.head(features, mask, candidates)
 
-    def __call__(self, obs, tokens, candidates, mode: str = "shared"):
-        """obs (B, O), tokens (B, L), candidates (B, K, H, A) -> scores (B, K)."""
+    def __call__(self, obs, instruction, candidates, mode: str = "shared"):
+        """obs (B, O), instruction (B, E), candidates (B, K, H, A) -> scores (B, K)."""
         if mode == "shared":
-            features, mask = self.features(obs, tokens)
+            features, mask = self.features(obs, instruction)
             return self.score_features(features, mask, candidates)
         if mode == "per_candidate":
             b, k = candidates.shape[:2]
-            features, mask = self.features(jnp.repeat(obs, k, axis=0), jnp.repeat(tokens, k, axis=0))
+            features, mask = self.features(jnp.repeat(obs, k, axis=0), jnp.repeat(instruction, k, axis=0))
             flat = candidates.reshape((b * k, 1) + candidates.shape[2:])
             return self.score_features(features, mask, flat).reshape(b, k)
         raise ValueError(f"mode: expected 'shared' or 'per_candidate', got {mode!r}")
@@ -99,51 +99,44 @@ def check(name: str, model: Model) -> None:
     check_model(name, model, init, VerifierConfig)
 
 
-def check_inputs(config: VerifierConfig, obs, tokens, batch: int | None = None) -> None:
-    """obs (B, O) float and finite, tokens (B, L) int with L <= max_instruction_len."""
+def check_inputs(config: VerifierConfig, obs, instruction, batch: int | None = None) -> None:
+    """obs (B, O) float and finite; instruction (B, E) finite floats (or (B, L) ids, Qwen backbone)."""
     _checks.check_array("obs", obs, shape=(batch, config.obs_dim), finite=True)
-    b = obs.shape[0]
-    _checks.check_array("tokens", tokens, shape=(b, None), kind="int")
-    if tokens.shape[1] > config.max_instruction_len:
-        raise ValueError(
-            f"tokens: expected at most max_instruction_len={config.max_instruction_len} tokens, got {tokens.shape[1]}"
-        )
-    if _checks.is_concrete(tokens) and tokens.size:
-        lo, hi = int(jnp.min(tokens)), int(jnp.max(tokens))
-        if lo < 0 or hi >= config.backbone.vocab_size:
-            raise ValueError(f"tokens: ids must lie in [0, {config.backbone.vocab_size}), got range [{lo}, {hi}]")
+    check_instruction(config.backbone, instruction, obs.shape[0])
 
 
-def score(model: Model, obs: jax.Array, tokens: jax.Array, candidates: jax.Array, mode: str = "shared") -> jax.Array:
+def score(model: Model, obs: jax.Array, instruction: jax.Array, candidates: jax.Array,
+          mode: str = "shared") -> jax.Array:
     """Predicted progress change of each candidate.
 
     Args:
       model: a verifier `Model`.
       obs: (B, O) observations.
-      tokens: (B, L) instruction token ids.
+      instruction: (B, E) instruction embeddings (`tapjax.language.embed`).
       candidates: (B, K, H, A) chunks.
       mode: "shared" or "per_candidate" (same scores, different cost).
     Returns:
       (B, K) scores.
     """
     c = model.config
-    check_inputs(c, obs, tokens)
+    check(name="model", model=model)
+    check_inputs(c, obs, instruction)
     _checks.check_array("candidates", candidates, shape=(obs.shape[0], None, c.horizon, c.action_dim))
     if mode not in ("shared", "per_candidate"):
         raise ValueError(f"mode: expected 'shared' or 'per_candidate', got {mode!r}")
-    return _score(model, obs, tokens, candidates, mode)
+    return _score(model, obs, instruction, candidates, mode)
 
 
 @functools.partial(jax.jit, static_argnames="mode")
-def _score(model: Model, obs, tokens, candidates, mode):
-    return model.module()(obs, tokens, candidates, mode)
+def _score(model: Model, obs, instruction, candidates, mode):
+    return model.module()(obs, instruction, candidates, mode)
 
 
 class ProgressBatch(NamedTuple):
-    """One verifier training batch: obs (B, O), tokens (B, L), actions (B, H, A), target (B,)."""
+    """One verifier training batch: obs (B, O), instruction (B, E), actions (B, H, A), target (B,)."""
 
     obs: jax.Array
-    tokens: jax.Array
+    instruction: jax.Array
     actions: jax.Array
     target: jax.Array
 
@@ -156,7 +149,7 @@ def make_loss(graphdef: nnx.GraphDef) -> Callable:
 
     def loss(params, batch: ProgressBatch, key=None):
         del key
-        pred = nnx.merge(graphdef, params)(batch.obs, batch.tokens, batch.actions[:, None])[:, 0]
+        pred = nnx.merge(graphdef, params)(batch.obs, batch.instruction, batch.actions[:, None])[:, 0]
         return jnp.mean(jnp.abs(pred - batch.target)), pred
 
     return loss

@@ -17,6 +17,7 @@ _TINY = configs.get("tiny")
 TINY_VAE = _TINY.vae
 TINY_VERIFIER = _TINY.verifier
 OBS_SIZES = TINY_VERIFIER.backbone.obs_token_sizes
+E = TINY_VERIFIER.backbone.instruction_dim  # the sentence embedding's size
 TINY_QWEN = tapjax.QwenBackboneConfig(
     obs_dim=sum(OBS_SIZES), num_obs_tokens=8, vocab_size=20, max_instruction_len=6, width=32, mlp_dim=64,
     num_heads=4, num_kv_heads=2, num_layers=2,
@@ -32,8 +33,9 @@ def models():
 
 @pytest.fixture(scope="session")
 def batch():
-    """B = 3 environments: obs (3, 10), tokens (3, 6) with padding, policy chunks (3, 4, 10, 7)."""
+    """B = 3 environments: obs (3, 10), instruction embeddings (3, E) of three suite instructions,
+    policy chunks (3, 4, 10, 7)."""
     obs = jax.random.normal(jax.random.key(10), (3, sum(OBS_SIZES)))
-    tokens = jnp.array([[1, 2, 3, 0, 0, 0], [4, 5, 0, 0, 0, 0], [6, 7, 8, 9, 10, 11]], jnp.int32)
+    instr = jnp.asarray(tapjax.language.embed(["lift the red block", "open the drawer", "turn off the light"]))
     chunks = jnp.tanh(jax.random.normal(jax.random.key(11), (3, 4, H, A)))
-    return obs, tokens, chunks
+    return obs, instr, chunks

@@ -38,7 +38,7 @@ def _rollout_fn(env, steps):
             s2 = jax.vmap(env.step)(s, a)
             s2 = jax.tree.map(lambda o, n: jnp.where(s.done.reshape((-1,) + (1,) * (n.ndim - 1)), o, n), s, s2)
             return s2, (s2.success, s2.info["subtask"] if "subtask" in s2.info else s2.info["steps"],
-                        s2.obs["tokens"], s2.done)
+                        s2.obs["instruction"], s2.done)
 
         return jax.lax.scan(body, s0, jax.random.split(keys[0], steps))
 
@@ -154,9 +154,10 @@ def test_chain_switches_instruction_on_success_and_stops_on_failure(chain_env):
 def test_reset_is_deterministic_per_key(env, reset):
     a, b, c = reset(jax.random.key(6), 3), reset(jax.random.key(6), 3), reset(jax.random.key(7), 3)
     np.testing.assert_array_equal(a.obs["state"], b.obs["state"])
-    np.testing.assert_array_equal(a.obs["tokens"], b.obs["tokens"])
+    np.testing.assert_array_equal(a.obs["instruction"], b.obs["instruction"])
     assert not np.allclose(a.obs["state"], c.obs["state"])
-    assert a.obs["state"].shape == (scene.OBS_DIM,) and env.obs_token_sizes == (15, 7, 7, 7, 6)
+    assert a.obs["state"].shape == (scene.OBS_DIM,) and env.obs_token_sizes == (15, 10, 10, 10, 18)
+    assert a.obs["instruction"].shape == (384,) and abs(float(jnp.linalg.norm(a.obs["instruction"])) - 1) < 1e-5
 
 
 def test_nan_action_is_an_error_outside_jit_and_zeroed_inside(env, reset):
@@ -196,7 +197,7 @@ def test_evaluation_chains_are_fixed_and_feasible():
 
 def test_demonstrations_read_back_exactly(tmp_path):
     rng = np.random.default_rng(0)
-    eps = [Episode(rng.normal(size=(n, 7)).astype(np.float32), rng.normal(size=(n, 42)).astype(np.float32),
+    eps = [Episode(rng.normal(size=(n, 7)).astype(np.float32), rng.normal(size=(n, 63)).astype(np.float32),
                    f"open the drawer {i % 2}", bool(i % 3), i) for i, n in enumerate([5, 9, 3])]
     path = write_lerobot(tmp_path / "demos", eps, fps=50.0)
     back = read_lerobot(path)

@@ -1,6 +1,5 @@
-"""The closed-loop evaluation: the rollout against a plain loop, one vs eight devices, the knob
-decider against `make_sample_and_select`, the bootstrap, the OOD chunks, and every experiment on
-tiny random-weight models (well-formed output)."""
+"""The experiments: the bootstrap and paired gains, the OOD chunks, and every experiment on tiny
+random-weight models (well-formed output). The rollout itself is tested in test_rollout.py."""
 
 import dataclasses
 import json
@@ -19,8 +18,7 @@ import configs
 import tapjax
 from eval import experiments as X
 from eval import report, stats
-from eval import rollout as R
-from tapjax import checkpoint, envs, policies, progress
+from tapjax import checkpoint, envs, policies, pretrained, progress
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -42,101 +40,25 @@ def test_rank_corr():
     assert np.isnan(stats.rank_corr([1, 2, 3], [1, 1, 1]))
 
 
-def test_ensemble_action_averages_the_overlapping_plans():
-    # q = 3 chunks of H = 4, execute 2: at step j chunk i planned index 2 i + j (valid while < 4).
-    buf = jnp.stack([jnp.full((1, 4, 2), v) + jnp.arange(4.0)[None, :, None] for v in (0.0, 10.0, 20.0)])
-    filled = jnp.array([True, True, True])
-    a0 = R.ensemble_action(buf, filled, 0, 2, ())  # chunk 0 idx 0 (0), chunk 1 idx 2 (12); chunk 2 idx 4 is out
-    np.testing.assert_allclose(a0, [[6.0, 6.0]])
-    a1 = R.ensemble_action(buf, jnp.array([True, False, False]), 1, 2, ())
-    np.testing.assert_allclose(a1, [[1.0, 1.0]])
-
-
-@pytest.fixture(scope="module")
-def short_env():
-    return envs.make("tabletop-chain", max_steps=4)
-
-
-def test_rollout_matches_a_plain_python_loop(short_env):
-    """4 environments, 3 decisions of 2 steps with fixed actions: the jitted rollout == env.step in a loop."""
-    env = short_env
-    b, d, e = 4, 3, 2
-    acts = jax.random.uniform(jax.random.key(3), (b, d, 10, 7), minval=-1, maxval=1)
-
-    def decide(params, obs, tokens, key, knobs):
-        return jax.lax.dynamic_index_in_dim(knobs["actions"], knobs["decision"], 1, keepdims=False), {}
-
-    run = R.make_rollout(env, decide, R.RolloutConfig(execute=e, num_decisions=d))
-    keys = jax.random.split(jax.random.key(0), b)
-    last, rec = run(None, keys, jnp.arange(b), jax.random.key(1), {"actions": acts})
-    reset, step = jax.jit(env.reset), jax.jit(env.step)
-    for i in range(b):
-        s = reset(keys[i], i)
-        steps = 0
-        for j in range(d):
-            for t in range(e):
-                if not bool(s.done):
-                    s = step(s, acts[i, j, t])
-                    steps += 1
-        np.testing.assert_allclose(last.data.qpos[i], s.data.qpos, atol=1e-5)
-        assert int(rec.completed[i]) == int(s.metrics["completed"])
-        assert int(rec.steps_at[i].sum()) == steps
+def test_paired_gain_hand_case():
+    """(1, 0, 2, 1) over (0, 0, 1, 1): differences (1, 0, 1, 0), mean +0.5; every resampled mean of
+    0 / 1 differences lies in [0, 1]. (0, 1) over (1, 0): one better, one worse, gain 0."""
+    g = stats.paired_gain(np.array([0, 0, 1, 1]), np.array([1, 0, 2, 1]))
+    assert g["gain"] == 0.5 and g["improved"] == 0.5 and g["worsened"] == 0.0 and g["episodes"] == 4
+    assert 0.0 <= g["gain_ci"][0] <= 0.5 <= g["gain_ci"][1] <= 1.0
+    h = stats.paired_gain(np.array([1, 0]), np.array([0, 1]))
+    assert h["gain"] == 0.0 and h["improved"] == h["worsened"] == 0.5
+    with pytest.raises(ValueError, match="same episodes"):
+        stats.paired_gain(np.zeros(3), np.zeros(4))
 
 
 def _tiny_policy(kind="flow"):
-    c = configs.training(f"policy-{kind}", "tiny").model
-    return policies.init_model(c, 0)
+    return policies.init_model(configs.get("tiny").policy[kind], 0)
 
 
 def _tiny_tap():
-    c = configs.training("verifier", "tiny").model
-    return tapjax.TapModels(verifier=tapjax.verifier.init_model(c, 1), vae=tapjax.vae.init_model(configs.get("tiny").vae, 2))
-
-
-def test_arm_decider_equals_make_sample_and_select():
-    pol, tap = _tiny_policy(), _tiny_tap()
-    b = 3
-    obs = jax.random.normal(jax.random.key(0), (b, pol.config.obs_dim))
-    tok = jnp.ones((b, 16), jnp.int32)
-    key = jax.random.key(5)
-    sampler = tapjax.SamplerConfig(num_policy=4, num_samples=6, threshold=0.0, gripper_dims=(-1,))
-    ref = tapjax.make_sample_and_select(sampler, policies.policy_fn(pol.config))(tap, obs, tok, key, None, pol)
-    dec = R.arm_decider(pol.config, 4, 6)
-    act, aux = jax.jit(dec)((pol, tap), obs, tok, key, jax.tree.map(jnp.asarray, R.knobs_for(b, 0.0, 10)))
-    np.testing.assert_allclose(act, ref.action, atol=1e-5)
-    # Knob n = 1 leaves only the first policy chunk: the base policy's own draw, gripper binarised.
-    act1, aux1 = jax.jit(dec)((pol, tap), obs, tok, key, jax.tree.map(jnp.asarray, R.knobs_for(b, R.NEVER, 1)))
-    np.testing.assert_allclose(act1, tapjax.selection.binarize(ref.candidates[:, 0], (-1,)), atol=1e-5)
-    assert np.all(np.asarray(aux1["num_kept"]) == 0)  # none passes NEVER: the best valid one is returned
-    np.testing.assert_allclose(aux1["selected_score"], ref.scores[:, 0], atol=1e-5)
-    # sign -1 with no threshold passed: the lowest-scoring candidate.
-    actl, _ = jax.jit(dec)((pol, tap), obs, tok, key, jax.tree.map(jnp.asarray, R.knobs_for(b, R.NEVER, 10, sign=-1.0)))
-    low = ref.candidates[jnp.arange(b), jnp.argmin(ref.scores, 1)]
-    np.testing.assert_allclose(actl, tapjax.selection.binarize(low, (-1,)), atol=1e-5)
-
-
-@pytest.mark.timeout(1500)  # two child processes, each compiling the rollout
-def test_one_and_eight_devices_give_the_same_rollout():
-    code = """
-        import json, jax, jax.numpy as jnp, numpy as np, configs
-        from eval import rollout as R
-        from tapjax import envs, policies
-        env = envs.make("tabletop-chain", max_steps=3)
-        pol = policies.init_model(configs.training("policy-flow", "tiny").model, 0)
-        run = R.make_rollout(env, R.policy_decider(pol.config), R.RolloutConfig(execute=2, num_decisions=2))
-        rec = R.run_batched(run, pol, np.arange(8), np.zeros(8, int), None, batch=8)
-        print("RESULT", json.dumps([len(jax.devices()), rec.steps_at.tolist(), rec.completed.tolist()]))
-    """
-    out = {}
-    for n in (1, 8):
-        env = dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
-        r = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env=env, capture_output=True, text=True,
-                           timeout=900, cwd=ROOT)
-        assert r.returncode == 0, r.stderr[-3000:]
-        ndev, steps, comp = json.loads(r.stdout.split("RESULT", 1)[1])
-        assert ndev == n
-        out[n] = (steps, comp)
-    assert out[1] == out[8]
+    t = configs.get("tiny")
+    return tapjax.TapModels(verifier=tapjax.verifier.init_model(t.verifier, 1), vae=tapjax.vae.init_model(t.vae, 2))
 
 
 # ---- the experiments on tiny random-weight models ----
@@ -152,10 +74,10 @@ def tiny_models(tmp_path_factory):
     meta = lambda m: {"model_config": checkpoint.config_to_dict(m.config), "extra": {}}  # noqa: E731
     for kind in ("flow", "token"):
         m = _tiny_policy(kind)
-        checkpoint.export_model(root / f"policy-{kind}", m, meta(m))
+        pretrained.export(root / f"policy-{kind}.npz", m, meta(m))
     tap = _tiny_tap()
-    checkpoint.export_model(root / "vae", tap.vae, meta(tap.vae))
-    checkpoint.export_model(root / "verifier", tap.verifier, meta(tap.verifier))
+    pretrained.export(root / "vae.npz", tap.vae, meta(tap.vae))
+    pretrained.export(root / "verifier.npz", tap.verifier, meta(tap.verifier))
     rng = np.random.default_rng(0)
     eps = [Episode(states=rng.normal(size=(40, env.obs_dim)).astype(np.float32),
                    actions=np.tanh(rng.normal(size=(40, 7))).astype(np.float32),
@@ -166,7 +88,7 @@ def tiny_models(tmp_path_factory):
 
 @pytest.mark.timeout(1800)  # a handful of rollout compilations on two CPU cores
 def test_every_experiment_writes_well_formed_output(tiny_models, tmp_path):
-    cfg = X.ExperimentConfig("tiny", models=tiny_models, out=tmp_path, policies=("flow",), max_steps=3, chains=4, ablation_chains=2,
+    cfg = X.ExperimentConfig("tiny", models=tiny_models, out=tmp_path, max_steps=3, chains=4, ablation_chains=2,
                              tune_chains=2, soak_chains=4, batch=4, mmd_states=2, mmd_samples=8, diagnosis_states=2,
                              latents=(8,), latent_steps=4, retries=2, sample_counts=(4, 10, 12), step_count_k=2)
     out = X.run(cfg)
@@ -175,11 +97,16 @@ def test_every_experiment_writes_well_formed_output(tiny_models, tmp_path):
         for ext in ("json", "md", "png"):
             assert (tmp_path / f"{name}.{ext}").stat().st_size > 0
     mt = json.loads((tmp_path / "main_table.json").read_text())
-    assert set(mt["arms"]) == {"flow", "flow+tapsampling"}
-    for arm in ("flow", "flow+tapsampling"):
-        a = mt["arms"][arm]
-        assert set(a) >= {"avg_len", "avg_len_ci", "success_at", "episodes"} and a["episodes"] == 4
-        assert a["avg_len_ci"][0] <= a["avg_len"] <= a["avg_len_ci"][1] and len(a["success_at"]) == 5
+    # Both policies x seen / held-out (headline protocol) + seen (second protocol).
+    assert set(mt["rows"]) == {f"{p}/{proto}/{i}" for p in ("flow", "token") for proto, i in
+                               (("hi3", "seen"), ("hi3", "held-out"), ("chunk", "seen"))}
+    for row in mt["rows"].values():
+        for arm in ("base", "tap_0.08", "tap_tuned"):
+            a = row[arm]
+            assert set(a) >= {"avg_len", "avg_len_ci", "success_at", "episodes"} and a["episodes"] == 4
+            assert a["avg_len_ci"][0] <= a["avg_len"] <= a["avg_len_ci"][1] and len(a["success_at"]) == 5
+        g = row["gain_tap_tuned"]
+        assert g["gain"] == pytest.approx(row["tap_tuned"]["avg_len"] - row["base"]["avg_len"])
     sa = json.loads((tmp_path / "sampling_ablation.json").read_text())["arms"]
     assert set(sa) == {"none", "gaussian", "posterior", "policy"} and all(v["latency_ms"] > 0 for v in sa.values())
     mmd = json.loads((tmp_path / "mmd.json").read_text())
@@ -205,13 +132,13 @@ def test_the_ood_chunks_are_the_progress_variants(tiny_models):
     rn_cfg = X.resolved(X.ExperimentConfig("tiny", models=tiny_models))
     env = envs.make("tabletop")
     models = X.load_models(rn_cfg.models, ("flow",), env)
-    obs, tok, samples, ood = X.ood_chunks(rn_cfg, models.tap.verifier.config)
+    obs, ins, samples, ood = X.ood_chunks(rn_cfg, models.tap.verifier.config)
     np.testing.assert_array_equal(ood.forward, samples.positive)
     np.testing.assert_array_equal(ood.backward, samples.negative)
     again = progress.ood_variants(samples, jax.random.key(rn_cfg.seed + 1), X._action_pool(rn_cfg, models.tap.verifier.config))
     for name in progress.OODChunks._fields:
         np.testing.assert_array_equal(getattr(ood, name), getattr(again, name))
-    assert obs.shape[0] == samples.positive.shape[0] == tok.shape[0]
+    assert obs.shape[0] == samples.positive.shape[0] == ins.shape[0]
 
 
 def test_bad_input_names_what_is_missing(tmp_path, tiny_models):

@@ -12,15 +12,15 @@ from tapjax import inference
 CFG = tapjax.SamplerConfig(num_policy=4, num_samples=6, threshold=0.0, gripper_dims=(-1,))
 
 
-def _policy(params, obs, tokens, key):
+def _policy(params, obs, instr, key):
     """A stochastic stand-in policy: (B, O) -> (B, H, A), mean from obs, noise from key."""
     mean = jnp.tanh(obs[:, :A] * params)[:, None, :]
     return jnp.clip(mean + 0.3 * jax.random.normal(key, (obs.shape[0], H, A)), -1, 1)
 
 
 def test_shapes_and_the_candidate_pool(models, batch):
-    obs, tokens, chunks = batch
-    out = tapjax.sample_and_select(models, obs, tokens, jax.random.key(0), CFG, policy_chunks=chunks)
+    obs, instr, chunks = batch
+    out = tapjax.sample_and_select(models, obs, instr, jax.random.key(0), CFG, policy_chunks=chunks)
     assert out.action.shape == (3, H, A)
     assert out.candidates.shape == (3, 10, H, A) and out.scores.shape == out.kept.shape == (3, 10)
     assert out.valid.shape == (3,) and bool(out.valid.all())
@@ -31,27 +31,27 @@ def test_shapes_and_the_candidate_pool(models, batch):
 
 
 def test_jit_and_no_jit_agree(models, batch):
-    obs, tokens, chunks = batch
+    obs, instr, chunks = batch
     key = jax.random.key(1)
-    jitted = tapjax.sample_and_select(models, obs, tokens, key, CFG, policy_chunks=chunks)
+    jitted = tapjax.sample_and_select(models, obs, instr, key, CFG, policy_chunks=chunks)
     with jax.disable_jit():
-        eager = tapjax.sample_and_select(models, obs, tokens, key, CFG, policy_chunks=chunks)
+        eager = tapjax.sample_and_select(models, obs, instr, key, CFG, policy_chunks=chunks)
     for a, b in zip(jitted, eager):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
 def test_second_call_with_same_shapes_does_not_retrace(models, batch):
-    obs, tokens, chunks = batch
+    obs, instr, chunks = batch
     cfg = dataclasses.replace(CFG, num_samples=5)  # a config no other test compiles
     before = inference._jitted._cache_size()
-    tapjax.sample_and_select(models, obs, tokens, jax.random.key(2), cfg, policy_chunks=chunks)
-    tapjax.sample_and_select(models, obs + 1.0, tokens, jax.random.key(3), cfg, policy_chunks=chunks * 0.5)
+    tapjax.sample_and_select(models, obs, instr, jax.random.key(2), cfg, policy_chunks=chunks)
+    tapjax.sample_and_select(models, obs + 1.0, instr, jax.random.key(3), cfg, policy_chunks=chunks * 0.5)
     assert inference._jitted._cache_size() == before + 1
 
 
 def test_deterministic_per_key(models, batch):
-    obs, tokens, chunks = batch
-    run = lambda k: tapjax.sample_and_select(models, obs, tokens, jax.random.key(k), CFG, policy_chunks=chunks)  # noqa: E731
+    obs, instr, chunks = batch
+    run = lambda k: tapjax.sample_and_select(models, obs, instr, jax.random.key(k), CFG, policy_chunks=chunks)  # noqa: E731
     a, b, c = run(4), run(4), run(5)
     np.testing.assert_array_equal(a.candidates, b.candidates)
     np.testing.assert_array_equal(a.action, b.action)
@@ -59,51 +59,51 @@ def test_deterministic_per_key(models, batch):
 
 
 def test_policy_callable_and_every_strategy(models, batch):
-    obs, tokens, _ = batch
+    obs, instr, _ = batch
     key = jax.random.key(6)
     for strategy in ("posterior", "gaussian", "policy"):
         cfg = dataclasses.replace(CFG, strategy=strategy)
-        out = tapjax.sample_and_select(models, obs, tokens, key, cfg, policy=_policy, policy_params=jnp.float32(2.0))
+        out = tapjax.sample_and_select(models, obs, instr, key, cfg, policy=_policy, policy_params=jnp.float32(2.0))
         k_policy = jax.random.split(key, 3)[0]
-        want = tapjax.sample_policy(_policy, jnp.float32(2.0), obs, tokens, k_policy, 4)
+        want = tapjax.sample_policy(_policy, jnp.float32(2.0), obs, instr, k_policy, 4)
         np.testing.assert_allclose(out.candidates[:, :4], want, rtol=1e-5, atol=1e-6)
         assert out.candidates.shape == (3, 10, H, A) and bool(jnp.all(jnp.isfinite(out.scores)))
-    none = tapjax.sample_and_select(models, obs, tokens, key, dataclasses.replace(CFG, num_samples=0),
+    none = tapjax.sample_and_select(models, obs, instr, key, dataclasses.replace(CFG, num_samples=0),
                                     policy=_policy, policy_params=jnp.float32(2.0))
     assert none.candidates.shape == (3, 4, H, A)
 
 
 def test_scoring_modes_give_the_same_scores(models, batch):
-    obs, tokens, chunks = batch
+    obs, instr, chunks = batch
     key = jax.random.key(7)
-    shared = tapjax.sample_and_select(models, obs, tokens, key, CFG, policy_chunks=chunks)
-    per = tapjax.sample_and_select(models, obs, tokens, key, dataclasses.replace(CFG, scoring="per_candidate"),
+    shared = tapjax.sample_and_select(models, obs, instr, key, CFG, policy_chunks=chunks)
+    per = tapjax.sample_and_select(models, obs, instr, key, dataclasses.replace(CFG, scoring="per_candidate"),
                                    policy_chunks=chunks)
     np.testing.assert_allclose(shared.scores, per.scores, rtol=1e-4, atol=1e-5)
 
 
 def test_selected_action_follows_select(models, batch):
-    obs, tokens, chunks = batch
-    out = tapjax.sample_and_select(models, obs, tokens, jax.random.key(8), CFG, policy_chunks=chunks)
+    obs, instr, chunks = batch
+    out = tapjax.sample_and_select(models, obs, instr, jax.random.key(8), CFG, policy_chunks=chunks)
     sel = tapjax.select(out.candidates, out.scores, CFG.threshold, gripper_dims=CFG.gripper_dims)
     np.testing.assert_allclose(out.action, sel.action, rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(out.kept, sel.kept)
 
 
 def test_factory_matches_the_function(models, batch):
-    obs, tokens, chunks = batch
+    obs, instr, chunks = batch
     fn = tapjax.make_sample_and_select(CFG)
-    a = fn(models, obs, tokens, jax.random.key(9), chunks)
-    b = tapjax.sample_and_select(models, obs, tokens, jax.random.key(9), CFG, policy_chunks=chunks)
+    a = fn(models, obs, instr, jax.random.key(9), chunks)
+    b = tapjax.sample_and_select(models, obs, instr, jax.random.key(9), CFG, policy_chunks=chunks)
     for x, y in zip(a, b):
         np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
 
 
 def test_bad_inputs_are_named(models, batch):
-    obs, tokens, chunks = batch
+    obs, instr, chunks = batch
     key = jax.random.key(0)
     call = lambda **kw: tapjax.sample_and_select(  # noqa: E731
-        kw.pop("models", models), kw.pop("obs", obs), kw.pop("tokens", tokens), kw.pop("key", key),
+        kw.pop("models", models), kw.pop("obs", obs), kw.pop("instr", instr), kw.pop("key", key),
         kw.pop("config", CFG), **{"policy_chunks": chunks, **kw})
     with pytest.raises(ValueError, match="policy_chunks: expected N = config.num_policy = 4 chunks per env, got 3"):
         call(policy_chunks=chunks[:, :3])
@@ -132,25 +132,25 @@ def test_bad_inputs_are_named(models, batch):
 
 
 def test_config_and_params_mismatch_are_named(models, batch):
-    obs, tokens, chunks = batch
+    obs, instr, chunks = batch
     key = jax.random.key(0)
     # Params of a latent-8 VAE under a config that says latent 16.
     wrong = models.vae.replace(config=dataclasses.replace(TINY_VAE, latent_dim=16))
     with pytest.raises(ValueError, match="models.vae: params do not match its config"):
-        tapjax.sample_and_select(tapjax.TapModels(models.verifier, wrong), obs, tokens, key, CFG, policy_chunks=chunks)
+        tapjax.sample_and_select(tapjax.TapModels(models.verifier, wrong), obs, instr, key, CFG, policy_chunks=chunks)
     other_h = tapjax.vae.init_model(dataclasses.replace(TINY_VAE, horizon=8), 0)
     with pytest.raises(ValueError, match=r"the VAE reads chunks of \(H, A\) = \(8, 7\)"):
-        tapjax.sample_and_select(tapjax.TapModels(models.verifier, other_h), obs, tokens, key, CFG, policy_chunks=chunks)
+        tapjax.sample_and_select(tapjax.TapModels(models.verifier, other_h), obs, instr, key, CFG, policy_chunks=chunks)
     with pytest.raises(ValueError, match="models.vae: the 'posterior' strategy needs"):
-        tapjax.sample_and_select(tapjax.TapModels(models.verifier), obs, tokens, key, CFG, policy_chunks=chunks)
-    gauss = tapjax.sample_and_select(tapjax.TapModels(models.verifier), obs, tokens, key,
+        tapjax.sample_and_select(tapjax.TapModels(models.verifier), obs, instr, key, CFG, policy_chunks=chunks)
+    gauss = tapjax.sample_and_select(tapjax.TapModels(models.verifier), obs, instr, key,
                                      dataclasses.replace(CFG, strategy="gaussian"), policy_chunks=chunks)
     assert gauss.candidates.shape == (3, 10, H, A)  # no VAE needed for the Gaussian baseline
 
 
 def test_nan_policy_chunk_is_never_selected(models, batch):
-    obs, tokens, chunks = batch
+    obs, instr, chunks = batch
     bad = chunks.at[:, 0].set(jnp.nan)
     cfg = dataclasses.replace(CFG, strategy="gaussian", num_samples=0)
-    out = tapjax.sample_and_select(models, obs, tokens, jax.random.key(0), cfg, policy_chunks=bad)
+    out = tapjax.sample_and_select(models, obs, instr, jax.random.key(0), cfg, policy_chunks=bad)
     assert not bool(out.kept[:, 0].any()) and bool(jnp.all(jnp.isfinite(out.action)))

@@ -11,8 +11,8 @@ import tapjax
 from tapjax import policies
 from tapjax.config import PolicyConfig, StateBackboneConfig
 
-BB = StateBackboneConfig(obs_token_sizes=(4, 3, 3), vocab_size=20, max_instruction_len=6, width=32, mlp_dim=64,
-                         num_heads=2, num_layers=1)
+BB = StateBackboneConfig(width=32, mlp_dim=64, num_heads=2, num_layers=1)  # the suite's 63-D observation
+O = BB.obs_dim
 
 
 def _cfg(kind, **kw):
@@ -22,28 +22,28 @@ def _cfg(kind, **kw):
 
 @pytest.fixture(scope="module")
 def inputs():
-    obs = jax.random.normal(jax.random.key(0), (3, 10))
-    tokens = jnp.array([[1, 2, 3, 0, 0, 0], [4, 5, 0, 0, 0, 0], [6, 7, 8, 9, 10, 11]], jnp.int32)
-    return obs, tokens
+    obs = jax.random.normal(jax.random.key(0), (3, O))
+    instr = jnp.asarray(tapjax.language.embed(["lift the red block", "open the drawer", "turn off the light"]))
+    return obs, instr
 
 
 @pytest.mark.parametrize("kind", ["flow", "token"])
 def test_samples_have_the_chunk_shape_stay_in_range_and_differ(kind, inputs):
-    obs, tokens = inputs
+    obs, instr = inputs
     m = policies.init_model(_cfg(kind), 1)
-    x = np.asarray(policies.sample(m, obs, tokens, jax.random.key(2), num_samples=5))
+    x = np.asarray(policies.sample(m, obs, instr, jax.random.key(2), num_samples=5))
     assert x.shape == (3, 5, 10, 7) and np.all(np.isfinite(x))
     assert x.min() >= -1.0 and x.max() <= 1.0
     assert np.std(x, axis=1).mean() > 1e-3  # different keys, different chunks
-    y = np.asarray(policies.sample(m, obs, tokens, jax.random.key(2), num_samples=5))
+    y = np.asarray(policies.sample(m, obs, instr, jax.random.key(2), num_samples=5))
     np.testing.assert_array_equal(x, y)  # same key, same chunks
 
 
 def test_greedy_token_policy_is_deterministic_across_keys(inputs):
-    obs, tokens = inputs
+    obs, instr = inputs
     m = policies.init_model(_cfg("token", temperature=0.0), 1)
-    a = policies.sample(m, obs, tokens, jax.random.key(0), 3)
-    b = policies.sample(m, obs, tokens, jax.random.key(1), 3)
+    a = policies.sample(m, obs, instr, jax.random.key(0), 3)
+    b = policies.sample(m, obs, instr, jax.random.key(1), 3)
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
@@ -57,24 +57,24 @@ def test_bins_round_trip_within_half_a_bin():
 
 @pytest.mark.parametrize("kind", ["flow", "token"])
 def test_policy_fn_drives_sample_and_select(kind, inputs, models):
-    obs, tokens = inputs
+    obs, instr = inputs
     m = policies.init_model(_cfg(kind), 3)
     sampler = tapjax.SamplerConfig(num_policy=3, num_samples=5, gripper_dims=(-1,))
-    out = tapjax.sample_and_select(models, obs, tokens, jax.random.key(4), sampler, policy=policies.policy_fn(m.config),
+    out = tapjax.sample_and_select(models, obs, instr, jax.random.key(4), sampler, policy=policies.policy_fn(m.config),
                                    policy_params=m)
     assert out.candidates.shape == (3, 8, 10, 7) and out.action.shape == (3, 10, 7)
 
 
 def test_obs_normalisation_in_the_config_equals_normalised_input(inputs):
-    obs, tokens = inputs
-    mean, std = tuple(float(x) for x in np.linspace(-1, 1, 10)), tuple(float(x) for x in np.linspace(0.5, 2, 10))
+    obs, instr = inputs
+    mean, std = tuple(float(x) for x in np.linspace(-1, 1, O)), tuple(float(x) for x in np.linspace(0.5, 2, O))
     plain = tapjax.VerifierConfig(backbone=BB, head_width=32, head_mlp_dim=64, head_heads=2, head_layers=1,
                                   num_queries=2)
     normed = dataclasses.replace(plain, backbone=dataclasses.replace(BB, obs_mean=mean, obs_std=std))
     a, b = tapjax.verifier.init_model(plain, 0), tapjax.verifier.init_model(normed, 0)
     cand = jnp.zeros((3, 2, 10, 7))
-    x = tapjax.verifier.score(b, obs, tokens, cand)
-    y = tapjax.verifier.score(a, (obs - jnp.array(mean)) / jnp.array(std), tokens, cand)
+    x = tapjax.verifier.score(b, obs, instr, cand)
+    y = tapjax.verifier.score(a, (obs - jnp.array(mean)) / jnp.array(std), instr, cand)
     np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="obs_std"):
         dataclasses.replace(BB, obs_mean=mean)
@@ -88,8 +88,8 @@ def test_bad_policy_config_and_inputs_are_named(inputs):
     with pytest.raises(ValueError, match="action_high"):
         _cfg("token", action_low=1.0, action_high=1.0)
     m = policies.init_model(_cfg("flow"), 0)
-    obs, tokens = inputs
+    obs, instr = inputs
     with pytest.raises(ValueError, match="obs"):
-        policies.sample(m, obs[:, :9], tokens, jax.random.key(0))
+        policies.sample(m, obs[:, :9], instr, jax.random.key(0))
     with pytest.raises(ValueError, match="obs"):
-        policies.sample(m, obs.at[0, 0].set(jnp.nan), tokens, jax.random.key(0))
+        policies.sample(m, obs.at[0, 0].set(jnp.nan), instr, jax.random.key(0))

@@ -46,14 +46,14 @@ def test_gaussian_std_floor_for_identical_chunks():
 
 
 def test_sample_policy_draws_with_split_keys():
-    def policy(params, obs, tokens, key):  # (B, O) -> (B, 2, 1): obs-dependent mean + noise
+    def policy(params, obs, instr, key):  # (B, O) -> (B, 2, 1): obs-dependent mean + noise
         return params * obs[:, :2, None] + jax.random.normal(key, (obs.shape[0], 2, 1))
 
-    obs, tokens, key = jnp.arange(6.0).reshape(3, 2), jnp.zeros((3, 1), jnp.int32), jax.random.key(5)
-    out = tapjax.sample_policy(policy, 2.0, obs, tokens, key, 4)
+    obs, instr, key = jnp.arange(6.0).reshape(3, 2), jnp.zeros((3, 1), jnp.int32), jax.random.key(5)
+    out = tapjax.sample_policy(policy, 2.0, obs, instr, key, 4)
     assert out.shape == (3, 4, 2, 1)
     for i, k in enumerate(jax.random.split(key, 4)):
-        np.testing.assert_allclose(out[:, i], policy(2.0, obs, tokens, k), rtol=1e-6)
+        np.testing.assert_allclose(out[:, i], policy(2.0, obs, instr, k), rtol=1e-6)
     assert not np.allclose(out[:, 0], out[:, 1])
 
 

@@ -84,7 +84,8 @@ def test_the_tapsampling_server_answers_like_sample_and_select(models):
     srv = TapServer(models, sampler, max_bytes=64 * 1024)
     rng = np.random.default_rng(1)
     obs = rng.normal(size=(sum(OBS_SIZES),)).astype(np.float32)
-    tokens = np.array([1, 2, 3, 0, 0, 0], np.int32)
+    text = "open the drawer"
+    emb = tapjax.language.embed([text])[0]
     chunks = np.tanh(rng.normal(size=(4, H, A))).astype(np.float32)
     port = _free_port()
     with srv.serve("127.0.0.1", port) as server:
@@ -92,25 +93,25 @@ def test_the_tapsampling_server_answers_like_sample_and_select(models):
         with connect(f"ws://127.0.0.1:{port}", max_size=None) as ws:
             meta = wire.unpackb(ws.recv())
             assert meta["num_policy"] == 4 and meta["horizon"] == H
-            ws.send(wire.packb({"obs": obs, "tokens": tokens, "chunks": chunks}))
+            ws.send(wire.packb({"obs": obs, "instruction": text, "chunks": chunks}))
             reply = wire.unpackb(ws.recv())
             assert reply["action"].shape == (H, A) and reply["scores"].shape == (10,) and reply["server_ms"] > 0
             # Greedy: the reply's action is the best-scoring candidate, and the N policy chunks are
             # scored exactly as a direct call scores them.
-            direct = tapjax.verifier.score(models.verifier, jnp.asarray(obs[None]), jnp.asarray(tokens[None]),
+            direct = tapjax.verifier.score(models.verifier, jnp.asarray(obs[None]), jnp.asarray(emb[None]),
                                            jnp.asarray(chunks[None]))
             np.testing.assert_allclose(reply["scores"][:4], np.asarray(direct[0]), rtol=1e-5, atol=1e-6)
             ws.send(b"\xc1 junk")
             assert "malformed" in ws.recv()
-            ws.send(wire.packb({"obs": obs, "tokens": tokens, "chunks": chunks[:3]}))
+            ws.send(wire.packb({"obs": obs, "embedding": emb, "chunks": chunks[:3]}))
             assert "policy_chunks" in ws.recv()  # 3 chunks for N = 4: the sample_and_select check names it
             ws.send(wire.packb({"obs": obs, "chunks": chunks}))
-            assert "tokens" in ws.recv()
-            ws.send(wire.packb({"obs": obs, "tokens": tokens, "chunks": chunks}))  # still served after errors
+            assert "instruction" in ws.recv()
+            ws.send(wire.packb({"obs": obs, "embedding": emb, "chunks": chunks}))  # still served after errors
             assert wire.unpackb(ws.recv())["action"].shape == (H, A)
         with connect(f"ws://127.0.0.1:{port}", max_size=None) as ws:
             ws.recv()
-            ws.send(wire.packb({"obs": obs, "tokens": tokens, "chunks": np.zeros((4000, H, A), np.float32)}))
+            ws.send(wire.packb({"obs": obs, "embedding": emb, "chunks": np.zeros((4000, H, A), np.float32)}))
             with pytest.raises(Exception, match="1009|too big"):
                 ws.recv()
         server.shutdown()

@@ -25,8 +25,8 @@ import configs
 from tapjax import checkpoint
 from tapjax.data import Episode, write_lerobot
 from tapjax.data.chunks import check_episodes, chunk_arrays
-from train import policy, vae, verifier
-from train.loop import OptimConfig
+from tapjax.training import policy, vae, verifier
+from tapjax.training.loop import OptimConfig
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -34,7 +34,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 def synthetic_episodes(n=40, seed=0):
     """A point p heads for a goal g: a_t = clip((g - p_t) / 0.05, -1, 1) (3 dims; rotation dims 0),
     gripper closes halfway. The goal lies 0.5 m away, beyond the 0.3 m an episode covers, so every
-    step moves. State (42,): p, g, then zeros. 20 to 30 steps."""
+    step moves. State (63,): p, g, then zeros. 20 to 30 steps."""
     rng = np.random.default_rng(seed)
     out = []
     for i in range(n):
@@ -47,7 +47,7 @@ def synthetic_episodes(n=40, seed=0):
             a = np.zeros(7, np.float32)
             a[:3] = np.clip((g - p) / 0.05, -1, 1)
             a[6] = 1.0 if t < t_len // 2 else -1.0
-            s = np.zeros(42, np.float32)
+            s = np.zeros(63, np.float32)
             s[:3], s[3:6] = p, g
             states.append(s)
             actions.append(a)
@@ -132,8 +132,8 @@ def _run_child(code, env_extra=None):
 def test_one_and_eight_devices_give_the_same_losses(dataset, tmp_path):
     code = f"""
         import dataclasses, json, jax, configs
-        from train import verifier
-        from train.loop import OptimConfig
+        from tapjax.training import verifier
+        from tapjax.training.loop import OptimConfig
         o = OptimConfig(steps=100, batch_size=32, lr=2e-3, steps_per_call=50, eval_every=50, checkpoint_every=50,
                         ema_decay=None)
         c = dataclasses.replace(configs.training("verifier", "tiny"), data="{dataset}", out="{tmp_path}/" + str(len(jax.devices())), optim=o)
@@ -156,7 +156,7 @@ def test_a_kill_during_save_leaves_the_previous_checkpoint_loadable(tmp_path):
     code = f"""
         import jax, jax.numpy as jnp, optax, sys
         from tapjax import checkpoint, vae, VAEConfig
-        from tapjax.training import init_train_state
+        from tapjax.training.state import init_train_state
         cfg = VAEConfig(width=32, mlp_dim=32, num_heads=2, num_layers=3, latent_dim=4)
         m = vae.init_model(cfg, 0)
         st = init_train_state(m.params, optax.adam(1e-3))
@@ -219,7 +219,7 @@ def test_chunks_pad_with_hold_still():
     (e,) = synthetic_episodes(1)
     c = chunk_arrays([e], horizon=10)
     n = len(e.actions)
-    assert c["actions"].shape == (n, 10, 7) and c["obs"].shape == (n, 42)
+    assert c["actions"].shape == (n, 10, 7) and c["obs"].shape == (n, 63)
     np.testing.assert_array_equal(c["actions"][0], e.actions[:10])
     last = c["actions"][n - 1]
     np.testing.assert_array_equal(last[0], e.actions[-1])
@@ -232,15 +232,17 @@ def test_the_tiny_chain_runs_end_to_end(tmp_path):
     and the verifier; every stage leaves a loadable checkpoint and the report names them all."""
     from train import all as train_all
 
-    # The experiments that train.all runs afterwards are tested in test_eval.py; the export here.
+    from tapjax import pretrained
+
+    # The experiments on these models are tested in test_eval.py; the export here.
     r = train_all.run(train_all.AllConfig(preset="tiny", root=tmp_path, episodes_per_task=1, closed_loop=False,
-                                          experiments=(), export=tmp_path / "export"))
+                                          export=tmp_path / "export"))
     assert r["stages"]["collect"]["episodes"] >= 18
     for stage in ("policy-flow", "policy-token", "vae", "verifier"):
         model, _ = checkpoint.load_model(tmp_path / stage / "checkpoints")
         assert np.isfinite(r["stages"][stage]["train_loss"])
-        exported, meta = checkpoint.load_model(tmp_path / "export" / stage)
-        assert meta["extra"]["exported"]
+        exported, meta = pretrained.load_file(tmp_path / "export" / f"{stage}.npz")
+        assert exported.config == model.config
         for a, b in zip(jax.tree.leaves(model.params), jax.tree.leaves(exported.params)):
             np.testing.assert_array_equal(a, b)  # the EMA weights, when the run kept them
     md = (tmp_path / "training.md").read_text()

@@ -12,13 +12,17 @@ QWEN_VERIFIER = tapjax.VerifierConfig(backbone=TINY_QWEN, head_width=32, head_ml
                                       num_queries=2)
 
 
+TOKENS = jnp.array([[1, 2, 3, 0, 0, 0], [4, 5, 0, 0, 0, 0], [6, 7, 8, 9, 10, 11]], jnp.int32)  # Qwen: padded ids
+
+
 @pytest.mark.parametrize("cfg", [TINY_VERIFIER, QWEN_VERIFIER], ids=["state", "qwen"])
 def test_shared_and_per_candidate_scoring_agree(cfg, batch):
-    obs, tokens, chunks = batch
+    obs, instr, chunks = batch
+    instr = instr if cfg is TINY_VERIFIER else TOKENS
     model = verifier.init_model(cfg, 0)
     cands = jnp.concatenate([chunks, -chunks], axis=1)  # K = 8
-    shared = verifier.score(model, obs, tokens, cands, mode="shared")
-    per = verifier.score(model, obs, tokens, cands, mode="per_candidate")
+    shared = verifier.score(model, obs, instr, cands, mode="shared")
+    per = verifier.score(model, obs, instr, cands, mode="per_candidate")
     assert shared.shape == (3, 8)
     np.testing.assert_allclose(shared, per, rtol=1e-4, atol=1e-5)
     assert float(jnp.std(shared)) > 0  # scores depend on the candidate
@@ -26,22 +30,22 @@ def test_shared_and_per_candidate_scoring_agree(cfg, batch):
 
 def test_per_candidate_really_reruns_the_backbone(batch):
     """With K = 16 candidates, per_candidate must cost at least ~K backbone passes (no silent hoisting)."""
-    obs, tokens, chunks = batch
+    obs, instr, chunks = batch
     model = verifier.init_model(TINY_VERIFIER, 0)
     cands = jnp.tile(chunks, (1, 4, 1, 1))
-    flops = lambda f: jax.jit(f).lower(model, obs, tokens, cands).compile().cost_analysis()["flops"]  # noqa: E731
+    flops = lambda f: jax.jit(f).lower(model, obs, instr, cands).compile().cost_analysis()["flops"]  # noqa: E731
     shared = flops(lambda m, o, t, c: verifier.score(m, o, t, c, "shared"))
     per = flops(lambda m, o, t, c: verifier.score(m, o, t, c, "per_candidate"))
-    backbone = jax.jit(lambda m, o, t: m.module().features(o, t)).lower(model, obs, tokens).compile()
+    backbone = jax.jit(lambda m, o, t: m.module().features(o, t)).lower(model, obs, instr).compile()
     backbone_flops = backbone.cost_analysis()["flops"]
     assert per - shared >= 0.9 * 15 * backbone_flops
 
 
-def test_padding_tokens_do_not_change_scores(batch):
-    obs, tokens, chunks = batch
-    model = verifier.init_model(TINY_VERIFIER, 0)
+def test_padding_tokens_do_not_change_qwen_scores(batch):
+    obs, _, chunks = batch
+    model = verifier.init_model(QWEN_VERIFIER, 0)
     short = jnp.array([[1, 2, 3, 0], [4, 5, 0, 0], [6, 7, 8, 9]], jnp.int32)
-    obs2, tokens2 = obs[:2], tokens[:2]  # the third row has no padding to drop
+    obs2, tokens2 = obs[:2], TOKENS[:2]  # the third row has no padding to drop
     a = verifier.score(model, obs2, tokens2, chunks[:2])
     b = verifier.score(model, obs2, short[:2], chunks[:2])
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
@@ -57,29 +61,38 @@ def test_qwen_shaped_default_has_about_half_a_billion_parameters():
 
 
 def test_l1_loss_hand_checked(batch):
-    obs, tokens, chunks = batch
+    obs, instr, chunks = batch
     model = verifier.init_model(TINY_VERIFIER, 0)
-    pred = verifier.score(model, obs, tokens, chunks[:, :1])[:, 0]
+    pred = verifier.score(model, obs, instr, chunks[:, :1])[:, 0]
     target = pred + jnp.array([1.0, -2.0, 0.0])
-    loss, out = jax.jit(verifier.make_loss(model.graphdef))(model.params, verifier.ProgressBatch(obs, tokens, chunks[:, 0], target))
+    loss, out = jax.jit(verifier.make_loss(model.graphdef))(model.params, verifier.ProgressBatch(obs, instr, chunks[:, 0], target))
     np.testing.assert_allclose(out, pred, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(loss, 1.0, rtol=1e-5)  # (1 + 2 + 0) / 3
 
 
 def test_bad_verifier_inputs_are_named(batch):
-    obs, tokens, chunks = batch
+    obs, instr, chunks = batch
     model = verifier.init_model(TINY_VERIFIER, 0)
-    with pytest.raises(ValueError, match=r"obs: expected shape \(\?, 10\)"):
-        verifier.score(model, obs[:, :9], tokens, chunks)
-    with pytest.raises(ValueError, match="tokens: expected an integer dtype"):
-        verifier.score(model, obs, tokens.astype(jnp.float32), chunks)
+    with pytest.raises(ValueError, match=r"obs: expected shape \(\?, 63\)"):
+        verifier.score(model, obs[:, :9], instr, chunks)
+    with pytest.raises(ValueError, match=r"instruction: expected shape \(3, 384\)"):
+        verifier.score(model, obs, instr[:, :100], chunks)
+    with pytest.raises(ValueError, match="instruction: expected a floating dtype"):
+        verifier.score(model, obs, instr.astype(jnp.int32), chunks)
+    with pytest.raises(ValueError, match="instruction: contains 1 non-finite"):
+        verifier.score(model, obs, instr.at[2, 5].set(jnp.inf), chunks)
+    qwen = verifier.init_model(QWEN_VERIFIER, 0)
+    with pytest.raises(ValueError, match="instruction: expected an integer dtype"):
+        verifier.score(qwen, obs, TOKENS.astype(jnp.float32), chunks)
     with pytest.raises(ValueError, match="max_instruction_len"):
-        verifier.score(model, obs, jnp.zeros((3, 7), jnp.int32), chunks)
-    with pytest.raises(ValueError, match="tokens: ids"):
-        verifier.score(model, obs, tokens.at[0, 0].set(99), chunks)
+        verifier.score(qwen, obs, jnp.zeros((3, 7), jnp.int32), chunks)
+    with pytest.raises(ValueError, match="instruction: token ids"):
+        verifier.score(qwen, obs, TOKENS.at[0, 0].set(99), chunks)
+    with pytest.raises(ValueError, match="instruction: token ids"):  # not silently cast to int32 (2**32 + 5 -> 5)
+        verifier.score(qwen, obs, np.full((3, 6), 2**32 + 5, np.int64), chunks)
     with pytest.raises(ValueError, match="candidates: expected shape"):
-        verifier.score(model, obs, tokens, chunks[..., :6])
+        verifier.score(model, obs, instr, chunks[..., :6])
     with pytest.raises(ValueError, match="obs: contains 1 non-finite"):
-        verifier.score(model, obs.at[1, 2].set(jnp.nan), tokens, chunks)
+        verifier.score(model, obs.at[1, 2].set(jnp.nan), instr, chunks)
     with pytest.raises(ValueError, match="num_kv_heads"):
         tapjax.QwenBackboneConfig(num_kv_heads=3)

@@ -1,12 +1,15 @@
-"""The whole chain: collect demonstrations, train both base policies, the Action-VAE and the verifier.
+"""The whole training chain: collect demonstrations, train both base policies, the Action-VAE and
+the verifier, each into its own folder under the root, from one named preset.
 
-    python -m train.all tiny                    # CPU, minutes: runs/tiny/... then base vs + TapSampling
-    python -m train.all default --report results/training.md     # GPU: the reported numbers
+    python -m train.all tiny                                   # CPU, minutes: runs/tiny/...
+    python -m train.all default --report results/training.md  # GPU: the reported numbers
+    python -m train.all default --skip collect policy-token    # re-run some stages only
 
-Writes <root>/training.json and <root>/training.md (and --report, if given): per model the final
-train / validation losses, wall time and steps/s; per policy its closed-loop single-task success
-and five-task average length. Then the `--experiments` of `eval.experiments` (default: the main
-table, base policies vs + TapSampling) on the trained models, into <root>/results.
+Writes <root>/training.json and <root>/training.md (and --report, if given) after every stage: per
+model the final train / validation losses, wall time and steps/s; per policy its closed-loop
+single-task success and five-task average length (`--closed-loop`). `--export` also writes the
+inference-only models (`tapjax.pretrained` format) to <export>/. The closed-loop comparison of the
+base policies with TapSampling is `python -m eval.experiments` on the same root.
 """
 
 from __future__ import annotations
@@ -21,29 +24,26 @@ import tyro
 
 import configs
 from tapjax import checkpoint
-from train import collect, export, policy, vae, verifier
+from tapjax.envs import demonstrations
+from tapjax.training import policy, vae, verifier
 
-STAGES = ("collect", "policy-flow", "policy-token", "vae", "verifier")
+STAGES = ("collect",) + configs.STAGES
 
 
 @dataclasses.dataclass(frozen=True)
 class AllConfig:
-    preset: tyro.conf.Positional[str] = "tiny"  # "tiny" (CPU) or "default" (GPU)
+    preset: tyro.conf.Positional[str] = "tiny"  # a name of configs.NAMES
     root: pathlib.Path | None = None  # default runs/<preset>
     episodes_per_task: int | None = None  # demonstrations to collect (preset default when None)
+    dart: float | None = None  # DART noise of the collection (preset default when None)
     skip: tuple[str, ...] = ()  # stages to skip (e.g. collect, when the demos exist)
     report: pathlib.Path | None = None
     closed_loop: bool | None = None  # single-task + chain success of each policy after training (default: not on tiny)
-    experiments: tuple[str, ...] = ("main_table",)  # eval.experiments run on the trained models (() for none)
-    export: pathlib.Path | None = None  # also write inference-only checkpoints (weights + configs) to <export>/<stage>
-
-
-COLLECT_EPISODES = {"tiny": 3, "default": 64}
+    export: pathlib.Path | None = None  # also write inference-only models to <export>/<stage>.npz
 
 
 def run(cfg: AllConfig) -> dict:
-    if cfg.preset not in configs.TRAINING_PRESETS:
-        raise ValueError(f"preset: unknown name {cfg.preset!r}; known: {list(configs.TRAINING_PRESETS)}")
+    preset = configs.get(cfg.preset)
     bad = sorted(set(cfg.skip) - set(STAGES))
     if bad:
         raise ValueError(f"skip: unknown stage(s) {bad}; stages are {list(STAGES)}")
@@ -51,42 +51,49 @@ def run(cfg: AllConfig) -> dict:
     data = root / "demos"
     result = {"preset": cfg.preset, "device": jax.devices()[0].device_kind, "platform": jax.devices()[0].platform,
               "jax": jax.__version__, "stages": {}}
+    if (root / "training.json").exists():  # stages of an earlier (partial) run of this root are kept
+        result["stages"] = json.loads((root / "training.json").read_text()).get("stages", {})
+
+    def write():
+        (root / "training.json").write_text(json.dumps(result, indent=2, default=str))
+        md = report(result)
+        (root / "training.md").write_text(md)
+        if cfg.report:
+            cfg.report.parent.mkdir(parents=True, exist_ok=True)
+            cfg.report.write_text(md)
+            cfg.report.with_suffix(".json").write_text(json.dumps(result, indent=2, default=str))
+        return md
+
+    root.mkdir(parents=True, exist_ok=True)
     if "collect" not in cfg.skip:
         t0 = time.perf_counter()
-        n = cfg.episodes_per_task or COLLECT_EPISODES[cfg.preset]
-        cc = collect.CollectConfig(out=data, episodes_per_task=n, batch=min(21 * n, 4096 if cfg.preset != "tiny" else 64))
-        rates, count = collect.main(cc)
-        result["stages"]["collect"] = {"episodes": count, "expert_success": rates, "wall_s": time.perf_counter() - t0}
+        cc = dataclasses.replace(preset.collect, out=data)
+        if cfg.episodes_per_task is not None:
+            cc = dataclasses.replace(cc, episodes_per_task=cfg.episodes_per_task,
+                                     batch=min(21 * cfg.episodes_per_task, max(cc.batch, 64)))
+        if cfg.dart is not None:
+            cc = dataclasses.replace(cc, dart=cfg.dart)
+        rates, count = demonstrations.write(cc)
+        result["stages"]["collect"] = {"episodes": count, "expert_success": rates, "wall_s": time.perf_counter() - t0,
+                                       "dart": cc.dart, "episodes_per_task": cc.episodes_per_task}
+        write()
     trainers = {"policy-flow": policy.train, "policy-token": policy.train, "vae": vae.train, "verifier": verifier.train}
     for stage, fn in trainers.items():
         if stage in cfg.skip:
             continue
-        c = configs.training(stage, cfg.preset)
-        c = dataclasses.replace(c, data=data, out=root / stage)
+        c = dataclasses.replace(configs.training(stage, cfg.preset), data=str(data), out=root / stage)
         closed = cfg.closed_loop if cfg.closed_loop is not None else cfg.preset != "tiny"
         if not closed and stage.startswith("policy"):
             c = dataclasses.replace(c, eval_episodes_per_task=0, eval_chains=0)
         result["stages"][stage] = fn(c)
-    if cfg.export:
-        for stage in trainers:
-            src = root / stage / "checkpoints"
-            if checkpoint.latest_step(src) is not None:
-                export.export(src, cfg.export / stage)
-    (root / "training.json").write_text(json.dumps(result, indent=2, default=str))
-    md = report(result)
-    (root / "training.md").write_text(md)
-    if cfg.report:
-        cfg.report.parent.mkdir(parents=True, exist_ok=True)
-        cfg.report.write_text(md)
-        cfg.report.with_suffix(".json").write_text(json.dumps(result, indent=2, default=str))
-    print(md)
-    if cfg.experiments:
-        from eval import experiments
+        write()
+        if cfg.export and checkpoint.latest_step(root / stage / "checkpoints") is not None:
+            from tapjax import pretrained
 
-        out = experiments.run(experiments.ExperimentConfig(cfg.preset, models=root, out=root / "results",
-                                                           only=cfg.experiments))
-        result["experiments"] = {k: str(root / "results" / f"{k}.json") for k in out}
-        print(f"Experiment results, tables and plots: {root / 'results'}")
+            model, meta = checkpoint.load_model(root / stage / "checkpoints")
+            pretrained.export(cfg.export / f"{stage}.npz", model, meta)
+    md = write()
+    print(md)
     return result
 
 
@@ -96,8 +103,8 @@ def report(r: dict) -> str:
     if "collect" in st:
         c = st["collect"]
         mean = sum(c["expert_success"].values()) / len(c["expert_success"])
-        lines += [f"Demonstrations: {c['episodes']} successful expert episodes (expert success {mean:.1%}), "
-                  f"collected in {c['wall_s']:.0f} s.", ""]
+        lines += [f"Demonstrations: {c['episodes']} successful expert episodes (expert success {mean:.1%}, "
+                  f"DART noise {c.get('dart', 0.0)}), collected in {c['wall_s']:.0f} s.", ""]
     lines += ["| model | steps | train loss | held-out | wall s | steps/s |", "|---|---|---|---|---|---|"]
     for name in STAGES[1:]:
         if name not in st:
@@ -110,15 +117,17 @@ def report(r: dict) -> str:
         cl = st.get(name, {}).get("closed_loop")
         if not cl:
             continue
-        lines += ["", f"## {name}: closed loop (held-out instructions)", ""]
-        if "single_task" in cl:
-            t = cl["single_task"]
-            lines += [f"Single-task success, {t['episodes_per_task']} episodes per task: mean {t['mean']:.1%}", "",
-                      "| task | success |", "|---|---|"] + [f"| {k} | {v:.1%} |" for k, v in t["per_task"].items()]
-        if "chains" in cl:
-            ch = cl["chains"]
-            lines += ["", f"Five-task chains ({ch['chains']}): average length {ch['avg_len']:.2f}; success at 1..5: "
-                      + ", ".join(f"{x:.1%}" for x in ch["success_at"])]
+        lines += ["", f"## {name}: closed loop (protocol {cl.get('protocol', 'hi3')})", ""]
+        seen, held = cl.get("single_task_seen"), cl.get("single_task_held_out")
+        if seen and held:
+            lines += [f"Single-task success, {seen['episodes_per_task']} episodes per task: seen instructions "
+                      f"{seen['mean']:.1%}, held-out {held['mean']:.1%} (held-out / seen {cl['held_out_over_seen']:.2f})",
+                      "", "| task | seen | held-out |", "|---|---|---|"]
+            lines += [f"| {k} | {v:.1%} | {held['per_task'][k]:.1%} |" for k, v in seen["per_task"].items()]
+        if "chains_seen" in cl:
+            ch = cl["chains_seen"]
+            lines += ["", f"Five-task chains ({ch['chains']}, seen instructions): average length {ch['avg_len']:.2f}; "
+                      f"success at 1..5: " + ", ".join(f"{x:.1%}" for x in ch["success_at"])]
     return "\n".join(lines) + "\n"
 
 

@@ -1,9 +1,9 @@
-"""Inference-only copies of trained checkpoints (weights + configs, no optimizer state).
+"""Inference-only copies of trained checkpoints: one `.npz` per model (weights + config + meta).
 
     python -m train.export runs/default/vae/checkpoints runs/default/verifier/checkpoints --out runs/export
 
-Each source checkpoint directory becomes <out>/<name>, with name the directory above `checkpoints`
-(here `vae` and `verifier`); `tapjax.checkpoint.load_model` reads either kind.
+Each source checkpoint directory becomes <out>/<name>.npz, with name the directory above
+`checkpoints` (here `vae` and `verifier`); `tapjax.pretrained.load_file` reads it.
 """
 
 from __future__ import annotations
@@ -13,13 +13,7 @@ import pathlib
 
 import tyro
 
-from tapjax import checkpoint
-
-
-def export(src: pathlib.Path, dst: pathlib.Path) -> pathlib.Path:
-    model, meta = checkpoint.load_model(src)
-    checkpoint.export_model(dst, model, meta)
-    return dst
+from tapjax import checkpoint, pretrained
 
 
 def name_of(src: pathlib.Path) -> str:
@@ -34,10 +28,18 @@ class ExportConfig:
 
 
 def main(cfg: ExportConfig) -> list[pathlib.Path]:
+    if not cfg.sources:
+        raise SystemExit("export: no source checkpoint directories given; nothing to export")
     names = [name_of(s) for s in cfg.sources]
     if len(set(names)) != len(names):
-        raise ValueError(f"sources: two sources share a name {names}; export them to different --out folders")
-    return [export(s, cfg.out / n) for s, n in zip(cfg.sources, names)]
+        raise SystemExit(f"export: two sources share a name {names}; export them to different --out folders")
+    out = []
+    for src, name in zip(cfg.sources, names):
+        if checkpoint.latest_step(src) is None:
+            raise SystemExit(f"export: {src} holds no complete checkpoint; train it first (`python -m train.all`)")
+        model, meta = checkpoint.load_model(src)
+        out.append(pretrained.export(cfg.out / f"{name}.npz", model, meta))
+    return out
 
 
 if __name__ == "__main__":

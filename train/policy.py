@@ -1,117 +1,14 @@
-"""Trains a stochastic base policy (flow matching or autoregressive tokens) on the demonstrations,
-then measures it in closed loop on the suite.
+"""Trains the policy from a named preset (`configs`), every field overridable on the command line.
 
     python -m train.policy tiny-flow --data runs/tiny/demos --out runs/tiny/flow
-    python -m train.policy default-token --data runs/demos --out runs/token --max-episodes-per-task 50
 
-The policy sees the state observation (normalised by the training data's statistics, stored in its
-config) and the instruction, and predicts the chunk of H actions that starts there. After training:
-single-task success over `eval_episodes_per_task` episodes of every task and the average length on
-`eval_chains` five-task chains, with the held-out instruction paraphrases; `execute` actions of
-each chunk are run before the next decision.
+The library side is `tapjax.training.policy` (its TrainConfig and `train`).
 """
 
-from __future__ import annotations
+import tyro
 
-import dataclasses
-import pathlib
-
-import jax
-import jax.numpy as jnp
-import numpy as np
-
-import tapjax.envs as envs
-from tapjax import checkpoint, policies
-from tapjax.config import PolicyConfig
-from tapjax.data.chunks import action_stats, chunk_arrays, obs_stats, split_episodes
-from tapjax.policies import PolicyBatch
-from tapjax.data.readers import KeyMap
-from train import common
-from train.loop import FitSpec, OptimConfig, fit, uniform_batch
-
-
-@dataclasses.dataclass(frozen=True)
-class PolicyTrainConfig:
-    data: str = "runs/demos"  # a dataset: "lerobot:PATH", "hdf5:PATH", "calvin:PATH" or a path
-    keys: KeyMap = KeyMap()  # column / dataset names of actions and state, for datasets from elsewhere
-    out: pathlib.Path = pathlib.Path("runs/policy")
-    model: PolicyConfig = PolicyConfig()
-    optim: OptimConfig = OptimConfig(steps=20_000, batch_size=256, lr=3e-4, schedule="cosine", warmup_steps=500,
-                                     weight_decay=0.01, grad_clip=1.0, ema_decay=0.999)
-    max_episodes_per_task: int | None = None  # fewer demonstrations: a weaker policy
-    normalize_obs: bool = True
-    val_fraction: float = 0.1
-    split_seed: int = 0
-    max_val_samples: int = 4096
-    eval_episodes_per_task: int = 0
-    eval_chains: int = 0
-    execute: int = 5
-    resume: bool = False
-    stop_at: int | None = None  # end early at this step (a checkpoint is written); --resume continues
-
-
-def _evaluator(graphdef, val: PolicyBatch):
-    loss = jax.jit(policies.make_loss(graphdef))
-    keys = jax.random.split(jax.random.key(7), 4)
-
-    def evaluate(params) -> dict:
-        return {"val_loss": float(np.mean([float(loss(params, val, k)[0]) for k in keys]))}
-
-    return evaluate
-
-
-def closed_loop(model, episodes_per_task: int, chains: int, execute: int) -> dict:
-    from eval import rollout
-
-    out = {}
-    decide = rollout.policy_decider(model.config)
-    if episodes_per_task:
-        env = envs.make("tabletop", instructions="eval")
-        rates = rollout.single_task_success(env, decide, model, episodes_per_task, execute)
-        out["single_task"] = {"per_task": rates, "mean": float(np.mean(list(rates.values()))),
-                              "episodes_per_task": episodes_per_task}
-    if chains:
-        env = envs.make("tabletop-chain", instructions="eval")
-        out["chains"] = rollout.chain_summary(rollout.chain_lengths(env, decide, model, chains, execute))
-    return out
-
-
-def train(cfg: PolicyTrainConfig) -> dict:
-    c = cfg.model
-    episodes = common.load_episodes(cfg.data, c.horizon, cfg.max_episodes_per_task, keys=cfg.keys)
-    if episodes[0].actions.shape[1] != c.action_dim or episodes[0].states.shape[1] != c.obs_dim:
-        raise ValueError(f"model: reads obs {c.obs_dim} / actions {c.action_dim} dims, the data has "
-                         f"{episodes[0].states.shape[1]} / {episodes[0].actions.shape[1]}")
-    train_eps, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.split_seed)
-    if cfg.normalize_obs:
-        mean, std = obs_stats(train_eps)
-        c = dataclasses.replace(c, backbone=dataclasses.replace(c.backbone, obs_mean=mean, obs_std=std))
-    fields = ("obs", "tokens", "actions")
-    tr = {k: v for k, v in chunk_arrays(train_eps, c.horizon, max_tokens=c.backbone.max_instruction_len).items()
-          if k in fields}
-    va = chunk_arrays(val_eps or train_eps, c.horizon, max_tokens=c.backbone.max_instruction_len)
-    pick = np.random.default_rng(0).permutation(len(va["obs"]))[: cfg.max_val_samples]
-    val = PolicyBatch(*(jnp.asarray(va[k][pick]) for k in fields))
-    model = policies.init_model(c, jax.random.key(cfg.optim.seed))
-    meta = {"model_config": checkpoint.config_to_dict(c), "train_config": common.run_dict(cfg),
-            "extra": {"action_stats": action_stats(train_eps), "episodes": len(episodes)}}
-    loss = policies.make_loss(model.graphdef)
-    batch = lambda data, key, n: PolicyBatch(**uniform_batch(data, key, n))  # noqa: E731
-    spec = FitSpec(f"policy-{c.kind}", model, loss, tr, batch, _evaluator(model.graphdef, val), meta)
-    hist = fit(spec, cfg.optim, cfg.out, resume=cfg.resume, stop_at=cfg.stop_at)
-    summary = {"model": f"policy-{c.kind}", "train_loss": hist["train_loss"][-1][1], **hist["final"],
-               "wall_s": hist["wall_s"], "steps_per_s": hist["steps_per_s"], "train_episodes": len(train_eps),
-               "val_episodes": len(val_eps)}
-    if cfg.eval_episodes_per_task or cfg.eval_chains:
-        trained, _ = checkpoint.load_model(pathlib.Path(cfg.out) / "checkpoints")
-        summary["closed_loop"] = closed_loop(trained, cfg.eval_episodes_per_task, cfg.eval_chains, cfg.execute)
-    common.write_summary(cfg.out, summary)
-    return summary
-
+from configs import training_presets
+from tapjax.training.policy import train
 
 if __name__ == "__main__":
-    import tyro
-
-    from configs import training_presets
-
     print(train(tyro.extras.overridable_config_cli(training_presets("policy"))))

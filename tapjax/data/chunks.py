@@ -2,8 +2,9 @@
 
     check_episodes(episodes, horizon)           # clear errors for empty / short / NaN / ragged data
     train, val = split_episodes(episodes, 0.1, seed=0)
-    chunks = chunk_arrays(train, horizon=10)     # per frame: obs (N, O), tokens (N, L), actions (N, H, A)
-    padded = episode_arrays(train)               # obs (E, T, O), actions (E, T, A), length (E,), tokens (E, L)
+    chunks = chunk_arrays(train, horizon=10)     # per frame: obs (N, O), actions (N, H, A), instruction_id (N,)
+    padded = episode_arrays(train)               # obs (E, T, O), actions (E, T, A), length (E,), instruction (E, D)
+    ids, vectors = instruction_vectors(train)    # per episode an index into the (U, D) unique instruction vectors
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from typing import Sequence
 import numpy as np
 
 from tapjax.data.episode import Episode
+from tapjax.language import DEFAULT_ENCODER, embed, normalize
 
 
 def check_episodes(episodes: Sequence[Episode], horizon: int, name: str = "data") -> None:
@@ -49,24 +51,25 @@ def split_episodes(episodes: Sequence[Episode], val_fraction: float, seed: int =
     return train, val
 
 
-def tokenize(instructions: Sequence[str], max_len: int) -> np.ndarray:
-    """Instructions -> (E, max_len) int32 ids with the suite's word vocabulary (unknown words -> <unk>)."""
-    from tapjax.envs import language
+def instruction_vectors(episodes: Sequence[Episode], encoder: str = DEFAULT_ENCODER) -> tuple[np.ndarray, np.ndarray]:
+    """Each episode's instruction as an index (E,) int32 into the sentence embeddings (U, D) of
+    the U distinct instructions (`tapjax.language.embed`: the shipped table, else the encoder)."""
+    keys = [normalize(e.instruction) for e in episodes]
+    unique = sorted(set(keys))
+    where = {k: i for i, k in enumerate(unique)}
+    return np.array([where[k] for k in keys], np.int32), embed(unique, encoder)
 
-    return np.stack([language.tokenize(t, max_len) for t in instructions]).astype(np.int32)
 
-
-def chunk_arrays(episodes: Sequence[Episode], horizon: int, gripper_dims: Sequence[int] = (-1,),
-                 max_tokens: int = 16) -> dict[str, np.ndarray]:
+def chunk_arrays(episodes: Sequence[Episode], horizon: int, gripper_dims: Sequence[int] = (-1,)) -> dict[str, np.ndarray]:
     """One sample per frame t: the state at t and the chunk a[t : t + H].
 
     Chunks that run past the episode's end are padded with "hold still": zero for the motion dims
     and the last gripper command for `gripper_dims` (the episode ends at success, so this is what a
-    policy should do there). `valid` (N, H) marks the real steps.
+    policy should do there). `valid` (N, H) marks the real steps; `episode` (N,) is each frame's
+    episode index (into `episodes`, e.g. for `instruction_vectors`).
     """
-    obs, tok, act, valid = [], [], [], []
-    tokens = tokenize([e.instruction for e in episodes], max_tokens)
-    for e, t in zip(episodes, tokens):
+    obs, ep, act, valid = [], [], [], []
+    for i, e in enumerate(episodes):
         a = np.asarray(e.actions, np.float32)
         n, a_dim = a.shape
         pad = np.zeros((horizon - 1, a_dim), np.float32)
@@ -77,14 +80,14 @@ def chunk_arrays(episodes: Sequence[Episode], horizon: int, gripper_dims: Sequen
         act.append(ap[idx])
         valid.append(idx < n)
         obs.append(np.asarray(e.states, np.float32))
-        tok.append(np.repeat(t[None], n, axis=0))
-    return {"obs": np.concatenate(obs), "tokens": np.concatenate(tok), "actions": np.concatenate(act),
+        ep.append(np.full((n,), i, np.int32))
+    return {"obs": np.concatenate(obs), "episode": np.concatenate(ep), "actions": np.concatenate(act),
             "valid": np.concatenate(valid)}
 
 
-def episode_arrays(episodes: Sequence[Episode], max_tokens: int = 16) -> dict[str, np.ndarray]:
+def episode_arrays(episodes: Sequence[Episode], encoder: str = DEFAULT_ENCODER) -> dict[str, np.ndarray]:
     """Episodes padded to the longest: obs (E, T, O), actions (E, T, A) (padding repeats the last
-    row), length (E,) int32, tokens (E, L)."""
+    row), length (E,) int32, instruction (E, D) sentence embeddings."""
     t_max = max(len(e.actions) for e in episodes)
 
     def pad(x):
@@ -93,7 +96,7 @@ def episode_arrays(episodes: Sequence[Episode], max_tokens: int = 16) -> dict[st
 
     return {"obs": np.stack([pad(e.states) for e in episodes]), "actions": np.stack([pad(e.actions) for e in episodes]),
             "length": np.array([len(e.actions) for e in episodes], np.int32),
-            "tokens": tokenize([e.instruction for e in episodes], max_tokens)}
+            "instruction": embed([e.instruction for e in episodes], encoder)}
 
 
 def obs_stats(episodes: Sequence[Episode], min_std: float = 1e-2) -> tuple[tuple[float, ...], tuple[float, ...]]:

@@ -33,9 +33,12 @@ BUTTON_PRESSED = -0.008  # button joint below this is "pressed"; a press toggles
 BLOCK_X, BLOCK_Y = (0.36, 0.54), (-0.22, 0.0)
 MIN_BLOCK_GAP = 0.085
 
-# Observation layout: proprio 15 (grip pos 3, grip quat 4, gripper width 1, arm joints 7),
-# each block's pose 7 (pos 3, quat 4), articulations 6 (drawer, slider, button, led, switch, light).
-OBS_TOKEN_SIZES = (15, 7, 7, 7, 6)
+# Observation layout, one group per entity: proprio 15 (grip pos 3, grip quat 4, gripper width 1,
+# arm joints 7); each block 10 (pos 3, quat 4, pos relative to the grip 3); fixtures 18 (drawer,
+# slider, button, led, switch, light states; then the drawer knob, slider knob, button top and lever
+# tip, each relative to the grip). The relative vectors are what grasping and pressing are judged
+# by: giving them spares a policy from subtracting two normalised absolute positions to the mm.
+OBS_TOKEN_SIZES = (15, 10, 10, 10, 18)
 OBS_DIM = sum(OBS_TOKEN_SIZES)
 
 
@@ -133,6 +136,9 @@ def observation(d, led: jax.Array, light: jax.Array) -> jax.Array:
     grip_quat = d.xquat[ix.hand_body]
     width = d.qpos[ix.finger_qpos].sum(keepdims=True)
     arm = d.qpos[ix.arm_qpos]
-    blocks = jnp.concatenate([d.qpos[a : a + 7] for a in ix.block_qpos])
+    blocks = jnp.concatenate([jnp.concatenate([d.qpos[a : a + 7], d.qpos[a : a + 3] - grip_pos]) for a in ix.block_qpos])
     art = jnp.stack([d.qpos[ix.drawer], d.qpos[ix.slider], d.qpos[ix.button], led, d.qpos[ix.switch], light])
-    return jnp.concatenate([grip_pos, grip_quat, width, arm, blocks, art])
+    g = ix.geom
+    fixtures = jnp.concatenate([d.geom_xpos[g[n]] - grip_pos for n in ("drawer_knob", "slider_knob", "button_cap",
+                                                                         "lever_tip")])
+    return jnp.concatenate([grip_pos, grip_quat, width, arm, blocks, art, fixtures])

@@ -5,8 +5,9 @@
     state = env.step(state, action)             # action (7,) in [-1, 1]; (8,) with action_mode="joint"
     action = env.expert(state, key)
 
-`State` is a pytree (mujoco_playground style): `data` (mjx.Data), `obs` ({"state": (42,),
-"tokens": (16,)}), `reward`, `done`, `success`, `metrics`, `info`.
+`State` is a pytree (mujoco_playground style): `data` (mjx.Data), `obs` ({"state": (63,),
+"instruction": (384,) the instruction's sentence embedding}), `reward`, `done`, `success`, `metrics`,
+`info` (info["paraphrase"] indexes `language.paraphrases(split)[task]`).
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from tapjax.envs import chains, control, language, scene, tasks
+from tapjax.envs import chains, control, language, physics, scene, tasks, wrappers
+from tapjax.language import check_encoder
 
 
 @struct.dataclass
@@ -39,10 +41,12 @@ class State:
 class TabletopConfig:
     max_steps: int = 240  # control steps per (sub)task
     substeps: int = 10  # physics steps per control step (timestep 0.002 s: control at 50 Hz)
-    instructions: str = "train"  # "train" or "eval" paraphrases
+    instructions: str = "train"  # the default paraphrase split of `reset`: "train" or "eval" (held out)
     expert_noise: float = 0.05  # std of the Gaussian noise on the expert's motion commands
     waypoint_jitter: float = 0.004  # metres, uniform, per waypoint and episode
     action_mode: str = "ee"  # "ee": 7-D relative end-effector command; "joint": 8-D joint targets + gripper
+    physics: str = "auto"  # "mjx", "mujoco" (C MuJoCo through a callback: fast on a CPU) or "auto" (see physics.py)
+    encoder: str = "all-MiniLM-L6-v2"  # the sentence encoder of obs["instruction"] (tapjax.language)
 
     def __post_init__(self):
         if self.max_steps < 1 or self.substeps < 1:
@@ -53,6 +57,9 @@ class TabletopConfig:
             raise ValueError("TabletopConfig: expert_noise and waypoint_jitter must be >= 0")
         if self.action_mode not in ("ee", "joint"):
             raise ValueError(f"TabletopConfig.action_mode: expected 'ee' or 'joint', got {self.action_mode!r}")
+        check_encoder(self.encoder)
+        if self.physics not in physics.BACKENDS:
+            raise ValueError(f"TabletopConfig.physics: expected one of {physics.BACKENDS}, got {self.physics!r}")
 
 
 class Tabletop:
@@ -67,25 +74,49 @@ class Tabletop:
         self.action_dim = control.ACTION_DIM if config.action_mode == "ee" else control.JOINT_ACTION_DIM
         self.obs_dim = scene.OBS_DIM
         self.obs_token_sizes = scene.OBS_TOKEN_SIZES
-        self.num_tokens = language.MAX_TOKENS
-        self.vocab_size = len(language.vocabulary())
+        self.instruction_dim = check_encoder(config.encoder)
         self.dt = self.mj_model.opt.timestep * config.substeps
+        self.physics = physics.resolve(config.physics)
+        self.advance = physics.make_stepper(self.mj_model, self.mjx_model, config.substeps, self.physics)
         self._programs = jax.tree.map(jnp.asarray, tasks.programs())
-        table, counts = language.token_table(config.instructions)
-        self._tokens, self._token_counts = jnp.asarray(table), jnp.asarray(counts)
+        tables = [language.embedding_table(split, config.encoder) for split in language.SPLITS]
+        p = max(v.shape[1] for v, _ in tables)
+        pad = lambda v: np.concatenate([v, np.repeat(v[:, -1:], p - v.shape[1], 1)], 1)  # noqa: E731
+        self._vectors = jnp.asarray(np.stack([pad(v) for v, _ in tables]))  # (split, task, paraphrase, E)
+        self._paraphrases = jnp.asarray(np.stack([c for _, c in tables]))  # (split, task)
+        self.default_split = language.SPLITS.index(config.instructions)
 
     # ---- reset ----
 
     def _task_from(self, key, task):
+        """(task index, out-of-range flag): a name or int is checked here; a traced index is clamped
+        and flagged (the episode then ends at once, failed)."""
         if task is None:
-            return jax.random.randint(key, (), 0, tasks.NUM_TASKS)
-        if isinstance(task, (str, int, np.integer)):
-            return jnp.int32(tasks.task_index(task))
-        return jnp.asarray(task, jnp.int32)  # a traced index (e.g. under vmap)
+            return jax.random.randint(key, (), 0, tasks.NUM_TASKS), jnp.bool_(False)
+        if isinstance(task, (str, int, np.integer)) and not isinstance(task, bool):
+            return jnp.int32(tasks.task_index(task)), jnp.bool_(False)
+        _check_index_dtype("task", task)
+        t = jnp.asarray(task, jnp.int32)  # a traced index (e.g. under vmap)
+        return jnp.clip(t, 0, tasks.NUM_TASKS - 1), (t < 0) | (t >= tasks.NUM_TASKS)
 
-    def _instruction(self, key, task):
-        n = self._token_counts[task]
-        return self._tokens[task, jax.random.randint(key, (), 0, n)]
+    def instruction_text(self, task: int, paraphrase: int, split: int | None = None) -> str:
+        """The instruction of (task, paraphrase) in `split` (0 train, 1 eval; default: the config's)."""
+        split = self.default_split if split is None else int(split)
+        return language.instruction_text(int(task), language.SPLITS[split], int(paraphrase))
+
+    def _split_from(self, split):
+        if split is None:
+            return jnp.int32(self.default_split)
+        if isinstance(split, str):
+            if split not in language.SPLITS:
+                raise ValueError(f"split: expected one of {language.SPLITS}, got {split!r}")
+            return jnp.int32(language.SPLITS.index(split))
+        if isinstance(split, (int, np.integer)) and not isinstance(split, bool):
+            if not 0 <= split < len(language.SPLITS):
+                raise ValueError(f"split: expected 0 (train) or 1 (eval), got {split}")
+            return jnp.int32(split)
+        _check_index_dtype("split", split)
+        return jnp.clip(jnp.asarray(split, jnp.int32), 0, len(language.SPLITS) - 1)
 
     def _begin_task(self, key, d, task, led, light, info):
         """Snapshot, instruction and a fresh expert phase machine for `task`."""
@@ -94,10 +125,10 @@ class Tabletop:
         j = self.config.waypoint_jitter
         jitter = jax.random.uniform(k_jit, (tasks.MAX_WAYPOINTS, 3), minval=-j, maxval=j).at[:, 2].set(0.0)
         info = dict(info, task=task, steps=jnp.int32(0), snap=snap, phase=jnp.int32(0), hold=jnp.int32(0),
-                    jitter=jitter, tokens=self._instruction(k_tok, task))
+                    jitter=jitter, paraphrase=jax.random.randint(k_tok, (), 0, self._paraphrases[info["split"], task]))
         return info
 
-    def _initial(self, key, task, qpos, led):
+    def _initial(self, key, task, qpos, led, split, bad_task):
         m = self.mjx_model
         ix = scene.ids()
         d = mjx.make_data(m)
@@ -107,22 +138,25 @@ class Tabletop:
         light = scene.light_state(d.qpos[ix.switch], jnp.float32(0.0))
         pos, rot = control.grip_pose(m, d)
         info = dict(led=led, light=light, button_down=jnp.bool_(False), nan_action=jnp.bool_(False),
-                    target_pos=pos, target_rot=rot)
+                    nonfinite=jnp.bool_(False), bad_task=bad_task, split=split, target_pos=pos, target_rot=rot)
         info = self._begin_task(key, d, task, led, light, info)
         obs = self._obs(d, info)
         zero = jnp.float32(0.0)
         metrics = dict(completed=jnp.int32(0))
-        return State(d, obs, zero, jnp.bool_(False), jnp.bool_(False), metrics, info)
+        # A traced task index out of range cannot raise: the episode is flagged and ends at once, failed.
+        return State(d, obs, zero, bad_task, jnp.bool_(False), metrics, info)
 
-    def reset(self, key: jax.Array, task: Any = None) -> State:
-        """A random scene where `task` (name, index, or None for a random one) can start."""
+    def reset(self, key: jax.Array, task: Any = None, split: Any = None) -> State:
+        """A random scene where `task` (name, index, or None for a random one) can start, with an
+        instruction of `split` ("train" / 0, "eval" / 1; None: the config's `instructions`)."""
         k_task, k_scene, k_rest = jax.random.split(key, 3)
-        t = self._task_from(k_task, task)
+        t, bad = self._task_from(k_task, task)
         qpos, led = tasks.prepare(t, scene.random_qpos(k_scene), scene.random_led(k_scene))
-        return self._initial(k_rest, t, qpos, led)
+        return self._initial(k_rest, t, qpos, led, self._split_from(split), bad)
 
     def _obs(self, d, info):
-        return {"state": scene.observation(d, info["led"], info["light"]), "tokens": info["tokens"]}
+        return {"state": scene.observation(d, info["led"], info["light"]),
+                "instruction": self._vectors[info["split"], info["task"], info["paraphrase"]]}
 
     # ---- step ----
 
@@ -144,12 +178,18 @@ class Tabletop:
         else:
             tpos, trot = control.step_target(pos, rot, info["target_pos"], info["target_rot"], action)
             d = d.replace(ctrl=control.joint_targets(m, d, tpos, trot, action[6]))
-        d = jax.lax.scan(lambda x, _: (mjx.step(m, x), None), d, None, length=self.config.substeps)[0]
+        d = self.advance(d)
+        # A non-finite physics state (a blown-up solve, NaN injected into qpos / qvel) ends the
+        # episode as failed and is flagged; the state is kept finite so NaN never reaches a model.
+        bad = ~(jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))) | info["nonfinite"]
+        d = jax.tree.map(lambda new, old: jnp.where(bad, old, new) if jnp.issubdtype(new.dtype, jnp.floating) else new,
+                         d, state.data)
+        d = d.replace(qpos=jnp.nan_to_num(d.qpos), qvel=jnp.nan_to_num(d.qvel))
         down = d.qpos[ix.button] < scene.BUTTON_PRESSED
         led = jnp.where(down & ~info["button_down"], 1.0 - info["led"], info["led"])
         light = scene.light_state(d.qpos[ix.switch], info["light"])
         info = dict(info, led=led, light=light, button_down=down, nan_action=~finite, target_pos=tpos,
-                    target_rot=trot, steps=info["steps"] + 1)
+                    target_rot=trot, steps=info["steps"] + 1, nonfinite=bad)
         return d, info
 
     def _advance_expert(self, d, info):
@@ -167,12 +207,13 @@ class Tabletop:
         return dict(info, phase=info["phase"] + advance, hold=jnp.where(advance, 0, count), snap=snap)
 
     def step(self, state: State, action: jax.Array) -> State:
-        """One control step (pure). NaN/inf actions become zero and set info['nan_action']."""
+        """One control step (pure). NaN/inf actions become zero and set info['nan_action']; a
+        non-finite physics state ends the episode as failed and sets info['nonfinite']."""
         self.check_action(action)
         d, info = self._physics(state, action)
         info = self._advance_expert(d, info)
-        success = tasks.success(info["task"], d, info["snap"], info["led"], info["light"])
-        done = success | (info["steps"] >= self.max_steps)
+        success = tasks.success(info["task"], d, info["snap"], info["led"], info["light"]) & ~info["nonfinite"]
+        done = success | (info["steps"] >= self.max_steps) | info["nonfinite"]
         metrics = dict(state.metrics, completed=state.metrics["completed"] + success.astype(jnp.int32))
         return State(d, self._obs(d, info), success.astype(jnp.float32), done, success, metrics, info)
 
@@ -209,6 +250,13 @@ class Tabletop:
         return control.ctrl_to_joint_action(control.integrated_joint_targets(m, d, tpos, trot, grip), grip)
 
 
+def _check_index_dtype(name: str, x) -> None:
+    """An index array must be integer (a float 2.7 silently meaning 2 is refused)."""
+    dtype = getattr(x, "dtype", None)
+    if dtype is None or not jnp.issubdtype(dtype, jnp.integer):
+        raise ValueError(f"{name}: expected an int, a name or an integer array, got {x!r}")
+
+
 def _clear_grasp_yaw(snap, ref, yaw):
     """Of the two face-aligned grasp yaws (yaw, yaw + pi/2), the one whose open fingers come down
     farther from the other blocks on the table (the fingers spread along the hand's y axis)."""
@@ -239,8 +287,9 @@ class TabletopChain(Tabletop):
         self.num_chains = num_chains
         self._chains = jnp.asarray(self.chains)
 
-    def reset(self, key: jax.Array, task: Any = None) -> State:
+    def reset(self, key: jax.Array, task: Any = None, split: Any = None) -> State:
         k_idx, k_rest = jax.random.split(key)
+        bad = jnp.bool_(False)
         if task is None:
             idx = jax.random.randint(k_idx, (), 0, self.num_chains)
         elif isinstance(task, (int, np.integer)) and not isinstance(task, bool):
@@ -250,10 +299,13 @@ class TabletopChain(Tabletop):
         elif isinstance(task, str):
             raise ValueError("task: a chain environment takes a chain index, not a task name")
         else:
-            idx = jnp.asarray(task, jnp.int32)
+            _check_index_dtype("task", task)
+            raw = jnp.asarray(task, jnp.int32)
+            idx, bad = jnp.clip(raw, 0, self.num_chains - 1), (raw < 0) | (raw >= self.num_chains)
         k_scene = chains.scene_key(idx)
         chain = self._chains[idx]
-        state = self._initial(k_rest, chain[0], scene.random_qpos(k_scene), scene.random_led(k_scene))
+        state = self._initial(k_rest, chain[0], scene.random_qpos(k_scene), scene.random_led(k_scene),
+                              self._split_from(split), bad)
         info = dict(state.info, chain=chain, chain_index=idx, subtask=jnp.int32(0), rng=k_rest)
         return state.replace(info=info)
 
@@ -261,11 +313,11 @@ class TabletopChain(Tabletop):
         self.check_action(action)
         d, info = self._physics(state, action)
         info = self._advance_expert(d, info)
-        success = tasks.success(info["task"], d, info["snap"], info["led"], info["light"])
+        success = tasks.success(info["task"], d, info["snap"], info["led"], info["light"]) & ~info["nonfinite"]
         completed = state.metrics["completed"] + success.astype(jnp.int32)
         last = info["subtask"] >= chains.CHAIN_LENGTH - 1
         timeout = info["steps"] >= self.max_steps
-        done = (success & last) | (~success & timeout)
+        done = (success & last) | (~success & timeout) | info["nonfinite"]
         # On success (and not the last subtask) the next instruction begins from the current scene.
         nxt = jnp.minimum(info["subtask"] + 1, chains.CHAIN_LENGTH - 1)
         begun = self._begin_task(jax.random.fold_in(info["rng"], nxt), d, info["chain"][nxt], info["led"],
@@ -276,18 +328,35 @@ class TabletopChain(Tabletop):
         return State(d, self._obs(d, info), success.astype(jnp.float32), done, success, metrics, info)
 
 
-def expert_rollout(env: Tabletop, keys: jax.Array, task_arg: jax.Array, steps: int):
+def expert_rollout(env: Tabletop, keys: jax.Array, task_arg: jax.Array, steps: int, dart: float = 0.0,
+                   dart_rho: float = 0.9):
     """The scripted expert in B environments for `steps` control steps (not jitted; jit the caller).
 
-    Environments that are done stay frozen. Returns (last state, (obs["state"] (steps, B, O), actions
-    (steps, B, 7), done-before-the-step (steps, B))).
+    With `dart` > 0 the executed motion is the expert's plus temporally correlated noise (DART:
+    the demonstrations visit states off the expert's path, labelled with the expert's correction):
+    n_t = rho n_{t-1} + sqrt(1 - rho^2) sigma_e eps_t on the six motion dims, with a scale sigma_e
+    drawn uniformly in [0, dart] per episode (so clean and perturbed episodes are mixed); the
+    gripper command is never perturbed. The recorded action is the expert's own.
+
+    Environments that are done stay frozen. Returns (last state, (obs["state"] (steps, B, O), expert
+    actions (steps, B, A), done-before-the-step (steps, B))).
     """
+    if dart < 0 or not 0 <= dart_rho < 1:
+        raise ValueError(f"dart: expected a noise scale >= 0 and 0 <= dart_rho < 1, got {dart}, {dart_rho}")
+    b = keys.shape[0]
     s0 = jax.vmap(env.reset)(keys, task_arg)
+    step = wrappers.batch_step(env)
+    scale = dart * jax.random.uniform(jax.random.fold_in(keys[0], 17), (b, 1))
+    motion = jnp.arange(env.action_dim) < 6
 
-    def body(s, k):
-        a = jax.vmap(env.expert)(s, jax.random.split(k, keys.shape[0]))
-        s2 = jax.vmap(env.step)(s, a)
-        s2 = jax.tree.map(lambda old, new: jnp.where(s.done.reshape((-1,) + (1,) * (new.ndim - 1)), old, new), s, s2)
-        return s2, (s.obs["state"], a, s.done)
+    def body(carry, k):
+        s, noise = carry
+        k_exp, k_noise = jax.random.split(k)
+        a = jax.vmap(env.expert)(s, jax.random.split(k_exp, b))
+        noise = dart_rho * noise + jnp.sqrt(1 - dart_rho**2) * scale * jax.random.normal(k_noise, (b, 6))
+        pad = jnp.zeros((b, env.action_dim - 6))
+        executed = jnp.where(motion, jnp.clip(a + jnp.concatenate([noise, pad], 1), -1.0, 1.0), a)
+        return (step(s, executed), noise), (s.obs["state"], a, s.done)
 
-    return jax.lax.scan(body, s0, jax.random.split(keys[0], steps))
+    (last, _), traj = jax.lax.scan(body, (s0, jnp.zeros((b, 6))), jax.random.split(keys[0], steps))
+    return last, traj

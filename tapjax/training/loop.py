@@ -26,7 +26,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from tqdm import tqdm
 
 from tapjax import checkpoint
-from tapjax.training import init_train_state, make_update
+from tapjax.training.state import init_train_state, make_update
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,0 +1,83 @@
+"""The suite's physics backends: the same MJCF stepped by MJX (any device) or by C MuJoCo (CPU).
+
+    step = physics.make_stepper(mj_model, mjx_model, substeps, backend)   # "mjx", "mujoco" or "auto"
+    d = step(d)    # d: mjx.Data with ctrl set; returns d after `substeps` physics steps, kinematics current
+
+"mjx" scans `mjx.step` (the vectorised path of GPUs and TPUs). "mujoco" runs the substeps in C
+MuJoCo's threaded `mujoco.rollout` through `jax.pure_callback` (under `vmap` the whole batch goes
+to C in one call), then recomputes the kinematics the suite reads (positions, frames, com, the
+Jacobian's dofs) in JAX. On this project's 2-core CPU the C path ran about 85x the MJX physics
+rate at 64 environments, so everything that runs on a CPU (tests, CI, the main job) uses it;
+`"auto"` picks it when JAX's default backend is the CPU. Both integrate the same model with the same
+solver settings; they agree within the MJX-vs-MuJoCo tolerance of the suite's tests.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+from mujoco import rollout as mj_rollout
+
+BACKENDS = ("auto", "mjx", "mujoco")
+
+
+def resolve(backend: str) -> str:
+    """'auto' -> 'mujoco' on a CPU, 'mjx' elsewhere; other names are checked and returned."""
+    if backend not in BACKENDS:
+        raise ValueError(f"physics: expected one of {BACKENDS}, got {backend!r}")
+    if backend == "auto":
+        return "mujoco" if jax.default_backend() == "cpu" else "mjx"
+    return backend
+
+
+class _CRollout:
+    """Host side of the C backend: B states (time, qpos, qvel) + ctrl -> the states `substeps` later."""
+
+    def __init__(self, model: mujoco.MjModel, substeps: int):
+        self.model, self.substeps = model, substeps
+        self.spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        n = mujoco.mj_stateSize(model, self.spec)
+        if n != 1 + model.nq + model.nv:  # time, qpos, qvel: no activations, mocap bodies or plugins
+            raise ValueError(f"physics 'mujoco': the model's physics state has {n} entries; this backend supports "
+                             f"time + qpos + qvel ({1 + model.nq + model.nv}) only")
+        self.datas = [mujoco.MjData(model) for _ in range(max(1, os.cpu_count() or 1))]
+
+    def __call__(self, time, qpos, qvel, ctrl):
+        time, qpos, qvel, ctrl = (np.asarray(x) for x in (time, qpos, qvel, ctrl))
+        lead = qpos.shape[:-1]
+        b = int(np.prod(lead, dtype=np.int64))
+        state = np.concatenate([np.reshape(time, (b, 1)), np.reshape(qpos, (b, -1)), np.reshape(qvel, (b, -1))],
+                               axis=1).astype(np.float64)
+        control = np.repeat(np.reshape(ctrl, (b, 1, -1)).astype(np.float64), self.substeps, axis=1)
+        out, _ = mj_rollout.rollout(self.model, self.datas, state, control, persistent_pool=True)
+        last = out[:, -1]
+        nq = self.model.nq
+        return (last[:, 0].reshape(lead).astype(time.dtype), last[:, 1 : 1 + nq].reshape(qpos.shape).astype(qpos.dtype),
+                last[:, 1 + nq :].reshape(qvel.shape).astype(qvel.dtype))
+
+
+def make_stepper(mj_model: mujoco.MjModel, mjx_model: mjx.Model, substeps: int, backend: str) -> Callable:
+    """`step(d: mjx.Data) -> mjx.Data` after `substeps` physics steps with `d.ctrl` held (pure, vmappable)."""
+    backend = resolve(backend)
+    if backend == "mjx":
+        def step_mjx(d):
+            return jax.lax.scan(lambda x, _: (mjx.step(mjx_model, x), None), d, None, length=substeps)[0]
+
+        return step_mjx
+
+    host = _CRollout(mj_model, substeps)
+
+    def step_c(d):
+        shapes = (jax.ShapeDtypeStruct(d.time.shape, d.time.dtype), jax.ShapeDtypeStruct(d.qpos.shape, d.qpos.dtype),
+                  jax.ShapeDtypeStruct(d.qvel.shape, d.qvel.dtype))
+        t, qpos, qvel = jax.pure_callback(host, shapes, d.time, d.qpos, d.qvel, d.ctrl, vmap_method="broadcast_all")
+        d = d.replace(time=t, qpos=qpos, qvel=qvel)
+        return mjx.com_pos(mjx_model, mjx.kinematics(mjx_model, d))
+
+    return step_c

@@ -1,0 +1,197 @@
+"""Trained models by name, and the single-file inference format they ship in.
+
+    models = tapjax.pretrained.load("tabletop")
+    models.policies["flow"], models.policies["token"]     # tapjax.Model of each base policy
+    models.tap                                             # TapModels(verifier, vae)
+    models.cards["policy-flow"]                            # its model card (data, command, metrics)
+
+    export("runs/export/vae.npz", model, meta)             # write one model (weights + config + meta)
+    model, meta = load_file("runs/export/vae.npz")
+
+One model is one `.npz` file: its weights under their parameter paths, its config and meta as
+JSON. Written atomically (a temporary file renamed into place). A shipped set is a folder with the
+four files, `MANIFEST.json` (each file's size and SHA-256) and `MODEL_CARD.md`; `load` checks every
+file against the manifest before reading it, so a missing, truncated or altered file is refused
+with an error that names it and the command that regenerates the set.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import pathlib
+from typing import Any
+
+import jax
+import numpy as np
+from flax import nnx
+
+from tapjax import checkpoint, config as config_lib
+from tapjax.inference import TapModels
+from tapjax.model import Model
+
+SETS = {"tabletop": pathlib.Path(__file__).parent / "assets" / "pretrained" / "tabletop"}
+FILES = {"policy-flow": "policy-flow.npz", "policy-token": "policy-token.npz", "vae": "vae.npz",
+         "verifier": "verifier.npz"}
+REGENERATE = ("bash scripts/gpu.sh (the GPU pipeline), then `python -m train.ship runs/default` "
+              "(see tapjax/assets/pretrained/tabletop/MODEL_CARD.md)")
+_SEP = "/"
+
+
+def _flatten(tree: dict, prefix: str = "") -> dict[str, np.ndarray]:
+    out = {}
+    for k, v in tree.items():
+        key = f"{prefix}{_SEP}{k}" if prefix else str(k)
+        if isinstance(v, dict):
+            out.update(_flatten(v, key))
+        else:
+            out[key] = np.asarray(v)
+    return out
+
+
+def _unflatten(flat: dict[str, np.ndarray]) -> dict:
+    tree: dict = {}
+    for key, v in flat.items():
+        node = tree
+        parts = key.split(_SEP)
+        for p in parts[:-1]:
+            node = node.setdefault(int(p) if p.isdigit() else p, {})
+        node[int(parts[-1]) if parts[-1].isdigit() else parts[-1]] = v
+    return tree
+
+
+def export(path: str | os.PathLike, model: Model, meta: dict) -> pathlib.Path:
+    """Writes one model (weights, config, meta) to `path` (.npz), atomically."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    flat = _flatten(nnx.to_pure_dict(model.params))
+    bad = [k for k, v in flat.items() if not np.all(np.isfinite(v))]
+    if bad:
+        raise ValueError(f"export: refusing to write non-finite weights ({bad[0]} and {len(bad) - 1} more) to {path}")
+    header = {"config": checkpoint.config_to_dict(model.config), "meta": checkpoint.jsonable(meta)}
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, __header__=np.frombuffer(json.dumps(header).encode(), np.uint8),
+             **{f"params{_SEP}{k}": v for k, v in flat.items()})
+    os.replace(tmp, path)
+    return path
+
+
+def load_file(path: str | os.PathLike) -> tuple[Model, dict]:
+    """One exported model: (tapjax.Model, meta). Clear errors for a missing, damaged or mismatched file."""
+    from tapjax import policies, vae, verifier
+
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such model file")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            header = json.loads(bytes(z["__header__"]).decode())
+            flat = {k[len("params" + _SEP):]: z[k] for k in z.files if k.startswith("params" + _SEP)}
+    except Exception as e:  # zipfile.BadZipFile, a truncated member, bad JSON: the file is damaged
+        raise ValueError(f"{path}: not a readable tapjax model file ({type(e).__name__}: {e})") from e
+    cfg = checkpoint.config_from_dict(header["config"])
+    init, check = {config_lib.VAEConfig: (vae.init_model, vae.check),
+                   config_lib.VerifierConfig: (verifier.init_model, verifier.check),
+                   config_lib.PolicyConfig: (policies.init_model, policies.check)}.get(type(cfg), (None, None))
+    if init is None:
+        raise ValueError(f"{path}: holds a {type(cfg).__name__}, not a model config")
+    bad = [k for k, v in flat.items() if not np.all(np.isfinite(v))]
+    if bad:
+        raise ValueError(f"{path}: non-finite weights in {bad[0]} (and {len(bad) - 1} more); the file is damaged")
+    model = jax.eval_shape(lambda: init(cfg, 0))
+    params = model.params
+    try:
+        nnx.replace_by_pure_dict(params, _unflatten(flat))
+    except (KeyError, ValueError, TypeError) as e:
+        raise ValueError(f"{path}: its weights do not match its config: {e}") from e
+    model = model.replace(params=jax.tree.map(jax.numpy.asarray, params))
+    check(f"model file {path}", model)
+    return model, header["meta"]
+
+
+def sha256(path: pathlib.Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_manifest(folder: str | os.PathLike) -> pathlib.Path:
+    """MANIFEST.json of a set: {file: {"bytes", "sha256"}} of the model files present."""
+    folder = pathlib.Path(folder)
+    entries = {n: {"bytes": (folder / n).stat().st_size, "sha256": sha256(folder / n)}
+               for n in FILES.values() if (folder / n).exists()}
+    path = folder / "MANIFEST.json"
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(entries, indent=2) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+def verify(folder: str | os.PathLike, names=tuple(FILES)) -> dict:
+    """Checks the set's files against its manifest; returns the manifest. Errors name the file."""
+    folder = pathlib.Path(folder)
+    man_path = folder / "MANIFEST.json"
+    if not man_path.is_file():
+        raise FileNotFoundError(f"{man_path}: the pretrained set's manifest is missing; regenerate with {REGENERATE}")
+    manifest = json.loads(man_path.read_text())
+    for name in names:
+        f = folder / FILES[name]
+        want = manifest.get(FILES[name])
+        if want is None:
+            raise ValueError(f"{man_path}: lists no {FILES[name]}; regenerate with {REGENERATE}")
+        if not f.is_file():
+            raise FileNotFoundError(f"{f}: missing from the pretrained set; regenerate with {REGENERATE}")
+        size = f.stat().st_size
+        if size != want["bytes"]:
+            raise ValueError(f"{f}: {size} bytes, the manifest says {want['bytes']} (truncated or replaced); "
+                             f"regenerate with {REGENERATE}")
+        digest = sha256(f)
+        if digest != want["sha256"]:
+            raise ValueError(f"{f}: SHA-256 {digest[:12]}... does not match the manifest's {want['sha256'][:12]}...; "
+                             f"the file is damaged; regenerate with {REGENERATE}")
+    return manifest
+
+
+@dataclasses.dataclass
+class Pretrained:
+    policies: dict[str, Model]  # "flow", "token"
+    tap: TapModels
+    meta: dict[str, dict]  # per stage
+    folder: pathlib.Path
+
+    @property
+    def cards(self) -> dict[str, str]:
+        text = (self.folder / "MODEL_CARD.md").read_text() if (self.folder / "MODEL_CARD.md").exists() else ""
+        return {stage: text for stage in FILES}
+
+
+def load(name: str = "tabletop", folder: str | os.PathLike | None = None) -> Pretrained:
+    """The shipped models of `name` (or of a folder laid out the same way), checked and loaded."""
+    if folder is None:
+        if name not in SETS:
+            raise ValueError(f"pretrained: unknown set {name!r}; known: {sorted(SETS)}")
+        folder = SETS[name]
+    folder = pathlib.Path(folder)
+    verify(folder)
+    models, meta = {}, {}
+    for stage, fname in FILES.items():
+        models[stage], meta[stage] = load_file(folder / fname)
+    return Pretrained(policies={"flow": models["policy-flow"], "token": models["policy-token"]},
+                      tap=TapModels(verifier=models["verifier"], vae=models["vae"]), meta=meta, folder=folder)
+
+
+def model_dir_or_file(root: pathlib.Path, stage: str) -> Any:
+    """(Model, meta) of `stage` from a training root (<root>/<stage>/checkpoints) or an export
+    (<root>/<stage>.npz); FileNotFoundError naming both places otherwise."""
+    ck = root / stage / "checkpoints"
+    if checkpoint.latest_step(ck) is not None:
+        return checkpoint.load_model(ck)
+    f = root / FILES.get(stage, f"{stage}.npz")
+    if f.is_file():
+        return load_file(f)
+    raise FileNotFoundError(f"models: no checkpoint for {stage!r} under {root} (looked for {ck} and {f}); make it "
+                            f"with `python -m train.all <preset> --root {root}`")

@@ -1,0 +1,396 @@
+"""Closed-loop rollouts in the tabletop suite: one jitted function for a batch of environments, a
+`lax.while_loop` over execution cycles and a `lax.scan` over the steps of each cycle.
+
+    decide = policy_decider(policy.config)                 # or tap_decider(sampler_config, policy.config)
+    run = make_rollout(env, decide, RolloutConfig("hi3", num_cycles=...))
+    last, rec = run(params, keys (B,), task_arg (B,), key, knobs, split)   # rec.completed: (B,)
+
+At every decision `decide(params, obs (B, O), instruction (B, E), key, knobs) -> (chunk (B, H, A),
+aux)` picks a chunk for every environment. The execution protocol is a cycle of `cycle` steps
+with decisions at the steps `decide_at`; the action run at step t of a cycle is the mean of what
+the cycle's chunks so far planned for t (chunk j, decided at step d_j, plans t at index t - d_j),
+with the gripper dims then set to their sign (0 -> +1):
+
+  "hi3" (the authors' `rollout_hi3`, the headline protocol): cycles of 12 steps, decisions at
+      steps 0, 1, 2 on the then-current observation, so steps 2-9 average three chunks, step 10 two
+      and step 11 one (chunks of 10).
+  "chunk": decide, run the first `execute` actions of the chunk, decide again.
+
+Environments that are done stay frozen (`tapjax.envs.wrappers`); the loop ends when all are done.
+`knobs` is a pytree of (B, ...) arrays that the decider reads per environment (`tapjax.Knobs` for
+TapSampling; a dict also gets "decision", the index of the current decision), so arms of an
+experiment that differ only there share one compiled rollout and one batch.
+
+The environment batch (and the knobs) are split over all visible devices (`jax.sharding`, a 1-D
+mesh "env"); with one device nothing changes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from tapjax import policies
+from tapjax.config import SamplerConfig
+from tapjax.envs import chains, wrappers
+from tapjax.inference import Knobs, make_sample_and_select
+from tapjax.selection import binarize
+
+PROTOCOLS = ("hi3", "chunk")
+NEVER = 1e9  # a threshold no score passes: selection falls back to the best valid candidate
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutConfig:
+    protocol: str = "hi3"  # "hi3" (the authors' three overlapping queries per 12 steps) or "chunk"
+    execute: int = 5  # "chunk": actions of each chunk run before the next decision
+    num_cycles: int = 100  # the most cycles an episode gets (the loop ends earlier once all are done)
+    gripper_dims: tuple[int, ...] = (-1,)  # set to their sign in every executed action
+
+    def __post_init__(self):
+        if self.protocol not in PROTOCOLS:
+            raise ValueError(f"RolloutConfig.protocol: expected one of {PROTOCOLS}, got {self.protocol!r}")
+        if self.execute < 1:
+            raise ValueError(f"RolloutConfig.execute: expected >= 1 steps per decision, got {self.execute}")
+        if self.num_cycles < 1:
+            raise ValueError(f"RolloutConfig.num_cycles: expected >= 1, got {self.num_cycles}")
+
+    @property
+    def cycle(self) -> int:
+        return 12 if self.protocol == "hi3" else self.execute
+
+    @property
+    def decide_at(self) -> tuple[int, ...]:
+        return (0, 1, 2) if self.protocol == "hi3" else (0,)
+
+    @property
+    def num_decisions(self) -> int:
+        return self.num_cycles * len(self.decide_at)
+
+
+def rollout_config(env, protocol: str = "hi3", execute: int = 5, chain: bool = False) -> RolloutConfig:
+    """Enough cycles for `env.max_steps` steps per subtask (five subtasks for a chain)."""
+    c = RolloutConfig(protocol, execute)
+    steps = (chains.CHAIN_LENGTH if chain else 1) * env.max_steps
+    return dataclasses.replace(c, num_cycles=math.ceil(steps / c.cycle))
+
+
+class Record(NamedTuple):
+    """What a rollout reports per environment (B leading) and per decision (D, B leading)."""
+
+    completed: jax.Array  # (B,) subtasks done (single task: 0 / 1)
+    steps_at: jax.Array  # (B, 5) control steps spent in each subtask (0 where never reached)
+    success: jax.Array  # (B,) the episode ended in success (chain: all five done)
+    nonfinite: jax.Array  # (B,) control steps where the physics, an action or a decider's aux was NaN / inf
+    aux: Any  # the decider's aux, stacked over decisions: leaves (D, B, ...)
+
+
+def _finite(tree) -> jax.Array:
+    leaves = [x for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x.reshape(x.shape[0], -1)), axis=1) for x in leaves]), axis=0)
+
+
+def planned_action(chunks: jax.Array, made: jax.Array, t: jax.Array, decide_at: Sequence[int],
+                   gripper_dims: Sequence[int]) -> jax.Array:
+    """The action for step t of a cycle: the mean over this cycle's chunks of what each planned for t.
+
+    chunks: (q, B, H, A), chunk j decided at step decide_at[j]; made: (q,) bool, which exist yet.
+    Chunk j plans step t at index t - decide_at[j]; the gripper dims of the mean are set to their sign.
+    """
+    q, _, h, _ = chunks.shape
+    idx = t - jnp.asarray(decide_at)
+    use = made & (idx >= 0) & (idx < h)
+    picked = chunks[jnp.arange(q), :, jnp.clip(idx, 0, h - 1)]  # (q, B, A)
+    w = use.astype(chunks.dtype) / jnp.maximum(jnp.sum(use), 1)
+    return binarize(jnp.einsum("q,qba->ba", w, picked), gripper_dims)
+
+
+def _at(knobs, i):
+    """The knobs a decider sees: with a dict, "decision" holds the index of the current decision."""
+    return dict(knobs, decision=jnp.asarray(i, jnp.int32)) if isinstance(knobs, dict) else knobs
+
+
+def make_rollout(env, decide: Callable, config: RolloutConfig = RolloutConfig()) -> Callable:
+    """A jitted `run(params, keys (B,), task_arg (B,), key, knobs=None, split=None) -> (last State, Record)`;
+    split (B,) int picks each environment's instruction paraphrases (0 train, 1 eval; None: the env's)."""
+    decide_at, cycle, q = config.decide_at, config.cycle, len(config.decide_at)
+    step = wrappers.batch_step(env)
+
+    def from_state(params, s0, key, knobs):
+        b = s0.done.shape[0]
+        chunk0, aux0 = jax.eval_shape(lambda: decide(params, s0.obs["state"], s0.obs["instruction"], key,
+                                                     _at(knobs, 0)))
+        h = chunk0.shape[1]
+        if decide_at[-1] + h < cycle:
+            raise ValueError(f"protocol {config.protocol!r}: a cycle of {cycle} steps outruns chunks of {h} "
+                             f"decided at {decide_at}")
+        keys = jax.random.split(key, config.num_decisions)
+        decision_of = {t: j for j, t in enumerate(decide_at)}
+
+        def cycle_body(c):
+            n, s, steps_at, bad, aux_buf = c
+
+            def one_step(carry, t):
+                s, chunks, made, steps_at, bad, aux_buf = carry
+
+                def decide_now(args):
+                    s, chunks, made, aux_buf = args
+                    j = jnp.asarray([decision_of.get(u, 0) for u in range(cycle)])[t]
+                    i = n * q + j
+                    chunk, aux = decide(params, s.obs["state"], s.obs["instruction"], keys[i], _at(knobs, i))
+                    chunks = jax.lax.dynamic_update_index_in_dim(chunks, chunk.astype(chunks.dtype), j, 0)
+                    made = made | (jnp.arange(q) == j)
+                    aux = dict(aux, _ok=_finite(chunk) & (_finite(aux) if jax.tree.leaves(aux) else True))
+                    aux_buf = jax.tree.map(lambda buf, x: jax.lax.dynamic_update_index_in_dim(buf, x, i, 0), aux_buf, aux)
+                    return s, chunks, made, aux_buf
+
+                is_decision = jnp.isin(t, jnp.asarray(decide_at))
+                s, chunks, made, aux_buf = jax.lax.cond(is_decision, decide_now, lambda a: a,
+                                                        (s, chunks, made, aux_buf))
+                a = planned_action(chunks, made, t, decide_at, config.gripper_dims)
+                sub = s.info.get("subtask", jnp.zeros((b,), jnp.int32))
+                live = ~s.done
+                steps_at = steps_at + (live[:, None] & (jnp.arange(steps_at.shape[1]) == sub[:, None]))
+                s2 = step(s, a)
+                last_ok = aux_buf["_ok"][n * q + jnp.sum(made) - 1]
+                ok = _finite(a) & last_ok & ~s2.info["nonfinite"]
+                return (s2, chunks, made, steps_at, bad + (live & ~ok), aux_buf), None
+
+            chunks = jnp.zeros((q,) + chunk0.shape, chunk0.dtype)
+            made = jnp.zeros((q,), bool)
+            (s, _, _, steps_at, bad, aux_buf), _ = jax.lax.scan(
+                one_step, (s, chunks, made, steps_at, bad, aux_buf), jnp.arange(cycle))
+            return n + 1, s, steps_at, bad, aux_buf
+
+        def cond(c):
+            n, s = c[0], c[1]
+            return (n < config.num_cycles) & ~jnp.all(s.done)
+
+        aux_shapes = dict(aux0, _ok=jax.ShapeDtypeStruct((b,), jnp.bool_))
+        aux_buf = jax.tree.map(lambda x: jnp.zeros((config.num_decisions,) + x.shape, x.dtype), aux_shapes)
+        steps_at = jnp.zeros((b, chains.CHAIN_LENGTH), jnp.int32)
+        init = (jnp.int32(0), s0, steps_at, jnp.zeros((b,), jnp.int32), aux_buf)
+        # A while loop, not a scan: it stops once every environment is done (a batch of failed
+        # chains costs one subtask, not five). Decisions never taken keep zeros in `aux`.
+        _, s, steps_at, bad, aux_buf = jax.lax.while_loop(cond, cycle_body, init)
+        aux_buf.pop("_ok")
+        return s, Record(s.metrics["completed"], steps_at, s.success > 0, bad, aux_buf)
+
+    @jax.jit
+    def run(params, keys, task_arg, key, knobs=None, split=None):
+        s0 = jax.vmap(env.reset, in_axes=(0, 0, None if split is None else 0))(keys, task_arg, split)
+        return from_state(params, s0, key, knobs)
+
+    return run
+
+
+# ---- sharding over devices ----
+
+def env_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
+    return Mesh(np.asarray(devices if devices is not None else jax.devices()), ("env",))
+
+
+def shard(tree, mesh: Mesh):
+    """Puts every (B, ...) array of `tree` split over the mesh's "env" axis (B divisible by its size)."""
+    spec = NamedSharding(mesh, PartitionSpec("env"))
+    return jax.tree.map(lambda x: jax.device_put(x, spec), tree)
+
+
+def replicate(tree, mesh: Mesh):
+    spec = NamedSharding(mesh, PartitionSpec())
+    return jax.tree.map(lambda x: jax.device_put(x, spec) if isinstance(x, jax.Array) else x, tree)
+
+
+def run_batched(run: Callable, params, task_arg: np.ndarray, seeds: np.ndarray, knobs: Any,
+                batch: int, mesh: Mesh | None = None, progress: Callable | None = None,
+                reset_ids: np.ndarray | None = None, splits: np.ndarray | None = None) -> Record:
+    """Runs `len(task_arg)` episodes in batches of exactly `batch` environments (the last padded
+    with repeats that are dropped; sharded over `mesh`), results on host.
+
+    Episode i uses reset key fold_in(key(seeds[i]), reset_ids[i]) (default: its index; episodes
+    with equal ids start from the same state) and the batch's decision key
+    fold_in(key(seeds[i0]), i0) of its first episode i0, so results do not depend on how many
+    episodes are run together only through the batch composition (fixed for a fixed `batch`).
+    `knobs`: None, or a pytree of (len(task_arg), ...) arrays (e.g. `tapjax.Knobs`); `splits`: None
+    or (len(task_arg),) instruction splits (0 train, 1 eval).
+    """
+    mesh = mesh or env_mesh()
+    n = len(task_arg)
+    if n == 0:
+        raise ValueError("task_arg: no episodes to run")
+    per = len(mesh.devices.flat)
+    batch = max(per, (batch + per - 1) // per * per)  # fixed: every call has one shape (one compile)
+    params = replicate(params, mesh)
+    out = []
+    for i0 in range(0, n, batch):
+        idx = np.arange(i0, i0 + batch) % n  # pad the last batch with repeats (dropped below)
+        ids = idx if reset_ids is None else np.asarray(reset_ids)[idx]
+        keys = jax.vmap(lambda s, i: jax.random.fold_in(jax.random.key(s), i))(jnp.asarray(seeds[idx]),
+                                                                               jnp.asarray(ids))
+        kn = None if knobs is None else jax.tree.map(lambda v: jnp.asarray(np.asarray(v)[idx]), knobs)
+        sp = None if splits is None else jnp.asarray(np.asarray(splits)[idx], jnp.int32)
+        args = shard((keys, jnp.asarray(np.asarray(task_arg)[idx], jnp.int32), kn, sp), mesh)
+        _, rec = run(params, *args[:2], jax.random.fold_in(jax.random.key(int(seeds[i0])), i0), args[2], args[3])
+        take = min(batch, n - i0)
+        out.append(Record(*(np.asarray(x)[:take] for x in rec[:4]),
+                          jax.tree.map(lambda x: np.asarray(x)[:, :take], rec.aux)))
+        if progress:
+            progress(take)
+    return _cat(out)
+
+
+def _cat(recs: list[Record]) -> Record:
+    per_env = lambda xs: np.concatenate(xs, 0)  # noqa: E731
+    return Record(per_env([r.completed for r in recs]), per_env([r.steps_at for r in recs]),
+                  per_env([r.success for r in recs]), per_env([r.nonfinite for r in recs]),
+                  jax.tree.map(lambda *xs: np.concatenate(xs, 1), *[r.aux for r in recs]))
+
+
+# ---- deciders ----
+
+def policy_decider(config) -> Callable:
+    """The base policy alone: one sampled chunk per environment. params = the policy Model."""
+    fn = policies.policy_fn(config)
+
+    def decide(model, obs, instruction, key, knobs=None):
+        return fn(model, obs, instruction, key), {}
+
+    return decide
+
+
+def tap_decider(sampler: SamplerConfig, policy_config) -> Callable:
+    """TapSampling through `tapjax.make_sample_and_select`: params = (policy Model, TapModels),
+    knobs = `tapjax.Knobs` (per-environment threshold, active candidates, sampler, sign). aux per
+    decision: the mean score of what was kept (the chosen one's when none), how many were kept,
+    the best and the first (policy) candidate's score, and the candidates' spread.
+
+    With a tuple of policy configs, params = (tuple of policy Models, TapModels) and knobs is a dict
+    with the `Knobs` fields and "policy" (B,) int: each environment's base policy (arms of several
+    policies share one compiled rollout; every policy is evaluated, each environment keeps its own).
+    """
+    if isinstance(policy_config, tuple):
+        fns = [policies.policy_fn(c) for c in policy_config]
+
+        def fn(params, obs, instruction, key):
+            models, which = params
+            out = fns[0](models[0], obs, instruction, key)
+            for i, (f, m) in enumerate(zip(fns[1:], models[1:]), start=1):
+                out = jnp.where((which == i)[:, None, None], f(m, obs, instruction, key), out)
+            return out
+    else:
+        fn = policies.policy_fn(policy_config)
+    sas = make_sample_and_select(sampler, fn)
+    several = isinstance(policy_config, tuple)
+
+    def decide(params, obs, instruction, key, knobs):
+        policy_models, models = params
+        pp = (policy_models, knobs["policy"]) if several else policy_models
+        out = sas(models, obs, instruction, key, policy_params=pp, knobs=_knobs(knobs))
+        return out.action, decision_aux(out, _knobs(knobs))
+
+    decide.sample_and_select = sas
+    decide.num_candidates = sampler.num_candidates
+    return decide
+
+
+def _knobs(knobs) -> Knobs:
+    return Knobs(*(knobs[f] for f in Knobs._fields)) if isinstance(knobs, dict) else knobs
+
+
+def decision_aux(out, knobs: Knobs) -> dict:
+    scores, kept = out.scores, out.kept
+    live = jnp.isfinite(scores)
+    nk = jnp.sum(kept, 1)
+    eff = jnp.where(live, knobs.sign[:, None] * scores, -jnp.inf)
+    chosen = jnp.take_along_axis(scores, jnp.argmax(eff, 1)[:, None], 1)[:, 0]  # the fallback when none kept
+    return {"selected_score": jnp.where(nk > 0, jnp.sum(jnp.where(kept, scores, 0.0), 1) / jnp.maximum(nk, 1), chosen),
+            "num_kept": nk.astype(jnp.float32), "best_score": jnp.max(jnp.where(live, scores, -jnp.inf), 1),
+            "first_score": scores[:, 0],
+            "spread": jnp.mean(jnp.std(out.candidates, axis=1, where=live[..., None, None]), axis=(1, 2))}
+
+
+def probe_decider(tap: Callable, policy_config) -> Callable:
+    """For the verifier diagnosis: the base policy, except at decision knobs["force_at"] where
+    environment r of a group executes candidate knobs["replica"] of `tap`'s pool (replica K: the
+    chunk `tap` selects). params = (policy Model, TapModels); knobs = a dict with the `Knobs` fields
+    and "group", "replica", "force_at".
+
+    Environments of one group (knobs["group"]) start from the same state and draw the same policy
+    noise (keys fold in the group), so they are identical until the forced decision; the scores
+    of that decision are returned in aux["forced_scores"] (zeros at the other decisions).
+    """
+    fn = policies.policy_fn(policy_config)
+    k = tap.num_candidates
+
+    def decide(params, obs, instruction, key, knobs):
+        policy_model, models = params
+        keys = jax.vmap(lambda g: jax.random.fold_in(key, g))(knobs["group"])
+        one = lambda o, t, kk: fn(policy_model, o[None], t[None], kk)[0]  # noqa: E731
+        base = jax.vmap(one)(obs, instruction, keys)
+        pool_key = jax.random.fold_in(key, 1 << 30)
+        now = knobs["decision"] == knobs["force_at"]
+
+        def forced_chunk(_):
+            kn = _knobs(knobs)
+
+            def pool(o, t, kk, knob):
+                out = tap.sample_and_select(models, o[None], t[None], kk, policy_params=policy_model,
+                                            knobs=jax.tree.map(lambda v: v[None], knob))
+                return out.candidates[0], out.scores[0], out.action[0]
+
+            cands, scores, selected = jax.vmap(pool)(
+                obs, instruction, jax.vmap(lambda g: jax.random.fold_in(pool_key, g))(knobs["group"]), kn)
+            choice = jnp.concatenate([cands, selected[:, None]], axis=1)  # (B, K + 1, H, A)
+            forced = jnp.take_along_axis(choice, knobs["replica"][:, None, None, None], axis=1)[:, 0]
+            return jnp.where(now[:, None, None], forced, base), jnp.where(now[:, None], scores, 0.0)
+
+        def base_chunk(_):
+            return base, jnp.zeros((obs.shape[0], k), base.dtype)
+
+        # The K-candidate pool is drawn only at the forced decision, not at every one.
+        chunk, scores = jax.lax.cond(jnp.any(now), forced_chunk, base_chunk, None)
+        return chunk, {"forced_scores": scores}
+
+    return decide
+
+
+def knobs_for(n_env: int, threshold: float, active: int, sampler: int = 0, sign: float = 1.0) -> Knobs:
+    """`tapjax.Knobs` for n environments, all alike (numpy; concatenate arms with `cat_knobs`)."""
+    f = lambda v, dt: np.full((n_env,), v, dt)  # noqa: E731
+    return Knobs(f(threshold, np.float32), f(active, np.int32), f(sampler, np.int32), f(sign, np.float32))
+
+
+def cat_knobs(parts: Sequence[Any]):
+    return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
+
+
+# ---- the summaries the trainers and experiments print ----
+
+def single_task_success(env, decide, params, episodes_per_task: int, protocol: str = "hi3", execute: int = 5,
+                        seed: int = 0, knobs=None) -> dict[str, float]:
+    """Success rate of every task over `episodes_per_task` episodes (env: a "tabletop" environment)."""
+    ids = np.repeat(np.arange(len(env.tasks)), episodes_per_task)
+    run = make_rollout(env, decide, rollout_config(env, protocol, execute, chain=False))
+    rec = run_batched(run, params, ids, np.full(len(ids), seed), knobs, batch=len(ids))
+    ok = rec.success.reshape(len(env.tasks), episodes_per_task)
+    return {name: float(ok[i].mean()) for i, name in enumerate(env.tasks)}
+
+
+def chain_lengths(env, decide, params, num_chains: int, protocol: str = "hi3", execute: int = 5, seed: int = 0,
+                  first: int = 0, knobs=None) -> np.ndarray:
+    """Subtasks completed (0..5) on evaluation chains first .. first + num_chains - 1 (env: "tabletop-chain")."""
+    run = make_rollout(env, decide, rollout_config(env, protocol, execute, chain=True))
+    rec = run_batched(run, params, np.arange(first, first + num_chains), np.full(num_chains, seed), knobs,
+                      batch=num_chains)
+    return rec.completed
+
+
+def chain_summary(completed: np.ndarray) -> dict[str, Any]:
+    return {"chains": int(len(completed)), "avg_len": float(completed.mean()),
+            "success_at": [float((completed >= i).mean()) for i in range(1, 6)]}

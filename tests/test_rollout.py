@@ -1,0 +1,143 @@
+"""The closed-loop rollout: the authors' execution protocol against its hand-written schedule, the
+jitted loop against a plain Python loop, the TapSampling decider's knobs, one vs eight devices."""
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import configs
+import tapjax
+from tapjax import envs, policies
+from tapjax import rollout as R
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def test_hi3_plans_follow_the_authors_schedule():
+    """`rollout_hi3` with chunks of 10 and c_j the j-th decision of a 12-step cycle: step 1 runs
+    c0[0], step 2 (c0[1] + c1[0]) / 2, steps 3..10 (c0[t] + c1[t-1] + c2[t-2]) / 3, step 11
+    (c1[9] + c2[8]) / 2, step 12 c2[9]. Chunk j holds 100 j + its index, so each mean is checkable."""
+    c = R.RolloutConfig("hi3")
+    assert (c.cycle, c.decide_at) == (12, (0, 1, 2))
+    chunks = jnp.stack([jnp.broadcast_to((100.0 * j + jnp.arange(10.0))[None, :, None], (1, 10, 2)) for j in range(3)])
+    made = jnp.ones((3,), bool)
+    want = {0: 0.0, 1: (1 + 100) / 2, 2: (2 + 101 + 200) / 3, 9: (9 + 108 + 207) / 3, 10: (109 + 208) / 2,
+            11: 209.0}
+    for t, v in want.items():
+        np.testing.assert_allclose(R.planned_action(chunks, made, t, c.decide_at, ()), [[v, v]], rtol=1e-6)
+    # Only the chunks decided so far count: at step 1 before the second decision, c0[1] alone.
+    np.testing.assert_allclose(R.planned_action(chunks, jnp.array([True, False, False]), 1, c.decide_at, ()), [[1, 1]])
+    # The gripper dims of the executed action are their sign, 0 -> +1.
+    g = jnp.stack([jnp.zeros((1, 10, 2)), -jnp.ones((1, 10, 2)), jnp.ones((1, 10, 2))])
+    a = R.planned_action(g, made, 5, c.decide_at, (-1,))  # mean 0 on both dims
+    np.testing.assert_allclose(a, [[0.0, 1.0]])
+    chunk = R.RolloutConfig("chunk", execute=5)
+    assert (chunk.cycle, chunk.decide_at) == (5, (0,))
+    with pytest.raises(ValueError, match="protocol"):
+        R.RolloutConfig("hi4")
+
+
+@pytest.fixture(scope="module")
+def short_env():
+    return envs.make("tabletop-chain", max_steps=4)
+
+
+@pytest.mark.parametrize("protocol", ["chunk", "hi3"])
+def test_rollout_matches_a_plain_python_loop(short_env, protocol):
+    """4 environments, fixed chunks per decision: the jitted rollout == env.step in a Python loop
+    that executes the protocol's schedule."""
+    env = short_env
+    b = 4
+    rc = R.RolloutConfig(protocol, execute=2, num_cycles=2 if protocol == "hi3" else 3)
+    acts = jax.random.uniform(jax.random.key(3), (b, rc.num_decisions, 10, 7), minval=-1, maxval=1)
+
+    def decide(params, obs, instruction, key, knobs):
+        return jax.lax.dynamic_index_in_dim(knobs["actions"], knobs["decision"], 1, keepdims=False), {}
+
+    run = R.make_rollout(env, decide, rc)
+    keys = jax.random.split(jax.random.key(0), b)
+    last, rec = run(None, keys, jnp.arange(b), jax.random.key(1), {"actions": acts})
+    reset, step = jax.jit(env.reset), jax.jit(env.step)
+    for i in range(b):
+        s = reset(keys[i], i)
+        steps = 0
+        for n in range(rc.num_cycles):
+            for t in range(rc.cycle):
+                made = [n * len(rc.decide_at) + j for j, d in enumerate(rc.decide_at) if d <= t and t - d < 10]
+                plan = [np.asarray(acts[i, k, t - rc.decide_at[k - n * len(rc.decide_at)]]) for k in made]
+                a = np.mean(plan, axis=0)
+                a[-1] = 1.0 if a[-1] >= 0 else -1.0
+                if not bool(s.done):
+                    s = step(s, jnp.asarray(a))
+                    steps += 1
+        np.testing.assert_allclose(last.data.qpos[i], s.data.qpos, atol=1e-5)
+        assert int(rec.completed[i]) == int(s.metrics["completed"])
+        assert int(rec.steps_at[i].sum()) == steps
+
+
+def _tiny_policy(kind="flow"):
+    return policies.init_model(configs.get("tiny").policy[kind], 0)
+
+
+def _tiny_tap():
+    t = configs.get("tiny")
+    return tapjax.TapModels(verifier=tapjax.verifier.init_model(t.verifier, 1), vae=tapjax.vae.init_model(t.vae, 2))
+
+
+def test_tap_decider_knobs_select_the_base_draw_and_the_lowest():
+    pol, tap = _tiny_policy(), _tiny_tap()
+    b = 3
+    obs = jax.random.normal(jax.random.key(0), (b, pol.config.obs_dim))
+    ins = jnp.asarray(tapjax.language.embed(["open the drawer"] * b))
+    key = jax.random.key(5)
+    sampler = tapjax.SamplerConfig(num_policy=4, num_samples=6, gripper_dims=(-1,))
+    ref = tapjax.make_sample_and_select(sampler, policies.policy_fn(pol.config))(tap, obs, ins, key, None, pol)
+    dec = jax.jit(R.tap_decider(sampler, pol.config))
+    # One active candidate and a threshold nothing passes: the base policy's own first draw.
+    act1, aux1 = dec((pol, tap), obs, ins, key, R.knobs_for(b, R.NEVER, 1))
+    np.testing.assert_allclose(act1, tapjax.selection.binarize(ref.candidates[:, 0], (-1,)), atol=1e-5)
+    assert np.all(np.asarray(aux1["num_kept"]) == 0)
+    np.testing.assert_allclose(aux1["selected_score"], ref.scores[:, 0], atol=1e-5)
+    # sign -1 with no threshold passed: the lowest-scoring candidate.
+    actl, _ = dec((pol, tap), obs, ins, key, R.knobs_for(b, R.NEVER, 10, sign=-1.0))
+    low = ref.candidates[jnp.arange(b), jnp.argmin(ref.scores, 1)]
+    np.testing.assert_allclose(actl, tapjax.selection.binarize(low, (-1,)), atol=1e-5)
+    # Two policies in one decider: environment i keeps policy knobs["policy"][i]'s pool.
+    tok = _tiny_policy("token")
+    both = jax.jit(R.tap_decider(sampler, (pol.config, tok.config)))
+    kn = {**R.knobs_for(b, R.NEVER, 1)._asdict(), "policy": np.array([0, 1, 0], np.int32)}
+    act2, _ = both(((pol, tok), tap), obs, ins, key, kn)
+    np.testing.assert_allclose(act2[0], act1[0], atol=1e-5)
+    np.testing.assert_allclose(act2[2], act1[2], atol=1e-5)
+    assert not np.allclose(act2[1], act1[1])
+
+
+@pytest.mark.timeout(1500)  # two child processes, each compiling the rollout
+def test_one_and_eight_devices_give_the_same_rollout():
+    code = """
+        import json, jax, jax.numpy as jnp, numpy as np, configs
+        from tapjax import envs, policies, rollout as R
+        env = envs.make("tabletop-chain", max_steps=3)
+        pol = policies.init_model(configs.get("tiny").policy["flow"], 0)
+        run = R.make_rollout(env, R.policy_decider(pol.config), R.RolloutConfig("chunk", execute=2, num_cycles=2))
+        rec = R.run_batched(run, pol, np.arange(8), np.zeros(8, int), None, batch=8)
+        print("RESULT", json.dumps([len(jax.devices()), rec.steps_at.tolist(), rec.completed.tolist()]))
+    """
+    out = {}
+    for n in (1, 8):
+        env = dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
+        r = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env=env, capture_output=True, text=True,
+                           timeout=900, cwd=ROOT)
+        assert r.returncode == 0, r.stderr[-3000:]
+        ndev, steps, comp = json.loads(r.stdout.split("RESULT", 1)[1])
+        assert ndev == n
+        out[n] = (steps, comp)
+    assert out[1] == out[8]
