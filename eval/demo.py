@@ -1,78 +1,183 @@
-"""The core end to end on random weights: one `sample_and_select` call for a batch of environments.
+"""The main job: the shipped models on this machine, base policy vs + TapSampling on the same chains.
 
-    python -m eval.demo                      # defaults: B = 64, N = 4, M = 20, the authors' model sizes
-    python -m eval.demo --batch 256 --num-samples 60
+    python -m eval.demo                          # shipped models (tapjax.pretrained "tabletop"), 32 chains
+    python -m eval.demo --from-scratch           # train the tiny preset first (python -m train.all tiny)
+    python -m eval.demo --chains 64 --policy token
 
-Prints the shapes, compile time, per-call latency (median of repeats, after warm-up) of the shared
-and per-candidate scoring modes, and how many candidates passed the threshold. Weights are random,
-so the scores mean nothing yet: this shows the plumbing and the cost, not the method's benefit.
+Runs `chains` five-task chains of the evaluation set (held-out instruction paraphrases, the authors'
+execution protocol) twice: the base policy alone, and the same policy + TapSampling (N policy
+draws, M posterior samples, the verifier, the threshold the model card names); both on the same
+chains with the same reset keys. Prints the table (average length with 95% bootstrap CIs, success
+at each subtask, the paired gain), writes <out>/demo.{json,md,png}, and a GIF of one chain that
+shows the instruction, every decision's candidate scores and which candidates were kept. Rendering
+needs an offscreen OpenGL (OSMesa or EGL); without one the job says how to get it and still prints
+the table.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
+import pathlib
+import subprocess
+import sys
 import time
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import tyro
 
-import tapjax
+from eval import stats
+from tapjax import envs, pretrained, rollout as R
+from tapjax.config import SamplerConfig
 
 
 @dataclasses.dataclass(frozen=True)
 class DemoConfig:
-    batch: int = 64  # B environments
+    models: str = "tabletop"  # a shipped set (tapjax.pretrained.SETS) or a folder: a train.all root or exports
+    from_scratch: bool = False  # train the tiny preset first (runs/tiny) and use those models
+    policy: str = "flow"  # "flow" or "token"
+    chains: int = 32
+    instructions: str = "eval"  # "eval": held-out paraphrases; "train": the seen ones
+    protocol: str = "hi3"
     num_policy: int = 4  # N
     num_samples: int = 20  # M
-    repeats: int = 10
+    threshold: float | None = None  # None: the tuned threshold recorded with the models, else 0.08
+    out: pathlib.Path = pathlib.Path("runs/demo")
+    video: bool = True
     seed: int = 0
 
 
-def _policy(params, obs, tokens, key):
-    """A stand-in stochastic policy: obs-dependent mean, Gaussian noise. (B, O) -> (B, H, A)."""
-    mean = jnp.tanh(obs @ params)  # (B, H * A)
-    noise = 0.2 * jax.random.normal(key, mean.shape)
-    return jnp.clip(mean + noise, -1.0, 1.0).reshape(obs.shape[0], 10, 7)
+def _load(cfg: DemoConfig) -> tuple[pretrained.Pretrained, float]:
+    from eval import experiments as X
+
+    if cfg.from_scratch:
+        from train import all as train_all
+
+        train_all.run(train_all.AllConfig(preset="tiny", root=pathlib.Path("runs/tiny"), closed_loop=False))
+        models = X.load_models(pathlib.Path("runs/tiny"), (cfg.policy,), envs.make("tabletop"))
+    elif cfg.models in pretrained.SETS:
+        models = pretrained.load(cfg.models)
+    else:
+        models = X.load_models(pathlib.Path(cfg.models), (cfg.policy,), envs.make("tabletop"))
+    thr = cfg.threshold
+    if thr is None:
+        thr = models.meta.get("verifier", {}).get("extra", {}).get("tuned_threshold", {}).get(cfg.policy, 0.08)
+    return models, float(thr)
 
 
-def _time(fn, repeats):
+def run(cfg: DemoConfig) -> dict:
+    t_start = time.perf_counter()
+    if cfg.policy not in ("flow", "token"):
+        raise ValueError(f"policy: expected 'flow' or 'token', got {cfg.policy!r}")
+    if cfg.chains < 1:
+        raise ValueError(f"chains: expected >= 1, got {cfg.chains}")
+    models, thr = _load(cfg)
+    pol = models.policies[cfg.policy]
+    env = envs.TabletopChain(envs.TabletopConfig(instructions=cfg.instructions))
+    rc = R.rollout_config(env, cfg.protocol, chain=True)
+    idx = np.arange(cfg.chains)
+    seeds = np.full(cfg.chains, cfg.seed)
+    print(f"{cfg.chains} chains, policy {cfg.policy}, protocol {cfg.protocol}, {cfg.instructions} instructions, "
+          f"physics {env.physics}; N = {cfg.num_policy}, M = {cfg.num_samples}, threshold {thr}", flush=True)
     t0 = time.perf_counter()
-    jax.block_until_ready(fn())
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t0)
-    return compile_s, float(np.median(times)) * 1e3
+    base = R.run_batched(R.make_rollout(env, R.policy_decider(pol.config), rc), pol, idx, seeds, None, cfg.chains,
+                         reset_ids=idx)
+    t_base = time.perf_counter() - t0
+    sampler = SamplerConfig(num_policy=cfg.num_policy, num_samples=cfg.num_samples, gripper_dims=(-1,))
+    dec = R.tap_decider(sampler, pol.config, record_candidates=cfg.video)
+    t0 = time.perf_counter()
+    tap = R.run_batched(R.make_rollout(env, dec, dataclasses.replace(rc, trace=cfg.video)), (pol, models.tap), idx,
+                        seeds, R.knobs_for(cfg.chains, thr, sampler.num_candidates), cfg.chains, reset_ids=idx)
+    t_tap = time.perf_counter() - t0
+    result = {"policy": cfg.policy, "chains": cfg.chains, "instructions": cfg.instructions, "protocol": cfg.protocol,
+              "threshold": thr, "num_policy": cfg.num_policy, "num_samples": cfg.num_samples, "physics": env.physics,
+              "base": stats.chain_stats(base.completed), "tapsampling": stats.chain_stats(tap.completed),
+              "gain": stats.paired_gain(base.completed, tap.completed), "wall_s": {"base": t_base, "tapsampling": t_tap},
+              "models": cfg.models if not cfg.from_scratch else "runs/tiny (trained from scratch)"}
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    md = markdown(result)
+    print(md, flush=True)
+    (cfg.out / "demo.md").write_text(md)
+    plot(result, cfg.out / "demo.png")
+    if cfg.video:
+        result["video"] = video(cfg, env, tap, thr)
+    result["wall_s"]["total"] = time.perf_counter() - t_start
+    (cfg.out / "demo.json").write_text(json.dumps(result, indent=2, default=float))
+    print(f"wrote {cfg.out}/demo.md, demo.png, demo.json" + (f", {result['video']}" if result.get("video") else "")
+          + f" ({result['wall_s']['total']:.0f} s)")
+    return result
 
 
-def main(cfg: DemoConfig) -> None:
-    vae_cfg, ver_cfg = tapjax.VAEConfig(), tapjax.VerifierConfig()
-    print(f"devices: {jax.devices()}")
-    print(f"VAE {vae_cfg}\nverifier {ver_cfg}")
-    models = tapjax.TapModels(verifier=tapjax.verifier.init_model(ver_cfg, 1), vae=tapjax.vae.init_model(vae_cfg, 0))
-    key = jax.random.key(cfg.seed)
-    k_obs, k_pol, k_run = jax.random.split(key, 3)
-    obs = jax.random.normal(k_obs, (cfg.batch, ver_cfg.obs_dim))
-    tokens = jnp.tile(jnp.array([[5, 17, 42, 9, 0, 0]], jnp.int32), (cfg.batch, 1))
-    policy_params = 0.3 * jax.random.normal(k_pol, (ver_cfg.obs_dim, 70))
+def markdown(r: dict) -> str:
+    b, t, g = r["base"], r["tapsampling"], r["gain"]
+    ci = lambda c: f"[{c[0]:.2f}, {c[1]:.2f}]"  # noqa: E731
+    lines = [f"## {r['chains']} chains: `{r['policy']}` policy vs + TapSampling ({r['instructions']} instructions, "
+             f"protocol {r['protocol']}, physics {r['physics']})", "",
+             "| arm | avg len (95% CI) | task 1 | 2 | 3 | 4 | 5 |", "|---|---|---|---|---|---|---|"]
+    for name, a in (("base policy", b), (f"+ TapSampling (N {r['num_policy']}, M {r['num_samples']}, thr "
+                                         f"{r['threshold']})", t)):
+        lines.append(f"| {name} | {a['avg_len']:.2f} {ci(a['avg_len_ci'])} | "
+                     + " | ".join(f"{100 * x:.0f}%" for x in a["success_at"]) + " |")
+    lines += ["", f"Gain (paired: same chains, same reset keys): {g['gain']:+.2f} avg len, 95% CI {ci(g['gain_ci'])}; "
+                  f"{100 * g['improved']:.0f}% of chains longer, {100 * g['worsened']:.0f}% shorter."]
+    return "\n".join(lines) + "\n"
 
-    print(f"\nB = {cfg.batch}, N = {cfg.num_policy}, M = {cfg.num_samples}, K = {cfg.num_policy + cfg.num_samples}")
-    for scoring in ("shared", "per_candidate"):
-        sampler = tapjax.SamplerConfig(num_policy=cfg.num_policy, num_samples=cfg.num_samples, scoring=scoring,
-                                       gripper_dims=(-1,))
-        run = lambda: tapjax.sample_and_select(  # noqa: E731
-            models, obs, tokens, k_run, sampler, policy=_policy, policy_params=policy_params, check_values=False)
-        compile_s, ms = _time(run, cfg.repeats)
-        out = run()
-        print(f"[{scoring:>13}] compile {compile_s:6.1f} s   call {ms:8.1f} ms   "
-              f"action {tuple(out.action.shape)}  candidates {tuple(out.candidates.shape)}  "
-              f"kept/env {float(out.kept.sum(1).mean()):.1f}  valid {int(out.valid.sum())}/{cfg.batch}")
-    print("\n(random weights: scores are meaningless until the verifier is trained; see the README)")
+
+def plot(r: dict, path: pathlib.Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    names = ["base", "+ TapSampling"]
+    arms = [r["base"], r["tapsampling"]]
+    axes[0].bar(names, [a["avg_len"] for a in arms],
+                yerr=[[a["avg_len"] - a["avg_len_ci"][0] for a in arms], [a["avg_len_ci"][1] - a["avg_len"] for a in arms]],
+                capsize=4, color=["#999999", "#3b6fb6"])
+    axes[0].set(ylabel="average length (of 5)", title=f"{r['chains']} chains, paired gain {r['gain']['gain']:+.2f}")
+    for name, a in zip(names, arms):
+        axes[1].plot(range(1, 6), [100 * x for x in a["success_at"]], marker="o", label=name)
+    axes[1].set(xlabel="subtask", ylabel="chains reaching it (%)", title="Success by subtask")
+    axes[1].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def video(cfg: DemoConfig, env, rec: R.Record, threshold: float) -> str | None:
+    """A GIF of the TapSampling chain that went furthest: frames rendered in a subprocess (the GL
+    backend must be chosen before MuJoCo is imported), with the instruction and each decision's
+    candidate scores drawn beside them. Returns the path, or None (with how to get a GL backend)."""
+    i = int(np.argmax(rec.completed))
+    tr = rec.trace
+    steps = int(np.argmax(tr["done"][:, i])) + 1 if tr["done"][:, i].any() else len(tr["done"])
+    chain = env.chains[i]
+    # Per step: which decision's scores to show (the latest decision at or before the step).
+    rc = R.rollout_config(env, cfg.protocol, chain=True)
+    decision_steps = np.array([n * rc.cycle + d for n in range(rc.num_cycles) for d in rc.decide_at])
+    texts = [env.instruction_text(t, 0) for t in chain]
+    data = cfg.out / "demo_trace.npz"
+    np.savez_compressed(data, qpos=tr["qpos"][:steps, i], led=tr["led"][:steps, i], light=tr["light"][:steps, i],
+                        subtask=tr["subtask"][:steps, i], scores=rec.aux["scores"][:, i], kept=rec.aux["kept"][:, i],
+                        decision_steps=decision_steps, texts=np.array(texts), threshold=np.float32(threshold),
+                        completed=np.int32(rec.completed[i]), chain_index=np.int32(i))
+    out = cfg.out / "demo.gif"
+    errors = []
+    for gl in ([os.environ["MUJOCO_GL"]] if os.environ.get("MUJOCO_GL") else ["egl", "osmesa"]):
+        r = subprocess.run([sys.executable, "-m", "tapjax.envs.render", "--trace", str(data), "--out", str(out)],
+                           env=dict(os.environ, MUJOCO_GL=gl), capture_output=True, text=True, timeout=900)
+        if r.returncode == 0:
+            print(r.stdout.strip().splitlines()[-1] if r.stdout.strip() else f"wrote {out}")
+            return str(out)
+        errors.append(f"MUJOCO_GL={gl}: {(r.stderr.strip().splitlines() or ['?'])[-1]}")
+    print("No video: rendering needs an offscreen OpenGL and none worked here (" + "; ".join(errors) + "). "
+          "On Debian/Ubuntu: `apt-get install libosmesa6`, then `MUJOCO_GL=osmesa bash scripts/demo.sh`; on a GPU "
+          f"machine `MUJOCO_GL=egl`. The chain's trace is kept in {data} (render it later with "
+          f"`MUJOCO_GL=osmesa python -m tapjax.envs.render --trace {data} --out {out}`).")
+    return None
 
 
 if __name__ == "__main__":
-    main(tyro.cli(DemoConfig))
+    run(tyro.cli(DemoConfig))

@@ -134,7 +134,8 @@ class SkipTransformer(nnx.Module):
     """Post-norm transformer with U-Net long skips: (L-1)/2 down, 1 middle, (L-1)/2 up blocks.
 
     Before each up block the activation is concatenated with the output of the matching down block
-    (innermost first) and fused back to width d by a linear layer 2d -> d.
+    (innermost first) and fused back to width d by a linear layer 2d -> d. A final LayerNorm ends
+    the stack, as the authors' `SkipTransformerEncoder` does.
     x: (..., S, d) -> (..., S, d).
     """
 
@@ -146,6 +147,7 @@ class SkipTransformer(nnx.Module):
         self.middle = block()
         self.up = nnx.List([block() for _ in range(half)])
         self.fuse = nnx.List([nnx.Linear(2 * width, width, rngs=rngs) for _ in range(half)])
+        self.norm = nnx.LayerNorm(width, rngs=rngs)
 
     def __call__(self, x, key=None):
         keys = _split(key, 2 * len(self.down) + 1)
@@ -156,7 +158,7 @@ class SkipTransformer(nnx.Module):
         x = self.middle(x, keys.pop())
         for blk, fuse in zip(self.up, self.fuse):
             x = blk(fuse(jnp.concatenate([x, skips.pop()], axis=-1)), keys.pop())
-        return x
+        return self.norm(x)
 
 
 class HeadBlock(nnx.Module):

@@ -52,6 +52,7 @@ class RolloutConfig:
     execute: int = 5  # "chunk": actions of each chunk run before the next decision
     num_cycles: int = 100  # the most cycles an episode gets (the loop ends earlier once all are done)
     gripper_dims: tuple[int, ...] = (-1,)  # set to their sign in every executed action
+    trace: bool = False  # also record every step's qpos / LED / light / done (for rendering; memory T x B)
 
     def __post_init__(self):
         if self.protocol not in PROTOCOLS:
@@ -89,6 +90,7 @@ class Record(NamedTuple):
     success: jax.Array  # (B,) the episode ended in success (chain: all five done)
     nonfinite: jax.Array  # (B,) control steps where the physics, an action or a decider's aux was NaN / inf
     aux: Any  # the decider's aux, stacked over decisions: leaves (D, B, ...)
+    trace: Any = None  # with RolloutConfig.trace: {"qpos", "led", "light", "done", "subtask"}, leaves (T, B, ...)
 
 
 def _finite(tree) -> jax.Array:
@@ -134,10 +136,10 @@ def make_rollout(env, decide: Callable, config: RolloutConfig = RolloutConfig())
         decision_of = {t: j for j, t in enumerate(decide_at)}
 
         def cycle_body(c):
-            n, s, steps_at, bad, aux_buf = c
+            n, s, steps_at, bad, aux_buf, tr = c
 
             def one_step(carry, t):
-                s, chunks, made, steps_at, bad, aux_buf = carry
+                s, chunks, made, steps_at, bad, aux_buf, tr = carry
 
                 def decide_now(args):
                     s, chunks, made, aux_buf = args
@@ -160,13 +162,18 @@ def make_rollout(env, decide: Callable, config: RolloutConfig = RolloutConfig())
                 s2 = step(s, a)
                 last_ok = aux_buf["_ok"][n * q + jnp.sum(made) - 1]
                 ok = _finite(a) & last_ok & ~s2.info["nonfinite"]
-                return (s2, chunks, made, steps_at, bad + (live & ~ok), aux_buf), None
+                if config.trace:
+                    row = {"qpos": s2.data.qpos, "led": s2.info["led"], "light": s2.info["light"], "done": s2.done,
+                           "subtask": s2.info.get("subtask", jnp.zeros((b,), jnp.int32))}
+                    tr = jax.tree.map(lambda buf, x: jax.lax.dynamic_update_index_in_dim(buf, x, n * cycle + t, 0),
+                                      tr, row)
+                return (s2, chunks, made, steps_at, bad + (live & ~ok), aux_buf, tr), None
 
             chunks = jnp.zeros((q,) + chunk0.shape, chunk0.dtype)
             made = jnp.zeros((q,), bool)
-            (s, _, _, steps_at, bad, aux_buf), _ = jax.lax.scan(
-                one_step, (s, chunks, made, steps_at, bad, aux_buf), jnp.arange(cycle))
-            return n + 1, s, steps_at, bad, aux_buf
+            (s, _, _, steps_at, bad, aux_buf, tr), _ = jax.lax.scan(
+                one_step, (s, chunks, made, steps_at, bad, aux_buf, tr), jnp.arange(cycle))
+            return n + 1, s, steps_at, bad, aux_buf, tr
 
         def cond(c):
             n, s = c[0], c[1]
@@ -175,12 +182,19 @@ def make_rollout(env, decide: Callable, config: RolloutConfig = RolloutConfig())
         aux_shapes = dict(aux0, _ok=jax.ShapeDtypeStruct((b,), jnp.bool_))
         aux_buf = jax.tree.map(lambda x: jnp.zeros((config.num_decisions,) + x.shape, x.dtype), aux_shapes)
         steps_at = jnp.zeros((b, chains.CHAIN_LENGTH), jnp.int32)
-        init = (jnp.int32(0), s0, steps_at, jnp.zeros((b,), jnp.int32), aux_buf)
+        tr = None
+        if config.trace:
+            t_max = config.num_cycles * cycle
+            first = {"qpos": s0.data.qpos, "led": s0.info["led"], "light": s0.info["light"], "done": s0.done,
+                     "subtask": s0.info.get("subtask", jnp.zeros((b,), jnp.int32))}
+            tr = jax.tree.map(lambda x: jnp.broadcast_to(x, (t_max,) + x.shape), first)  # steps never run: done
+            tr["done"] = jnp.ones_like(tr["done"])
+        init = (jnp.int32(0), s0, steps_at, jnp.zeros((b,), jnp.int32), aux_buf, tr)
         # A while loop, not a scan: it stops once every environment is done (a batch of failed
         # chains costs one subtask, not five). Decisions never taken keep zeros in `aux`.
-        _, s, steps_at, bad, aux_buf = jax.lax.while_loop(cond, cycle_body, init)
+        _, s, steps_at, bad, aux_buf, tr = jax.lax.while_loop(cond, cycle_body, init)
         aux_buf.pop("_ok")
-        return s, Record(s.metrics["completed"], steps_at, s.success > 0, bad, aux_buf)
+        return s, Record(s.metrics["completed"], steps_at, s.success > 0, bad, aux_buf, tr)
 
     @jax.jit
     def run(params, keys, task_arg, key, knobs=None, split=None):
@@ -239,7 +253,8 @@ def run_batched(run: Callable, params, task_arg: np.ndarray, seeds: np.ndarray, 
         _, rec = run(params, *args[:2], jax.random.fold_in(jax.random.key(int(seeds[i0])), i0), args[2], args[3])
         take = min(batch, n - i0)
         out.append(Record(*(np.asarray(x)[:take] for x in rec[:4]),
-                          jax.tree.map(lambda x: np.asarray(x)[:, :take], rec.aux)))
+                          jax.tree.map(lambda x: np.asarray(x)[:, :take], rec.aux),
+                          None if rec.trace is None else jax.tree.map(lambda x: np.asarray(x)[:, :take], rec.trace)))
         if progress:
             progress(take)
     return _cat(out)
@@ -247,9 +262,11 @@ def run_batched(run: Callable, params, task_arg: np.ndarray, seeds: np.ndarray, 
 
 def _cat(recs: list[Record]) -> Record:
     per_env = lambda xs: np.concatenate(xs, 0)  # noqa: E731
+    per_step = lambda *xs: np.concatenate(xs, 1)  # noqa: E731
     return Record(per_env([r.completed for r in recs]), per_env([r.steps_at for r in recs]),
                   per_env([r.success for r in recs]), per_env([r.nonfinite for r in recs]),
-                  jax.tree.map(lambda *xs: np.concatenate(xs, 1), *[r.aux for r in recs]))
+                  jax.tree.map(per_step, *[r.aux for r in recs]),
+                  None if recs[0].trace is None else jax.tree.map(per_step, *[r.trace for r in recs]))
 
 
 # ---- deciders ----
@@ -264,11 +281,13 @@ def policy_decider(config) -> Callable:
     return decide
 
 
-def tap_decider(sampler: SamplerConfig, policy_config) -> Callable:
+def tap_decider(sampler: SamplerConfig, policy_config, record_candidates: bool = False) -> Callable:
     """TapSampling through `tapjax.make_sample_and_select`: params = (policy Model, TapModels),
     knobs = `tapjax.Knobs` (per-environment threshold, active candidates, sampler, sign). aux per
     decision: the mean score of what was kept (the chosen one's when none), how many were kept,
     the best and the first (policy) candidate's score, and the candidates' spread.
+
+    `record_candidates` adds each decision's scores (B, K) and kept (B, K) to aux (for videos).
 
     With a tuple of policy configs, params = (tuple of policy Models, TapModels) and knobs is a dict
     with the `Knobs` fields and "policy" (B,) int: each environment's base policy (arms of several
@@ -292,7 +311,10 @@ def tap_decider(sampler: SamplerConfig, policy_config) -> Callable:
         policy_models, models = params
         pp = (policy_models, knobs["policy"]) if several else policy_models
         out = sas(models, obs, instruction, key, policy_params=pp, knobs=_knobs(knobs))
-        return out.action, decision_aux(out, _knobs(knobs))
+        aux = decision_aux(out, _knobs(knobs))
+        if record_candidates:
+            aux.update(scores=jnp.where(jnp.isfinite(out.scores), out.scores, -1e9), kept=out.kept)  # -1e9: inactive
+        return out.action, aux
 
     decide.sample_and_select = sas
     decide.num_candidates = sampler.num_candidates

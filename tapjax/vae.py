@@ -5,8 +5,8 @@ are projected to the latent mean and log-variance (clamped to [-c, c]). Decoder:
 projected to one token, followed by H zero query tokens; the last H outputs are projected to A.
 Both are `SkipTransformer`s (post-norm, U-Net long skips) with learned positional embeddings.
 
-Loss (the authors' recipe): Huber(delta) reconstruction, mean over elements, + kl_weight * KL to
-N(0, I), summed over latent dims and averaged over the batch.
+Loss (the authors' `trainer.calc_loss`): Huber(delta) reconstruction, mean over elements, +
+kl_weight * KL to N(0, I), averaged over the batch and the latent dims (per-element mean).
 """
 
 from __future__ import annotations
@@ -87,8 +87,9 @@ def _decode(model: Model, z):
 
 def encode(model: Model, actions: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Posterior of each chunk (eval mode, jitted). actions: (..., H, A) -> mean, logvar: (..., D)."""
+    check("model", model)
     c = model.config
-    _checks.check_array("actions", actions, ndim=None)
+    _checks.check_array("actions", actions, ndim=None, finite=True)
     if actions.ndim < 2 or actions.shape[-2:] != (c.horizon, c.action_dim):
         raise ValueError(f"actions: expected shape (..., {c.horizon}, {c.action_dim}), got {tuple(actions.shape)}")
     return _encode(model, actions)
@@ -96,8 +97,9 @@ def encode(model: Model, actions: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 def decode(model: Model, z: jax.Array) -> jax.Array:
     """Chunks from latents (eval mode, jitted). z: (..., D) -> (..., H, A)."""
+    check("model", model)
     c = model.config
-    _checks.check_array("z", z, ndim=None)
+    _checks.check_array("z", z, ndim=None, finite=True)
     if z.ndim < 1 or z.shape[-1] != c.latent_dim:
         raise ValueError(f"z: expected shape (..., {c.latent_dim}), got {tuple(z.shape)}")
     return _decode(model, z)
@@ -117,7 +119,7 @@ def kl_to_standard_normal(mean: jax.Array, logvar: jax.Array) -> jax.Array:
 class LossMetrics(NamedTuple):
     loss: jax.Array
     recon: jax.Array  # mean Huber
-    kl: jax.Array  # mean over the batch of the summed KL
+    kl: jax.Array  # KL per latent dim, averaged over the batch (the term the loss weighs)
     mse: jax.Array  # mean squared reconstruction error, for reports
 
 
@@ -139,7 +141,7 @@ def make_loss(graphdef: nnx.GraphDef, config: VAEConfig) -> Callable:
         recon_actions = vae.decode(z, k_dec)
         err = recon_actions - actions
         recon = jnp.mean(huber(err, config.huber_delta))
-        kl = jnp.mean(kl_to_standard_normal(mean, logvar))
+        kl = jnp.mean(kl_to_standard_normal(mean, logvar)) / config.latent_dim  # mean over batch and latent dims
         total = recon + config.kl_weight * kl
         return total, LossMetrics(total, recon, kl, jnp.mean(err**2))
 

@@ -52,7 +52,22 @@ def test_loss_is_huber_plus_weighted_kl():
     mean, logvar = vae.encode(model, actions)
     recon = vae.decode(model, mean)  # key=None: the latent is the posterior mean
     np.testing.assert_allclose(m.recon, jnp.mean(vae.huber(recon - actions, 1.0)), rtol=1e-5)
-    np.testing.assert_allclose(m.kl, jnp.mean(vae.kl_to_standard_normal(mean, logvar)), rtol=1e-5)
+    # The authors' calc_loss: -0.5 * mean(1 + logvar - mu^2 - exp(logvar)), over the batch AND the latent dims.
+    np.testing.assert_allclose(m.kl, -0.5 * jnp.mean(1 + logvar - mean**2 - jnp.exp(logvar)), rtol=1e-5)
+    np.testing.assert_allclose(m.kl, jnp.mean(vae.kl_to_standard_normal(mean, logvar)) / cfg.latent_dim, rtol=1e-5)
+
+
+def test_skip_transformer_ends_with_a_layer_norm():
+    """As the authors' SkipTransformerEncoder: every output token has zero mean and unit variance
+    over its width (the final LayerNorm's scale 1 and bias 0 at init)."""
+    from flax import nnx
+
+    from tapjax.nn import SkipTransformer
+
+    st = SkipTransformer(16, 16, 2, 3, 0.0, rngs=nnx.Rngs(0))
+    y = st(3.0 + 5.0 * jax.random.normal(jax.random.key(1), (2, 5, 16)))
+    np.testing.assert_allclose(jnp.mean(y, -1), 0.0, atol=1e-5)
+    np.testing.assert_allclose(jnp.std(y, -1), 1.0, atol=1e-3)
 
 
 def test_logvar_is_clamped():

@@ -3,7 +3,12 @@
 Headless machines need an offscreen GL: `MUJOCO_GL=egl` on a GPU machine, `MUJOCO_GL=osmesa` on a
 CPU-only one (Debian: `apt-get install libosmesa6`). Set it before the first `import mujoco`.
 
-    python -m tapjax.envs.render --task open_drawer --out runs/open_drawer.gif
+    python -m tapjax.envs.render --task open_drawer --out runs/open_drawer.gif            # the scripted expert
+    python -m tapjax.envs.render --trace runs/demo/demo_trace.npz --out runs/demo/demo.gif  # a recorded rollout
+
+A trace (what `eval.demo` writes) holds a TapSampling chain's per-step qpos / LED / light / subtask
+and per-decision candidate scores; its video shows the scene beside the current instruction and
+the latest decision's scores, the kept candidates highlighted against the threshold.
 """
 
 from __future__ import annotations
@@ -12,6 +17,26 @@ import dataclasses
 import pathlib
 
 import numpy as np
+
+
+GL_HINT = ("rendering needs an offscreen OpenGL: on a CPU machine `apt-get install libosmesa6` and "
+           "`MUJOCO_GL=osmesa`; on a GPU machine `MUJOCO_GL=egl`")
+
+
+def check_gl() -> None:
+    """Raises SystemExit with how to get an offscreen OpenGL when MUJOCO_GL is unset or fails."""
+    import os
+
+    if not os.environ.get("MUJOCO_GL"):
+        raise SystemExit(f"render: MUJOCO_GL is not set; {GL_HINT}")
+    import mujoco
+
+    try:
+        with mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), 8, 8):
+            pass
+    except Exception as e:  # MuJoCo raises bare GL errors (AttributeError, mujoco.FatalError, ...)
+        raise SystemExit(f"render: MUJOCO_GL={os.environ['MUJOCO_GL']} does not work here "
+                         f"({type(e).__name__}: {e}); {GL_HINT}") from e
 
 
 def render_frames(qpos: np.ndarray, led: np.ndarray, light: np.ndarray, *, camera: str = "front", width: int = 320,
@@ -51,9 +76,53 @@ def save_video(frames: list[np.ndarray], path: str | pathlib.Path, fps: float = 
     return path
 
 
+def annotated_frames(trace: dict, every: int = 2, camera: str = "front") -> list[np.ndarray]:
+    """Frames of a trace with a side panel: the subtask's instruction and the latest decision's K
+    candidate scores (bars; kept ones in blue, the threshold dashed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenes = render_frames(trace["qpos"], trace["led"], trace["light"], camera=camera, every=every)
+    steps = np.arange(0, len(trace["qpos"]), every)
+    dsteps = np.asarray(trace["decision_steps"])
+    scores, kept = np.asarray(trace["scores"]), np.asarray(trace["kept"])
+    texts = [str(t) for t in trace["texts"]]
+    k = scores.shape[1]
+    fig = plt.figure(figsize=(8.0, 3.0), dpi=80)
+    ax_img = fig.add_axes([0.0, 0.0, 0.5, 0.86])
+    ax_bar = fig.add_axes([0.58, 0.14, 0.4, 0.66])
+    title = fig.text(0.01, 0.93, "", fontsize=10)
+    img = ax_img.imshow(scenes[0])
+    ax_img.axis("off")
+    bars = ax_bar.bar(np.arange(k), np.zeros(k), color="#bbbbbb")
+    ax_bar.axhline(float(trace["threshold"]), ls="--", color="k", lw=0.8)
+    lo, hi = np.percentile(scores[scores > -1e8], [1, 99]) if np.any(scores > -1e8) else (-0.1, 0.1)
+    ax_bar.set(ylim=(min(lo, -0.02), max(hi, float(trace["threshold"]) + 0.02)), xlabel="candidate (N policy, then M sampled)",
+               ylabel="predicted progress")
+    sub = ax_bar.set_title("", fontsize=8)
+    out = []
+    for frame, t in zip(scenes, steps):
+        j = int(np.searchsorted(dsteps, t, side="right")) - 1  # the latest decision at or before step t
+        st = int(trace["subtask"][t])
+        title.set_text(f"subtask {st + 1}/5: \"{texts[st]}\"")
+        img.set_data(frame)
+        s, kp = scores[max(j, 0)], kept[max(j, 0)]
+        for b, v, kk in zip(bars, s, kp):
+            b.set_height(max(v, -1.0))
+            b.set_color("#3b6fb6" if kk else "#bbbbbb")
+        sub.set_text(f"decision {j + 1}: {int(kp.sum())} of {k} kept (score > threshold); step {t}")
+        fig.canvas.draw()
+        out.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
+    plt.close(fig)
+    return out
+
+
 @dataclasses.dataclass(frozen=True)
 class RenderConfig:
     task: str = "open_drawer"  # a task name, or a chain index (digits) with --chain
+    trace: pathlib.Path | None = None  # render a recorded rollout (eval.demo's trace) instead of the expert
     chain: bool = False
     out: pathlib.Path = pathlib.Path("runs/episode.gif")
     seed: int = 0
@@ -61,6 +130,17 @@ class RenderConfig:
 
 
 def main(cfg: RenderConfig) -> None:
+    check_gl()
+    if cfg.trace is not None:
+        if not pathlib.Path(cfg.trace).is_file():
+            raise SystemExit(f"render: no trace file {cfg.trace} (eval.demo writes one)")
+        with np.load(cfg.trace, allow_pickle=False) as z:
+            trace = {k: z[k] for k in z.files}
+        frames = annotated_frames(trace, camera=cfg.camera)
+        save_video(frames, cfg.out)
+        print(f"wrote {cfg.out}: {len(frames)} frames of chain {int(trace['chain_index'])} "
+              f"({int(trace['completed'])} of 5 subtasks)")
+        return
     import jax
 
     import tapjax.envs as envs
