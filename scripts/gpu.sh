@@ -10,7 +10,7 @@
 # models, re-packed after every trainer, < 16 MiB) and results.tgz (main table + REPORT.md).
 # Wheels under .whl (../shared/tools/device-wheels.sh: MuJoCo, tyro, websockets) are installed when
 # MuJoCo or tyro is missing. Extra flags for every train.all call go in TRAIN_FLAGS, for the
-# experiments in EVAL_FLAGS.
+# experiments in EVAL_FLAGS. Re-running a trainer stage replaces that stage's run (--overwrite).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 ROOT=${ROOT:-runs/default}
@@ -32,7 +32,7 @@ train_stage() {  # one stage of train.all: the others are skipped, earlier resul
   local skip=()
   for s in "${all[@]}"; do [ "$s" = "$1" ] || skip+=("$s"); done
   python3 -m train.all default --root "$ROOT" --skip "${skip[@]}" --report "$OUT/training.md" \
-    --export "$ROOT/export" ${TRAIN_FLAGS:-}
+    --export "$ROOT/export" --overwrite ${TRAIN_FLAGS:-}
   [ -d "$ROOT/export" ] && tar czf "$OUT/models.tgz" -C "$ROOT" export
 }
 

@@ -3,8 +3,12 @@
 A checkpoint directory holds one sub-directory per saved step (Orbax's CheckpointManager, which
 writes each step to a temporary directory and renames it when complete, so a crash mid-save leaves
 the previous step loadable). Each step holds:
-  state  the TrainState (params, optimizer state, EMA, step) and the RNG key data
-  meta   JSON: {"model_config": {...}, "train_config": {...}, "extra": {...}}
+  state           the TrainState (params, optimizer state, EMA, step) and the RNG key data
+  meta            JSON: {"model_config": {...}, "train_config": {...}, "extra": {...}}
+  INTEGRITY.json  every file's size and SHA-256, written once the step is committed
+Loading verifies the digests and that the arrays are finite; a damaged step is refused with a
+`CheckpointError` naming the step and the file, and resuming falls back to the newest intact step
+(with a warning). Rotation keeps the newest `keep` intact steps, so it never deletes the last good one.
 
     save(directory, step, state, key, meta)
     state, key, meta = restore(directory, like_state)        # the latest step
@@ -16,12 +20,16 @@ Inference-only single-file models (what ships) are `tapjax.pretrained`.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import pathlib
+import shutil
+import warnings
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 from flax import nnx
@@ -74,8 +82,16 @@ def config_diff(saved: dict, current: dict, prefix: str = "") -> list[str]:
     return out
 
 
-def _manager(directory: str | os.PathLike, keep: int = 2, create: bool = True) -> ocp.CheckpointManager:
-    options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=create)
+INTEGRITY = "INTEGRITY.json"  # per step: every file's size and SHA-256, written after Orbax's commit
+
+
+class CheckpointError(ValueError):
+    """A checkpoint step is damaged or incomplete; the message names the step and the file."""
+
+
+def _manager(directory: str | os.PathLike, create: bool = True) -> ocp.CheckpointManager:
+    # No max_to_keep: rotation is ours (`_prune`), so it never deletes the newest intact step.
+    options = ocp.CheckpointManagerOptions(max_to_keep=None, create=create)
     return ocp.CheckpointManager(pathlib.Path(directory).absolute(), options=options)
 
 
@@ -83,26 +99,113 @@ def jsonable(meta: dict) -> dict:
     return json.loads(json.dumps(meta, default=lambda o: o.item() if isinstance(o, np.generic) else str(o)))
 
 
+def _sha256(path: pathlib.Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _files(step_dir: pathlib.Path) -> dict[str, dict]:
+    return {str(p.relative_to(step_dir)): {"bytes": p.stat().st_size, "sha256": _sha256(p)}
+            for p in sorted(step_dir.rglob("*")) if p.is_file() and p.name != INTEGRITY}
+
+
+def step_dir(directory, step: int) -> pathlib.Path:
+    return pathlib.Path(directory).absolute() / str(int(step))
+
+
+def _write_integrity(directory, step: int) -> None:
+    d = step_dir(directory, step)
+    tmp = d / (INTEGRITY + ".tmp")
+    tmp.write_text(json.dumps({"step": int(step), "files": _files(d)}, indent=1))
+    os.replace(tmp, d / INTEGRITY)
+
+
+def verify_step(directory, step: int) -> str | None:
+    """None if step `step` is intact, else what is wrong with it (naming the step and the file)."""
+    d = step_dir(directory, step)
+    f = d / INTEGRITY
+    if not f.is_file():
+        return f"step {step}: no {INTEGRITY} in {d} (the save did not finish, or the file was removed)"
+    try:
+        want = json.loads(f.read_text())["files"]
+    except (ValueError, KeyError) as e:
+        return f"step {step}: {f} is unreadable ({type(e).__name__}: {e})"
+    for rel, w in want.items():
+        p = d / rel
+        if not p.is_file():
+            return f"step {step}: {p} is missing"
+        if p.stat().st_size != w["bytes"]:
+            return f"step {step}: {p} has {p.stat().st_size} bytes, {w['bytes']} were written (truncated or replaced)"
+        if _sha256(p) != w["sha256"]:
+            return f"step {step}: {p} does not match its SHA-256 from the save (the file is damaged)"
+    return None
+
+
+def steps(directory) -> list[int]:
+    """Every complete (committed) step under `directory`, newest first."""
+    if not pathlib.Path(directory).is_dir():
+        return []
+    with _manager(directory, create=False) as mngr:
+        return sorted(mngr.all_steps(), reverse=True)
+
+
+def _prune(directory, keep: int) -> None:
+    """Keeps the `keep` newest intact steps; deletes older steps and damaged ones below them."""
+    intact = 0
+    for st in steps(directory):
+        if intact >= keep:
+            shutil.rmtree(step_dir(directory, st), ignore_errors=True)
+        elif verify_step(directory, st) is None:
+            intact += 1
+
+
 def save(directory, step: int, state, key: jax.Array, meta: dict, keep: int = 2) -> None:
-    """Writes step `step` (blocking until it is on disk) and keeps the `keep` newest steps."""
-    with _manager(directory, keep) as mngr:
+    """Writes step `step` (blocking until it is on disk, each file's digest recorded), then keeps the
+    `keep` newest intact steps. Non-finite parameters are refused before anything is written."""
+    leaves = jax.tree_util.tree_flatten_with_path(getattr(state, "params", state))[0]
+    for path, leaf in leaves:
+        if jnp.issubdtype(getattr(leaf, "dtype", np.int32), jnp.floating) and not bool(jnp.all(jnp.isfinite(leaf))):
+            raise FloatingPointError(f"checkpoint: refusing to save step {step} to {directory}: parameter "
+                                     f"{jax.tree_util.keystr(path)} is not finite")
+    if step_dir(directory, step).exists():  # a damaged step a fallback resume is now re-writing
+        shutil.rmtree(step_dir(directory, step))
+    with _manager(directory) as mngr:
         tree = {"train_state": state, "key": jax.random.key_data(key)}
         mngr.save(int(step), args=ocp.args.Composite(state=ocp.args.StandardSave(tree),
-                                                     meta=ocp.args.JsonSave(jsonable(meta))))
+                                                     meta=ocp.args.JsonSave(jsonable(meta))), force=True)
         mngr.wait_until_finished()
+    _write_integrity(directory, step)
+    _prune(directory, keep)
 
 
 def latest_step(directory) -> int | None:
-    if not pathlib.Path(directory).is_dir():
-        return None
-    with _manager(directory, create=False) as mngr:
-        return mngr.latest_step()
+    """The newest complete step (intact or not; see `latest_intact_step`)."""
+    s = steps(directory)
+    return s[0] if s else None
+
+
+def latest_intact_step(directory, warn: bool = True) -> int | None:
+    """The newest step that passes `verify_step`; each damaged newer step is reported (warnings)."""
+    for st in steps(directory):
+        problem = verify_step(directory, st)
+        if problem is None:
+            return st
+        if warn:
+            warnings.warn(f"checkpoint {directory}: {problem}; trying an older step", stacklevel=2)
+    return None
 
 
 def read_meta(directory, step: int | None = None) -> dict:
     step = _step(directory, step)
-    with _manager(directory, create=False) as mngr:
-        return dict(mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"])
+    try:
+        with _manager(directory, create=False) as mngr:
+            return dict(mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"])
+    except Exception as e:  # Orbax / JSON errors on a damaged meta: name the step
+        raise CheckpointError(f"checkpoint {directory}: step {step}'s meta cannot be read ({type(e).__name__}: "
+                              f"{str(e)[:200]})") from e
 
 
 def _step(directory, step):
@@ -113,16 +216,44 @@ def _step(directory, step):
     return step
 
 
+def _checked(directory, step: int) -> None:
+    problem = verify_step(directory, step)
+    if problem is not None:
+        older = [st for st in steps(directory) if st < step and verify_step(directory, st) is None]
+        hint = f"; the newest intact step is {older[0]} (pass step={older[0]})" if older else "; no intact step remains"
+        raise CheckpointError(f"checkpoint {directory}: {problem}{hint}")
+
+
+def _finite_or_raise(directory, step, tree, what: str) -> None:
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        a = np.asarray(leaf)
+        if np.issubdtype(a.dtype, np.floating) and not np.all(np.isfinite(a)):
+            raise CheckpointError(f"checkpoint {directory}: step {step}: {what} {jax.tree_util.keystr(path)} holds "
+                                  f"non-finite values")
+
+
 def restore(directory, like_state, step: int | None = None):
-    """(train_state, key, meta) of `step` (default: the latest), shaped like `like_state`."""
-    step = _step(directory, step)
+    """(train_state, key, meta) of `step`, shaped like `like_state`. With step None: the newest
+    intact step; a damaged newer one is skipped with a warning that names it (resume falls back)."""
+    if step is None:
+        step = latest_intact_step(directory)
+        if step is None:
+            raise CheckpointError(f"checkpoint {directory}: no intact step to resume from (steps "
+                                  f"{steps(directory)} are all damaged or incomplete)")
+    else:
+        _checked(directory, step)
     abstract = {"train_state": jax.tree.map(ocp.utils.to_shape_dtype_struct, like_state),
                 "key": jax.ShapeDtypeStruct((2,), np.uint32)}
-    with _manager(directory, create=False) as mngr:
-        out = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
-                                                         meta=ocp.args.JsonRestore()))
+    try:
+        with _manager(directory, create=False) as mngr:
+            out = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
+                                                             meta=ocp.args.JsonRestore()))
+    except Exception as e:
+        raise CheckpointError(f"checkpoint {directory}: step {step} cannot be restored ({type(e).__name__}: "
+                              f"{str(e)[:300]})") from e
     tree = out["state"]
-    return tree["train_state"], jax.random.wrap_key_data(tree["key"]), dict(out["meta"])
+    _finite_or_raise(directory, step, tree["train_state"], "state")
+    return tree["train_state"], jax.random.wrap_key_data(tree["key"]), dict(out["meta"]) | {"restored_step": int(step)}
 
 
 def load_model(directory, step: int | None = None, use_ema: bool = True) -> tuple[Any, dict]:
@@ -133,6 +264,8 @@ def load_model(directory, step: int | None = None, use_ema: bool = True) -> tupl
     """
     from tapjax import policies, vae, verifier  # the model modules import this one's config only
 
+    step = _step(directory, step)
+    _checked(directory, step)
     meta = read_meta(directory, step)
     cfg = config_from_dict(meta["model_config"])
     init = {config_lib.VAEConfig: vae.init_model, config_lib.VerifierConfig: verifier.init_model,
@@ -142,10 +275,15 @@ def load_model(directory, step: int | None = None, use_ema: bool = True) -> tupl
     model = jax.eval_shape(lambda: init(cfg, 0))
     has_ema = meta.get("extra", {}).get("has_ema", False)
     # Restore the raw tree (no optimizer template needed): only params or the EMA are kept.
-    with _manager(directory, create=False) as mngr:
-        raw = mngr.restore(_step(directory, step), args=ocp.args.Composite(state=ocp.args.StandardRestore()))
+    try:
+        with _manager(directory, create=False) as mngr:
+            raw = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
+    except Exception as e:
+        raise CheckpointError(f"checkpoint {directory}: step {step} cannot be read ({type(e).__name__}: "
+                              f"{str(e)[:300]})") from e
     ts = raw["state"]["train_state"]
     tree = ts["ema"] if (use_ema and has_ema and ts.get("ema") is not None) else ts["params"]
+    _finite_or_raise(directory, step, tree, "parameter")
     params = model.params
     try:
         nnx.replace_by_pure_dict(params, _unwrap_values(tree))

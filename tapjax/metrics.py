@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from tapjax import _checks
 
@@ -29,7 +30,7 @@ def mmd(x: jax.Array, y: jax.Array, gamma: float) -> jax.Array:
     _checks.check_array("y", y, shape=(None, x.shape[1]))
     if x.shape[0] < 1 or y.shape[0] < 1:
         raise ValueError(f"x, y: expected at least one sample each, got shapes {tuple(x.shape)} and {tuple(y.shape)}")
-    if _checks.is_concrete(gamma) and not gamma > 0:
-        raise ValueError(f"gamma: expected > 0, got {gamma!r}")
+    if _checks.is_concrete(gamma) and not (float(gamma) > 0 and np.isfinite(float(gamma))):
+        raise ValueError(f"gamma: expected a finite number > 0, got {gamma!r}")
     k = lambda u, v: jnp.mean(jnp.exp(-gamma * _sq_dists(u, v)))  # noqa: E731
     return jnp.sqrt(jnp.maximum(k(x, x) + k(y, y) - 2.0 * k(x, y), 0.0))

@@ -40,6 +40,7 @@ class AllConfig:
     report: pathlib.Path | None = None
     closed_loop: bool | None = None  # single-task + chain success of each policy after training (default: not on tiny)
     export: pathlib.Path | None = None  # also write inference-only models to <export>/<stage>.npz
+    overwrite: bool = False  # re-train stages whose folders already hold a run (otherwise refused)
 
 
 def run(cfg: AllConfig) -> dict:
@@ -81,7 +82,8 @@ def run(cfg: AllConfig) -> dict:
     for stage, fn in trainers.items():
         if stage in cfg.skip:
             continue
-        c = dataclasses.replace(configs.training(stage, cfg.preset), data=str(data), out=root / stage)
+        c = dataclasses.replace(configs.training(stage, cfg.preset), data=str(data), out=root / stage,
+                                overwrite=cfg.overwrite)
         closed = cfg.closed_loop if cfg.closed_loop is not None else cfg.preset != "tiny"
         if not closed and stage.startswith("policy"):
             c = dataclasses.replace(c, eval_episodes_per_task=0, eval_chains=0)

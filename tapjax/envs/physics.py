@@ -56,7 +56,14 @@ class _CRollout:
                                axis=1).astype(np.float64)
         control = np.repeat(np.reshape(ctrl, (b, 1, -1)).astype(np.float64), self.substeps, axis=1)
         out, _ = mj_rollout.rollout(self.model, self.datas, state, control, persistent_pool=True)
-        last = out[:, -1]
+        last = out[:, -1].copy()
+        # MuJoCo resets a diverged simulation (NaN / huge qvel) to its initial state and goes on: a
+        # silent "healing" that the JAX side must see. A reset shows as time not advancing by
+        # `substeps` steps; such a state (and a non-finite input) comes back as NaN, so the suite
+        # flags it and ends the episode.
+        advanced = np.abs(last[:, 0] - (state[:, 0] + self.substeps * self.model.opt.timestep)) < 1e-6 * self.substeps
+        bad = ~advanced | ~np.all(np.isfinite(state), axis=1)
+        last[bad, 1:] = np.nan
         nq = self.model.nq
         return (last[:, 0].reshape(lead).astype(time.dtype), last[:, 1 : 1 + nq].reshape(qpos.shape).astype(qpos.dtype),
                 last[:, 1 + nq :].reshape(qvel.shape).astype(qvel.dtype))

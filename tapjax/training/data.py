@@ -34,6 +34,28 @@ def load_episodes(spec: str | pathlib.Path, horizon: int, max_per_task: int | No
     return episodes
 
 
+def fingerprint(spec: str | pathlib.Path) -> dict:
+    """What identifies a dataset for `--resume`: its spec and every file's relative path, size and
+    SHA-256 (files over 256 MiB: size and the first and last MiB)."""
+    import hashlib
+
+    s = str(spec)
+    path = pathlib.Path(s.split(":", 1)[1] if ":" in s and not pathlib.Path(s).exists() else s)
+    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path] if path.is_file() else []
+    h = hashlib.sha256()
+    for f in files:
+        size = f.stat().st_size
+        h.update(f"{f.relative_to(path) if path.is_dir() else f.name}:{size}".encode())
+        with open(f, "rb") as fh:
+            if size <= 256 << 20:
+                h.update(fh.read())
+            else:
+                h.update(fh.read(1 << 20))
+                fh.seek(-(1 << 20), 2)
+                h.update(fh.read())
+    return {"spec": s, "files": len(files), "sha256": h.hexdigest()}
+
+
 def write_summary(out: pathlib.Path, summary: dict) -> None:
     (pathlib.Path(out) / "summary.json").write_text(json.dumps(summary, indent=2, default=lambda o: float(np.asarray(o))))
 
@@ -43,6 +65,6 @@ def run_dict(cfg) -> dict:
     (paths, resume, sweeps and the nested model / optimizer configs, saved separately, excluded)."""
     import dataclasses
 
-    skip = {"out", "resume", "stop_at", "model", "optim", "data", "keys", "latent_sweep"}
+    skip = {"out", "resume", "overwrite", "stop_at", "model", "optim", "data", "keys", "latent_sweep"}
     d = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name not in skip}
     return json.loads(json.dumps(d, default=str))

@@ -16,7 +16,9 @@ import functools
 import json
 import os
 import pathlib
+import shutil
 import time
+import warnings
 from typing import Any, Callable, Literal
 
 import jax
@@ -132,12 +134,35 @@ def _mesh() -> Mesh:
     return Mesh(np.array(jax.devices()), ("data",))
 
 
+def read_metrics_rows(metrics_file: pathlib.Path) -> list[dict]:
+    """The rows of metrics.jsonl; a truncated last line (a crash mid-write) is skipped with a
+    warning, a damaged line elsewhere is an error naming it."""
+    lines = metrics_file.read_text().splitlines() if metrics_file.exists() else []
+    rows = []
+    for i, ln in enumerate(lines):
+        if not ln.strip():
+            continue
+        try:
+            rows.append(json.loads(ln))
+        except json.JSONDecodeError as e:
+            if i == len(lines) - 1:
+                warnings.warn(f"{metrics_file}: skipping a truncated last line ({e}); the checkpoint is intact",
+                              stacklevel=2)
+                continue
+            raise ValueError(f"{metrics_file}: line {i + 1} is not JSON ({e}); fix or remove that line") from e
+    return rows
+
+
 def fit(spec: FitSpec, optim: OptimConfig, out: str | os.PathLike, resume: bool = False,
-        progress: bool = True, stop_at: int | None = None) -> dict:
+        progress: bool = True, stop_at: int | None = None, overwrite: bool = False) -> dict:
     """Trains, evaluates every `eval_every` steps, checkpoints every `checkpoint_every` and at the end.
 
     `stop_at` (a multiple of steps_per_call) ends the run early after a checkpoint at that step, as
-    if it had been interrupted there (the schedule still spans optim.steps); `--resume` continues.
+    if it had been interrupted there (the schedule still spans optim.steps); `--resume` continues
+    from the newest intact step (a damaged newer one is skipped, with a warning). A folder that
+    already holds checkpoints is refused unless `resume` or `overwrite` (which deletes that run).
+    Resuming requires the same model, trainer and optimizer configs and the same data (`meta["data"]`,
+    a fingerprint of the dataset's files). A step whose evaluation is not finite is not saved.
 
     Returns {"train_loss": [(step, loss)], "eval": [(step, {...})], "wall_s", "steps_per_s",
     "final": {...}, "params": final params, "ema": EMA params or None}.
@@ -158,19 +183,34 @@ def fit(spec: FitSpec, optim: OptimConfig, out: str | os.PathLike, resume: bool 
     base_key = jax.random.key(optim.seed)
     state = init_train_state(spec.model.params, optimizer, ema=optim.ema_decay is not None)
     metrics_file = out / "metrics.jsonl"
-    if resume and checkpoint.latest_step(ckpt_dir) is not None:
-        saved = checkpoint.read_meta(ckpt_dir)
+    existing = checkpoint.steps(ckpt_dir)
+    if resume and overwrite:
+        raise ValueError("resume and overwrite: pass one of them, not both")
+    if resume:
+        if not existing:
+            raise FileNotFoundError(f"resume: no checkpoint under {ckpt_dir}")
+        step0 = checkpoint.latest_intact_step(ckpt_dir)
+        if step0 is None:
+            raise checkpoint.CheckpointError(f"resume: every step under {ckpt_dir} ({existing}) is damaged or "
+                                             f"incomplete; start again with --overwrite")
+        if step0 != existing[0]:
+            print(f"resume: step {existing[0]} under {ckpt_dir} is damaged; resuming from step {step0}", flush=True)
+        saved = checkpoint.read_meta(ckpt_dir, step0)
         want = json.loads(json.dumps(meta, default=str))
-        diff = checkpoint.config_diff({k: saved.get(k) for k in ("model_config", "train_config", "optim")},
-                                      {k: want.get(k) for k in ("model_config", "train_config", "optim")})
+        keys = ("model_config", "train_config", "optim", "data")
+        diff = checkpoint.config_diff({k: saved.get(k) for k in keys}, {k: want.get(k) for k in keys})
         if diff:
-            raise ValueError(f"resume: the checkpoint in {ckpt_dir} was written with another config: " + "; ".join(diff))
-        state, base_key, _ = checkpoint.restore(ckpt_dir, state)
-        lines = metrics_file.read_text().splitlines() if metrics_file.exists() else []
-        metrics_file.write_text("".join(ln + "\n" for ln in lines if json.loads(ln)["step"] <= int(state.step)))
-    elif resume:
-        raise FileNotFoundError(f"resume: no checkpoint under {ckpt_dir}")
+            raise ValueError(f"resume: the checkpoint in {ckpt_dir} was written with another config or data: "
+                             + "; ".join(diff))
+        state, base_key, _ = checkpoint.restore(ckpt_dir, state, step0)
+        rows = [r for r in read_metrics_rows(metrics_file) if r["step"] <= int(state.step)]
+        metrics_file.write_text("".join(json.dumps(r) + "\n" for r in rows))
     else:
+        if existing and not overwrite:
+            raise ValueError(f"out: {out} already holds a run (checkpoint steps {existing}); pass --resume to "
+                             f"continue it or --overwrite to replace it")
+        if existing:
+            shutil.rmtree(ckpt_dir)
         metrics_file.write_text("")
     state = jax.device_put(state, replicated)
     data = jax.device_put(spec.data, replicated)
@@ -188,6 +228,9 @@ def fit(spec: FitSpec, optim: OptimConfig, out: str | os.PathLike, resume: bool 
                   donate_argnums=0)
     start = int(state.step)
     history = {"train_loss": [], "eval": []}
+    if resume:  # the resumed run's history so far, so the summary covers the whole run
+        history["train_loss"] = [(r["step"], r["loss"]) for r in rows]
+        history["eval"] = [(r["step"], r["eval"]) for r in rows if "eval" in r]
     t0, trained = time.perf_counter(), 0
     bar = tqdm(total=optim.steps, initial=start, desc=spec.name, unit="step", disable=not progress)
     board = _tensorboard(out)
@@ -207,6 +250,10 @@ def fit(spec: FitSpec, optim: OptimConfig, out: str | os.PathLike, resume: bool 
             history["train_loss"].append((step, row["loss"]))
             if step % optim.eval_every == 0 or step == end:
                 ev = spec.evaluate(state.ema if state.ema is not None else state.params)
+                bad = [k for k, v in ev.items() if isinstance(v, float) and not np.isfinite(v)]
+                if bad:
+                    raise FloatingPointError(f"{spec.name}: the evaluation at step {step} is not finite ({bad}); "
+                                             f"not saving this step (the last saved one is intact)")
                 row["eval"] = ev
                 history["eval"].append((step, ev))
             log.write(json.dumps(row) + "\n")
@@ -238,7 +285,7 @@ def _tensorboard(out: pathlib.Path):
 
 
 def read_metrics(path: pathlib.Path) -> list[dict]:
-    return [json.loads(ln) for ln in pathlib.Path(path).read_text().splitlines() if ln.strip()]
+    return read_metrics_rows(pathlib.Path(path))
 
 
 def plot_losses(metrics_file: pathlib.Path, png: pathlib.Path, title: str) -> None:

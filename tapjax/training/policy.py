@@ -47,6 +47,7 @@ class PolicyTrainConfig:
     protocol: str = "hi3"  # closed-loop execution protocol (eval.rollout.PROTOCOLS)
     execute: int = 5  # "chunk" protocol: actions run per decision
     resume: bool = False
+    overwrite: bool = False  # replace a run already in `out` (otherwise refused unless --resume)
     stop_at: int | None = None  # end early at this step (a checkpoint is written); --resume continues
 
 
@@ -121,10 +122,11 @@ def train(cfg: PolicyTrainConfig) -> dict:
     val = jax.tree.map(jnp.asarray, _batch_rows(va, pick))
     model = policies.init_model(c, jax.random.key(cfg.optim.seed))
     meta = {"model_config": checkpoint.config_to_dict(c), "train_config": common.run_dict(cfg),
+            "data": common.fingerprint(cfg.data),
             "extra": {"action_stats": action_stats(train_eps), "episodes": len(episodes)}}
     loss = policies.make_loss(model.graphdef)
     spec = FitSpec(f"policy-{c.kind}", model, loss, tr, _draw_batch, _evaluator(model.graphdef, val), meta)
-    hist = fit(spec, cfg.optim, cfg.out, resume=cfg.resume, stop_at=cfg.stop_at)
+    hist = fit(spec, cfg.optim, cfg.out, resume=cfg.resume, stop_at=cfg.stop_at, overwrite=cfg.overwrite)
     summary = {"model": f"policy-{c.kind}", "train_loss": hist["train_loss"][-1][1], **hist["final"],
                "wall_s": hist["wall_s"], "steps_per_s": hist["steps_per_s"], "train_episodes": len(train_eps),
                "val_episodes": len(val_eps)}

@@ -38,6 +38,7 @@ class VAETrainConfig:
     max_val_chunks: int = 4096
     latent_sweep: tuple[int, ...] = ()
     resume: bool = False
+    overwrite: bool = False  # replace a run already in `out` (otherwise refused unless --resume)
     stop_at: int | None = None  # end early at this step (a checkpoint is written); --resume continues
 
 
@@ -70,10 +71,11 @@ def train(cfg: VAETrainConfig) -> dict:
     va = va[np.random.default_rng(0).permutation(len(va))[: cfg.max_val_chunks]]
     model = vae_lib.init_model(c, jax.random.key(cfg.optim.seed))
     meta = {"model_config": checkpoint.config_to_dict(c), "train_config": common.run_dict(cfg),
+            "data": common.fingerprint(cfg.data),
             "extra": {"action_stats": action_stats(train_eps), "episodes": len(episodes)}}
     loss = vae_lib.make_loss(model.graphdef, c)
     spec = FitSpec("vae", model, loss, tr, uniform_batch, _evaluator(model.graphdef, c, va), meta)
-    hist = fit(spec, cfg.optim, cfg.out, resume=cfg.resume, stop_at=cfg.stop_at)
+    hist = fit(spec, cfg.optim, cfg.out, resume=cfg.resume, stop_at=cfg.stop_at, overwrite=cfg.overwrite)
     summary = {"model": "vae", "latent_dim": c.latent_dim, "train_loss": hist["train_loss"][-1][1],
                **hist["final"], "wall_s": hist["wall_s"], "steps_per_s": hist["steps_per_s"],
                "train_chunks": int(len(tr)), "val_chunks": int(len(va))}

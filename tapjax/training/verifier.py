@@ -43,6 +43,7 @@ class VerifierTrainConfig:
     split_seed: int = 0
     val_samples_per_episode: int = 8
     resume: bool = False
+    overwrite: bool = False  # replace a run already in `out` (otherwise refused unless --resume)
     stop_at: int | None = None  # end early at this step (a checkpoint is written); --resume continues
 
 
@@ -107,10 +108,11 @@ def train(cfg: VerifierTrainConfig) -> dict:
     val = _samples(va_arrays, jax.random.key(12345), cfg.val_samples_per_episode, cfg, c.horizon)
     model = verifier_lib.init_model(c, jax.random.key(cfg.optim.seed))
     meta = {"model_config": checkpoint.config_to_dict(c), "train_config": common.run_dict(cfg),
+            "data": common.fingerprint(cfg.data),
             "extra": {"action_stats": action_stats(train_eps), "episodes": len(episodes)}}
     spec = FitSpec("verifier", model, verifier_lib.make_loss(model.graphdef), tr, make_batcher(cfg, c.horizon),
                    _evaluator(model.graphdef, val), meta)
-    hist = fit(spec, cfg.optim, cfg.out, resume=cfg.resume, stop_at=cfg.stop_at)
+    hist = fit(spec, cfg.optim, cfg.out, resume=cfg.resume, stop_at=cfg.stop_at, overwrite=cfg.overwrite)
     summary = {"model": "verifier", "train_loss": hist["train_loss"][-1][1], **hist["final"],
                "wall_s": hist["wall_s"], "steps_per_s": hist["steps_per_s"], "train_episodes": len(train_eps),
                "val_episodes": len(val_eps)}
