@@ -1,121 +1,312 @@
-"""Serving TapSampling: load the Action-VAE and verifier checkpoints once, then answer requests of
-(observation, instruction, N policy chunks) with the selected chunk, over openpi's websocket
-protocol (msgpack + NumPy, `tapjax.wire`; the first frame is the server's metadata; an error is a
-text frame).
+"""Serving TapSampling: load the Action-VAE and verifier once, then answer requests of (observation,
+instruction, N policy chunks) with the selected chunk, over openpi's websocket protocol (msgpack +
+NumPy, `tapjax.wire`; the first frame is the server's metadata; an error is a text frame).
 
-    python -m tapjax.serve --vae runs/vae/checkpoints --verifier runs/verifier/checkpoints --port 8000
+    python -m tapjax.serve --models tabletop --port 8000              # the shipped models
+    python -m tapjax.serve --vae runs/x/vae/checkpoints --verifier runs/x/verifier/checkpoints
+    python -m tapjax.serve --models tabletop --keys.obs observation/state --keys.instruction prompt
 
-Request: {"obs": (O,) float, "chunks": (N, H, A) float, and "instruction": str (embedded with the
-verifier's encoder, `tapjax.language.embed`) or "embedding": (E,) float}.
-Reply: {"action": (H, A), "scores": (K,), "kept": (K,), "valid": bool, "server_ms": float}.
-Each request is one compiled `sample_and_select` call (compiled once per request shape). Messages
-are bounded (`max_bytes`); a malformed, oversized or ill-shaped request gets a text error, and the
-connection stays open for the next one.
+Request (a msgpack map): "obs" (O,) float, "chunks" (N, H, A) float, and "instruction" (str,
+embedded with the verifier's encoder) or "embedding" (E,) float. `--keys` renames them to a
+client's own naming (openpi: "observation/state", "prompt"); a name with "/" is looked up as a flat
+key first, then as a nested path. Reply: {"action": (H, A), "scores": (K,), "kept": (K,), "valid":
+bool, "batch": the batch it was served in, "server_ms": float}.
+
+Batching: requests that arrive within `batch_window_ms` of each other are stacked and answered by
+one compiled `sample_and_select` call, padded to the next of `batch_sizes` (all compiled at start,
+so nothing recompiles while serving); `batch_window_ms = 0` serves each request alone.
+
+Failures: every malformed request (not a map, a missing or extra-typed field, a wrong shape or
+dtype, an empty or non-finite array, a dict where an array belongs) is answered with a text frame
+naming the problem, and the connection stays open. A frame larger than `max_bytes` (but within 4x
+of it) gets a text error and the connection stays open; a frame over 4 x `max_bytes` is closed by
+the websocket layer with code 1009 (message too big) before the server sees it. A client that goes
+away mid-request costs only its own reply. SIGTERM / SIGINT stop the server cleanly.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import pathlib
+import queue
+import signal
+import threading
 import time
+from concurrent.futures import Future
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tapjax import checkpoint, wire
+from tapjax import checkpoint, config as config_lib, language, pretrained, wire
 from tapjax.config import SamplerConfig
-from tapjax.inference import TapModels, sample_and_select
+from tapjax.inference import TapModels, default_knobs, make_sample_and_select, sample_and_select
 
 MAX_BYTES = 4 * 2**20
+HARD_LIMIT = 4  # frames over HARD_LIMIT x max_bytes are refused by the websocket layer (close 1009)
+
+
+@dataclasses.dataclass(frozen=True)
+class RequestKeys:
+    """Where each field sits in a request (a client's own naming; "a/b": flat key, then nested)."""
+
+    obs: str = "obs"
+    chunks: str = "chunks"
+    instruction: str = "instruction"
+    embedding: str = "embedding"
+
+
+def _lookup(req: dict, name: str):
+    if name in req:
+        return True, req[name]
+    node = req
+    for part in name.split("/"):
+        if not isinstance(node, dict) or part not in node:
+            return False, None
+        node = node[part]
+    return True, node
+
+
+def _keys_to_str(x):
+    if isinstance(x, dict):
+        return {k.decode() if isinstance(k, bytes) else k: _keys_to_str(v) for k, v in x.items()}
+    return x
+
+
+def _array(name: str, value, shape: tuple, dtype=np.float32) -> np.ndarray:
+    """A request field as a finite float array of exactly `shape`; ValueError naming the field otherwise."""
+    if isinstance(value, dict):
+        raise ValueError(f"{name}: expected an array of shape {shape}, got a map with keys {sorted(map(str, value))[:8]}")
+    if isinstance(value, (str, bytes)) or value is None:
+        raise ValueError(f"{name}: expected an array of shape {shape}, got {type(value).__name__}")
+    try:
+        a = np.asarray(value)
+    except Exception as e:
+        raise ValueError(f"{name}: not an array ({type(e).__name__})") from e
+    if a.dtype.kind not in "fiu" or a.dtype == bool:
+        raise ValueError(f"{name}: expected numbers, got dtype {a.dtype}")
+    if a.size == 0:
+        raise ValueError(f"{name}: empty array (shape {a.shape}); expected shape {shape}")
+    if a.shape != shape:
+        raise ValueError(f"{name}: expected shape {shape}, got {a.shape}")
+    a = a.astype(dtype)
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: contains non-finite values")
+    return a
 
 
 class TapServer:
-    def __init__(self, models: TapModels, sampler: SamplerConfig, *, max_bytes: int = MAX_BYTES, seed: int = 0):
-        self.models, self.sampler, self.max_bytes = models, sampler, max_bytes
+    def __init__(self, models: TapModels, sampler: SamplerConfig, *, max_bytes: int = MAX_BYTES, seed: int = 0,
+                 keys: RequestKeys = RequestKeys(), batch_window_ms: float = 1.0,
+                 batch_sizes: tuple[int, ...] = (1, 2, 4, 8, 16, 32), warmup: bool = True):
+        if not isinstance(models, TapModels) or not isinstance(getattr(models.verifier, "config", None),
+                                                                 config_lib.VerifierConfig):
+            raise ValueError("models: expected TapModels(verifier=<a verifier Model>, vae=<an Action-VAE Model>); "
+                             f"got a verifier with {type(getattr(models.verifier, 'config', None)).__name__}")
+        if models.vae is not None and not isinstance(models.vae.config, config_lib.VAEConfig):
+            raise ValueError(f"models.vae: expected an Action-VAE Model, got one with {type(models.vae.config).__name__}")
+        if batch_window_ms < 0 or not batch_sizes or sorted(batch_sizes) != list(batch_sizes) or batch_sizes[0] != 1:
+            raise ValueError(f"batching: expected batch_window_ms >= 0 and increasing batch_sizes from 1, got "
+                             f"{batch_window_ms}, {batch_sizes}")
+        self.models, self.sampler, self.max_bytes, self.keys = models, sampler, max_bytes, keys
+        self.window_s, self.batch_sizes = batch_window_ms / 1e3, tuple(batch_sizes)
         self._key = jax.random.key(seed)
         self._count = 0
         c = models.verifier.config
+        self.obs_dim, self.horizon, self.action_dim = c.obs_dim, c.horizon, c.action_dim
+        self.encoder, self.instruction_dim = c.backbone.encoder, c.instruction_dim
         self.metadata = {"server": "tapjax", "obs_dim": c.obs_dim, "horizon": c.horizon, "action_dim": c.action_dim,
                          "num_policy": sampler.num_policy, "num_samples": sampler.num_samples,
-                         "encoder": c.backbone.encoder, "instruction_dim": c.instruction_dim, "max_bytes": max_bytes}
+                         "encoder": self.encoder, "instruction_dim": c.instruction_dim, "max_bytes": max_bytes,
+                         "keys": dataclasses.asdict(keys), "batch_window_ms": batch_window_ms,
+                         "batch_sizes": list(self.batch_sizes)}
+        self._fn = make_sample_and_select(sampler)
+        self._queue: queue.Queue = queue.Queue()
+        self._stop = threading.Event()
+        self._worker = None
+        self.batches_served = 0
+        # The first call validates shapes and configs once (sample_and_select's checks).
+        sample_and_select(models, jnp.zeros((1, c.obs_dim)), jnp.zeros((1, c.instruction_dim)), self._key, sampler,
+                          policy_chunks=jnp.zeros((1, sampler.num_policy, c.horizon, c.action_dim)))
+        if warmup:
+            for b in self.batch_sizes:
+                self._run(*self._padded([self._dummy()] * 1, b))
 
-    def _instruction(self, req: dict) -> np.ndarray:
-        if "embedding" in req:
-            return np.asarray(req["embedding"], np.float32)
-        if "instruction" in req:
-            from tapjax import language
+    # ---- parsing ----
 
-            return language.embed([str(req["instruction"])], self.models.verifier.config.backbone.encoder)[0]
-        raise ValueError("request: needs 'instruction' (str) or 'embedding' (E,)")
+    def _dummy(self):
+        return (np.zeros(self.obs_dim, np.float32), np.zeros(self.instruction_dim, np.float32),
+                np.zeros((self.sampler.num_policy, self.horizon, self.action_dim), np.float32))
+
+    def parse(self, req) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(obs, instruction embedding, chunks) of one request; ValueError naming what is wrong."""
+        if not isinstance(req, dict):
+            raise ValueError(f"request: expected a map with {self.keys.obs!r}, {self.keys.chunks!r} and "
+                             f"{self.keys.instruction!r} or {self.keys.embedding!r}, got {type(req).__name__}")
+        req = _keys_to_str(req)
+        k = self.keys
+        found, obs = _lookup(req, k.obs)
+        if not found:
+            raise ValueError(f"request: missing {k.obs!r} (the observation); keys are {sorted(req)[:12]}")
+        found, chunks = _lookup(req, k.chunks)
+        if not found:
+            raise ValueError(f"request: missing {k.chunks!r} (the N policy chunks); keys are {sorted(req)[:12]}")
+        obs = _array(k.obs, obs, (self.obs_dim,))
+        chunks = _array(k.chunks, chunks, (self.sampler.num_policy, self.horizon, self.action_dim))
+        found_e, emb = _lookup(req, k.embedding)
+        found_i, text = _lookup(req, k.instruction)
+        if found_e:
+            emb = _array(k.embedding, emb, (self.instruction_dim,))
+        elif found_i:
+            if isinstance(text, bytes):
+                text = text.decode("utf-8", "replace")
+            if not isinstance(text, str):
+                raise ValueError(f"{k.instruction}: expected a string, got {type(text).__name__}")
+            emb = language.embed([text], self.encoder)[0]  # names an instruction it cannot embed
+        else:
+            raise ValueError(f"request: needs {k.instruction!r} (str) or {k.embedding!r} ({self.instruction_dim},)")
+        return obs, emb, chunks
+
+    # ---- batched execution ----
+
+    def _padded(self, items, size):
+        obs = np.stack([x[0] for x in items] + [items[0][0]] * (size - len(items)))
+        emb = np.stack([x[1] for x in items] + [items[0][1]] * (size - len(items)))
+        chunks = np.stack([x[2] for x in items] + [items[0][2]] * (size - len(items)))
+        return obs, emb, chunks
+
+    def _run(self, obs, emb, chunks):
+        self._count += 1
+        out = self._fn(self.models, jnp.asarray(obs), jnp.asarray(emb), jax.random.fold_in(self._key, self._count),
+                       jnp.asarray(chunks), None, jax.tree.map(jnp.asarray, default_knobs(self.sampler, len(obs))))
+        return jax.tree.map(np.asarray, out)
+
+    def _serve_batch(self, batch: list) -> None:
+        size = next(b for b in self.batch_sizes if b >= len(batch))
+        t0 = time.perf_counter()
+        try:
+            out = self._run(*self._padded([x for x, _ in batch], size))
+        except Exception as e:  # noqa: BLE001 - every waiting request gets the failure as its answer
+            for _, fut in batch:
+                fut.set_exception(ValueError(f"server: the batch failed ({type(e).__name__}: {e})"))
+            return
+        ms = 1e3 * (time.perf_counter() - t0)
+        self.batches_served += 1
+        for i, (_, fut) in enumerate(batch):
+            fut.set_result({"action": out.action[i], "scores": out.scores[i], "kept": out.kept[i],
+                            "valid": bool(out.valid[i]), "batch": len(batch), "server_ms": ms})
+
+    def _loop(self) -> None:
+        limit = self.batch_sizes[-1]
+        while not self._stop.is_set():
+            try:
+                first = self._queue.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            batch = [first]
+            deadline = time.perf_counter() + self.window_s
+            while len(batch) < limit:
+                left = deadline - time.perf_counter()
+                if left <= 0:
+                    break
+                try:
+                    batch.append(self._queue.get(timeout=left))
+                except queue.Empty:
+                    break
+            self._serve_batch(batch)
+
+    def start(self) -> None:
+        if self._worker is None:
+            self._worker = threading.Thread(target=self._loop, name="tapjax-batcher", daemon=True)
+            self._worker.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._worker is not None:
+            self._worker.join(timeout=5)
 
     def handle(self, req) -> dict:
-        """One request dict -> the reply dict; ValueError names what is wrong with the request."""
-        if not isinstance(req, dict):
-            raise ValueError(f"request: expected a map with 'obs', 'chunks' and 'instruction' or 'embedding', got "
-                             f"{type(req).__name__}")
-        req = {k.decode() if isinstance(k, bytes) else k: v for k, v in req.items()}
-        for k in ("obs", "chunks"):
-            if k not in req:
-                raise ValueError(f"request: missing {k!r}")
-        obs = np.asarray(req["obs"], np.float32)[None]
-        chunks = np.asarray(req["chunks"], np.float32)[None]
-        instruction = self._instruction(req)[None]
-        if not np.all(np.isfinite(chunks)):
-            raise ValueError("chunks: contains non-finite values")
-        t0 = time.perf_counter()
-        self._count += 1
-        out = sample_and_select(self.models, jnp.asarray(obs), jnp.asarray(instruction),
-                                jax.random.fold_in(self._key, self._count), self.sampler,
-                                policy_chunks=jnp.asarray(chunks))
-        action = np.asarray(out.action[0])
-        return {"action": action, "scores": np.asarray(out.scores[0]), "kept": np.asarray(out.kept[0]),
-                "valid": bool(out.valid[0]), "server_ms": 1e3 * (time.perf_counter() - t0)}
+        """One request -> the reply dict (through the batcher); ValueError names what is wrong."""
+        parsed = self.parse(req)
+        self.start()
+        fut: Future = Future()
+        self._queue.put((parsed, fut))
+        return fut.result()
+
+    # ---- websocket ----
 
     def _connection(self, ws) -> None:
         from websockets.exceptions import ConnectionClosed
 
-        ws.send(wire.packb(self.metadata))
-        while True:
-            try:
+        try:
+            ws.send(wire.packb(self.metadata))
+            while True:
                 msg = ws.recv()
-            except ConnectionClosed:
-                return
-            try:
-                if isinstance(msg, str):
-                    raise ValueError("request: expected a binary msgpack frame, got text")
-                ws.send(wire.packb(self.handle(wire.unpackb(msg))))
-            except ValueError as e:
-                ws.send(str(e))
+                try:
+                    if isinstance(msg, str):
+                        raise ValueError("request: expected a binary msgpack frame, got text")
+                    if len(msg) > self.max_bytes:
+                        raise ValueError(f"request: {len(msg)} bytes exceed the server's max_bytes={self.max_bytes}")
+                    reply = wire.packb(self.handle(wire.unpackb(msg)))
+                except ValueError as e:
+                    reply = str(e)
+                except Exception as e:  # noqa: BLE001 - a request must never drop the connection
+                    reply = f"server: could not serve the request ({type(e).__name__}: {e})"
+                ws.send(reply)
+        except ConnectionClosed:
+            return  # the client went away (mid-request too): only its own reply is lost
 
     def serve(self, host: str = "0.0.0.0", port: int = 8000):
         """A websockets server (call .serve_forever(), or .shutdown() from another thread)."""
         from websockets.sync.server import serve
 
-        return serve(self._connection, host, port, max_size=self.max_bytes, compression=None)
+        self.start()
+        return serve(self._connection, host, port, max_size=HARD_LIMIT * self.max_bytes, compression=None)
 
 
-def load(vae_dir, verifier_dir, sampler: SamplerConfig = SamplerConfig(gripper_dims=(-1,))) -> TapModels:
-    vae, _ = checkpoint.load_model(vae_dir)
-    verifier, _ = checkpoint.load_model(verifier_dir)
-    return TapModels(verifier=verifier, vae=vae)
+def load(vae_dir, verifier_dir) -> TapModels:
+    """The VAE and verifier from checkpoints or exported files, each checked to be what its flag says."""
+    def one(path, want, flag):
+        path = pathlib.Path(path)
+        model, _ = pretrained.load_file(path) if path.suffix == ".npz" else checkpoint.load_model(path)
+        if not isinstance(model.config, want):
+            raise ValueError(f"{flag} {path}: holds a {type(model.config).__name__}, expected a {want.__name__} "
+                             f"(are --vae and --verifier swapped?)")
+        return model
+
+    return TapModels(verifier=one(verifier_dir, config_lib.VerifierConfig, "--verifier"),
+                     vae=one(vae_dir, config_lib.VAEConfig, "--vae"))
 
 
 @dataclasses.dataclass(frozen=True)
 class ServeConfig:
+    models: str | None = None  # a shipped set (tapjax.pretrained.SETS), instead of --vae / --verifier
     vae: pathlib.Path = pathlib.Path("runs/default/vae/checkpoints")
     verifier: pathlib.Path = pathlib.Path("runs/default/verifier/checkpoints")
     host: str = "0.0.0.0"
     port: int = 8000
     sampler: SamplerConfig = SamplerConfig(gripper_dims=(-1,))
+    keys: RequestKeys = RequestKeys()
+    batch_window_ms: float = 1.0
+    batch_sizes: tuple[int, ...] = (1, 2, 4, 8, 16, 32)
     max_bytes: int = MAX_BYTES
 
 
 def main(cfg: ServeConfig) -> None:
-    server = TapServer(load(cfg.vae, cfg.verifier, cfg.sampler), cfg.sampler, max_bytes=cfg.max_bytes)
-    print(f"tapjax.serve on ws://{cfg.host}:{cfg.port} ({server.metadata})", flush=True)
+    models = pretrained.load(cfg.models).tap if cfg.models else load(cfg.vae, cfg.verifier)
+    server = TapServer(models, cfg.sampler, max_bytes=cfg.max_bytes, keys=cfg.keys,
+                       batch_window_ms=cfg.batch_window_ms, batch_sizes=cfg.batch_sizes)
     with server.serve(cfg.host, cfg.port) as s:
+        def shutdown(signum, frame):
+            print(f"tapjax.serve: signal {signum}, shutting down", flush=True)
+            threading.Thread(target=s.shutdown, daemon=True).start()
+
+        signal.signal(signal.SIGTERM, shutdown)
+        signal.signal(signal.SIGINT, shutdown)
+        print(f"tapjax.serve on ws://{cfg.host}:{cfg.port} ({server.metadata})", flush=True)
         s.serve_forever()
+    server.stop()
+    print(f"tapjax.serve: stopped after {server.batches_served} batches", flush=True)
 
 
 if __name__ == "__main__":

@@ -11,9 +11,9 @@ from websockets.sync.client import connect
 from websockets.sync.server import serve
 
 import tapjax
-from tapjax import wire
+from tapjax import pretrained, wire
 from tapjax.adapters import JaxPolicy, OpenPIClient, PolicyServerError, PrecomputedChunks
-from tapjax.serve import TapServer
+from tapjax.serve import RequestKeys, TapServer
 
 from conftest import H, A, OBS_SIZES
 
@@ -79,42 +79,150 @@ def test_openpi_client_against_a_server_speaking_the_protocol():
     assert calls[0]["prompt"] == "open the drawer"
 
 
-def test_the_tapsampling_server_answers_like_sample_and_select(models):
+@pytest.fixture(scope="module")
+def server(models):
+    """One TapSampling server on localhost for the module (batch sizes 1, 2, 4; 20 ms window)."""
     sampler = tapjax.SamplerConfig(num_policy=4, num_samples=6, threshold=0.0, rule="greedy", gripper_dims=(-1,))
-    srv = TapServer(models, sampler, max_bytes=64 * 1024)
-    rng = np.random.default_rng(1)
-    obs = rng.normal(size=(sum(OBS_SIZES),)).astype(np.float32)
-    text = "open the drawer"
-    emb = tapjax.language.embed([text])[0]
-    chunks = np.tanh(rng.normal(size=(4, H, A))).astype(np.float32)
+    srv = TapServer(models, sampler, max_bytes=64 * 1024, batch_window_ms=20.0, batch_sizes=(1, 2, 4),
+                    keys=RequestKeys(obs="observation/state", instruction="prompt"))
     port = _free_port()
-    with srv.serve("127.0.0.1", port) as server:
-        threading.Thread(target=server.serve_forever, daemon=True).start()
-        with connect(f"ws://127.0.0.1:{port}", max_size=None) as ws:
-            meta = wire.unpackb(ws.recv())
-            assert meta["num_policy"] == 4 and meta["horizon"] == H
-            ws.send(wire.packb({"obs": obs, "instruction": text, "chunks": chunks}))
-            reply = wire.unpackb(ws.recv())
-            assert reply["action"].shape == (H, A) and reply["scores"].shape == (10,) and reply["server_ms"] > 0
-            # Greedy: the reply's action is the best-scoring candidate, and the N policy chunks are
-            # scored exactly as a direct call scores them.
-            direct = tapjax.verifier.score(models.verifier, jnp.asarray(obs[None]), jnp.asarray(emb[None]),
-                                           jnp.asarray(chunks[None]))
-            np.testing.assert_allclose(reply["scores"][:4], np.asarray(direct[0]), rtol=1e-5, atol=1e-6)
-            ws.send(b"\xc1 junk")
-            assert "malformed" in ws.recv()
-            ws.send(wire.packb({"obs": obs, "embedding": emb, "chunks": chunks[:3]}))
-            assert "policy_chunks" in ws.recv()  # 3 chunks for N = 4: the sample_and_select check names it
-            ws.send(wire.packb({"obs": obs, "chunks": chunks}))
-            assert "instruction" in ws.recv()
-            ws.send(wire.packb({"obs": obs, "embedding": emb, "chunks": chunks}))  # still served after errors
-            assert wire.unpackb(ws.recv())["action"].shape == (H, A)
+    ws_server = srv.serve("127.0.0.1", port)
+    threading.Thread(target=ws_server.serve_forever, daemon=True).start()
+    yield srv, port
+    ws_server.shutdown()
+    srv.stop()
+
+
+def _request(rng):
+    obs = rng.normal(size=(sum(OBS_SIZES),)).astype(np.float32)
+    chunks = np.tanh(rng.normal(size=(4, H, A))).astype(np.float32)
+    return obs, chunks
+
+
+def test_the_tapsampling_server_answers_like_sample_and_select(server, models):
+    srv, port = server
+    obs, chunks = _request(np.random.default_rng(1))
+    emb = tapjax.language.embed(["open the drawer"])[0]
+    with connect(f"ws://127.0.0.1:{port}", max_size=None) as ws:
+        meta = wire.unpackb(ws.recv())
+        assert meta["num_policy"] == 4 and meta["horizon"] == H and meta["keys"]["obs"] == "observation/state"
+        # openpi's naming through the key map: flat "observation/state", and "prompt" for the instruction.
+        ws.send(wire.packb({"observation/state": obs, "prompt": "open the drawer", "chunks": chunks}))
+        reply = wire.unpackb(ws.recv())
+        assert reply["action"].shape == (H, A) and reply["scores"].shape == (10,) and reply["server_ms"] > 0
+        direct = tapjax.verifier.score(models.verifier, jnp.asarray(obs[None]), jnp.asarray(emb[None]),
+                                       jnp.asarray(chunks[None]))
+        np.testing.assert_allclose(reply["scores"][:4], np.asarray(direct[0]), rtol=1e-5, atol=1e-6)
+        # The same field nested, and as a precomputed embedding.
+        ws.send(wire.packb({"observation": {"state": obs}, "embedding": emb, "chunks": chunks}))
+        np.testing.assert_allclose(wire.unpackb(ws.recv())["scores"][:4], np.asarray(direct[0]), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("make, match", [
+    (lambda o, c: b"\xc1 junk", "malformed"),
+    (lambda o, c: [1, 2, 3], "expected a map"),
+    (lambda o, c: {"prompt": "x", "chunks": c}, "missing 'observation/state'"),
+    (lambda o, c: {"observation/state": o, "prompt": "open the drawer", "chunks": c[:3]}, r"chunks: expected shape \(4,"),
+    (lambda o, c: {"observation/state": {"x": o}, "prompt": "open the drawer", "chunks": c}, "got a map"),
+    (lambda o, c: {"observation/state": "text", "prompt": "open the drawer", "chunks": c}, "got str"),
+    (lambda o, c: {"observation/state": np.zeros((0,), np.float32), "prompt": "a", "chunks": c}, "empty array"),
+    (lambda o, c: {"observation/state": o.astype(bool), "prompt": "a", "chunks": c}, "expected numbers"),
+    (lambda o, c: {"observation/state": o * np.nan, "prompt": "open the drawer", "chunks": c}, "non-finite"),
+    (lambda o, c: {"observation/state": o, "chunks": c}, "needs 'prompt'"),
+    (lambda o, c: {"observation/state": o, "prompt": 5, "chunks": c}, "expected a string"),
+    (lambda o, c: {"observation/state": o, "embedding": np.zeros((0,), np.float32), "chunks": c}, "empty array"),
+    (lambda o, c: {"observation/state": o, "prompt": "open the drawer", "chunks": np.zeros((400, H, A), np.float32)},
+     "exceed the server's max_bytes"),
+    (lambda o, c: "a text frame", "binary msgpack"),
+])
+def test_every_malformed_request_gets_a_text_error_and_the_connection_stays(server, make, match):
+    srv, port = server
+    obs, chunks = _request(np.random.default_rng(2))
+    with connect(f"ws://127.0.0.1:{port}", max_size=None) as ws:
+        ws.recv()
+        bad = make(obs, chunks)
+        ws.send(bad if isinstance(bad, (bytes, str)) else wire.packb(bad))
+        err = ws.recv()
+        assert isinstance(err, str) and __import__("re").search(match, err), err
+        ws.send(wire.packb({"observation/state": obs, "prompt": "open the drawer", "chunks": chunks}))
+        assert wire.unpackb(ws.recv())["action"].shape == (H, A)  # still served after the error
+
+
+def test_a_frame_over_the_hard_limit_is_closed_with_1009(server):
+    srv, port = server
+    with connect(f"ws://127.0.0.1:{port}", max_size=None) as ws:
+        ws.recv()
+        ws.send(b"\x00" * (5 * srv.max_bytes))
+        with pytest.raises(Exception, match="1009|too big"):
+            ws.recv()
+
+
+def test_concurrent_requests_are_batched_and_a_vanished_client_disturbs_no_one(server):
+    srv, port = server
+    obs, chunks = _request(np.random.default_rng(3))
+    msg = wire.packb({"observation/state": obs, "prompt": "open the drawer", "chunks": chunks})
+    # A client that sends and disconnects at once.
+    with connect(f"ws://127.0.0.1:{port}", max_size=None) as ws:
+        ws.recv()
+        ws.send(msg)
+    replies = []
+
+    def client():
         with connect(f"ws://127.0.0.1:{port}", max_size=None) as ws:
             ws.recv()
-            ws.send(wire.packb({"obs": obs, "embedding": emb, "chunks": np.zeros((4000, H, A), np.float32)}))
-            with pytest.raises(Exception, match="1009|too big"):
-                ws.recv()
-        server.shutdown()
+            ws.send(msg)
+            replies.append(wire.unpackb(ws.recv()))
+
+    threads = [threading.Thread(target=client) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=60)
+    assert len(replies) == 4 and max(r["batch"] for r in replies) >= 2  # gathered within the 20 ms window
+    np.testing.assert_allclose(replies[0]["scores"][:4], replies[1]["scores"][:4], rtol=1e-5, atol=1e-6)  # same chunks
+
+
+def test_the_server_stops_on_sigterm(tmp_path):
+    import os
+    import signal as sig
+    import subprocess
+    import sys
+    import time
+
+    port = _free_port()
+    root = __import__("pathlib").Path(__file__).resolve().parents[1]
+    code = f"""
+import configs, tapjax
+from tapjax import serve
+t = configs.get("tiny")
+models = tapjax.TapModels(tapjax.verifier.init_model(t.verifier, 0), tapjax.vae.init_model(t.vae, 0))
+srv = serve.TapServer(models, t.sampler, batch_sizes=(1,))
+import signal, threading
+with srv.serve("127.0.0.1", {port}) as s:
+    signal.signal(signal.SIGTERM, lambda *a: threading.Thread(target=s.shutdown).start())
+    print("READY", flush=True)
+    s.serve_forever()
+print("STOPPED", flush=True)
+"""
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=root,
+                         env=dict(os.environ, PYTHONPATH=str(root)))
+    for line in p.stdout:  # (MuJoCo's MJX import prints two lines of its own first)
+        if line.strip() == "READY":
+            break
+    with connect(f"ws://127.0.0.1:{port}", max_size=None) as ws:
+        assert wire.unpackb(ws.recv())["server"] == "tapjax"
+    p.send_signal(sig.SIGTERM)
+    assert p.wait(timeout=60) == 0 and "STOPPED" in p.stdout.read()
+
+
+def test_swapped_model_flags_fail_at_start(tmp_path, models):
+    from tapjax import serve
+
+    pretrained.export(tmp_path / "vae.npz", models.vae, {})
+    pretrained.export(tmp_path / "verifier.npz", models.verifier, {})
+    with pytest.raises(ValueError, match="swapped"):
+        serve.load(tmp_path / "verifier.npz", tmp_path / "vae.npz")
+    assert isinstance(serve.load(tmp_path / "vae.npz", tmp_path / "verifier.npz"), tapjax.TapModels)
 
 
 def test_the_worked_example_wraps_a_framework_policy():
