@@ -33,7 +33,7 @@ train_stage() {  # one stage of train.all: the others are skipped, earlier resul
   for s in "${all[@]}"; do [ "$s" = "$1" ] || skip+=("$s"); done
   python3 -m train.all default --root "$ROOT" --skip "${skip[@]}" --report "$OUT/training.md" \
     --export "$ROOT/export" --overwrite ${TRAIN_FLAGS:-}
-  [ -d "$ROOT/export" ] && tar czf "$OUT/models.tgz" -C "$ROOT" export
+  if [ -d "$ROOT/export" ]; then tar czf "$OUT/models.tgz" -C "$ROOT" export; fi
 }
 
 for stage in $stages; do
@@ -46,5 +46,5 @@ for stage in $stages; do
     *) echo "gpu.sh: unknown stage $stage (stages: ${all[*]} main report)"; exit 2 ;;
   esac
   echo "gpu.sh: stage $stage done in $((SECONDS - t0)) s (total $SECONDS s)"
-  [ -d "$ROOT/results" ] && tar czf "$OUT/results.tgz" -C "$ROOT" results
+  if [ -d "$ROOT/results" ]; then tar czf "$OUT/results.tgz" -C "$ROOT" results; fi
 done

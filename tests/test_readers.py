@@ -106,6 +106,30 @@ def test_robomimic_and_libero_hdf5(tmp_path):
     np.testing.assert_array_equal(got[1].states, eps[1].states[:, 3:])
 
 
+def test_a_libero_suite_folder_reads_as_one_dataset(tmp_path):
+    """LIBERO ships a suite as a folder of *_demo.hdf5 files, one task each: the instruction comes
+    from each file's problem_info (or, without one, from its name), the task index from the file."""
+    eps = _episodes(s_dim=7)
+    suite = tmp_path / "libero_10"
+    suite.mkdir()
+    names = ["KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5", "LIVING_ROOM_SCENE2_put_the_soup_in_the_basket_demo.hdf5"]
+    for j, name in enumerate(names):
+        with h5py.File(suite / name, "w") as h:
+            data = h.create_group("data")
+            if j == 0:
+                data.attrs["problem_info"] = json.dumps({"language_instruction": "turn on the stove"})
+            for i, e in enumerate(eps):
+                g = data.create_group(f"demo_{i}")
+                g["actions"] = e.actions
+                g["obs/joint_states"] = e.states
+    got = read_episodes(f"hdf5:{suite}")
+    assert len(got) == 2 * len(eps)
+    assert {e.instruction for e in got[: len(eps)]} == {"turn on the stove"}
+    assert {e.instruction for e in got[len(eps):]} == {"put the soup in the basket"}  # from the file name
+    assert [e.task_index for e in got] == [0] * len(eps) + [1] * len(eps)
+    np.testing.assert_array_equal(got[len(eps)].actions, eps[0].actions)
+
+
 def test_calvin_frames_and_language_windows(tmp_path):
     root = tmp_path / "calvin"
     root.mkdir()

@@ -1,15 +1,23 @@
 """LeRobot v3.0 dataset layout, written and read with pyarrow (no lerobot dependency).
 
     meta/info.json
-    meta/tasks.parquet                         task (str), task_index
-    meta/episodes/chunk-000/file-000.parquet   episode_index, tasks, length, success, data/chunk_index,
-                                               data/file_index, dataset_from_index, dataset_to_index
+    meta/stats.json                            per feature: min, max, mean, std, count, q01 .. q99
+    meta/tasks.parquet                         task_index, indexed by task (pandas index "task")
+    meta/episodes/chunk-000/file-000.parquet   episode_index, tasks, length, data/chunk_index,
+                                               data/file_index, dataset_from_index, dataset_to_index,
+                                               meta/episodes/chunk_index, meta/episodes/file_index,
+                                               stats/<feature>/<stat>
+    meta/tapjax_episodes.parquet               episode_index, success, suite_task_index (ours)
     data/chunk-000/file-000.parquet            action, observation.state, timestamp, frame_index,
                                                episode_index, index, task_index
 
-"Tasks" in LeRobot are the language instructions. The writer builds the whole dataset in a temporary
-folder beside the target and renames it into place, so a crash never leaves a half-written dataset
-and an existing one is replaced only once the new one is complete.
+"Tasks" in LeRobot are the language instructions. The layout is what lerobot's own
+`LeRobotDataset` writes (its tasks table keeps the instruction as the pandas index, its episode
+table the per-episode stats), so lerobot reads the instructions back as strings and can append
+with `LeRobotDataset.resume`; what lerobot has no column for (success, the suite's task id) lives
+in a file of our own beside them. The writer builds the whole dataset in a temporary folder beside
+the target and renames it into place, so a crash never leaves a half-written dataset and an
+existing one is replaced only once the new one is complete.
 """
 
 from __future__ import annotations
@@ -32,9 +40,53 @@ DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 
 
+QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)  # lerobot's DEFAULT_QUANTILES, stored as q01 .. q99
+
+
 def _list_column(arrays: np.ndarray) -> pa.FixedSizeListArray:
     flat = pa.array(arrays.reshape(-1).astype(np.float32))
     return pa.FixedSizeListArray.from_arrays(flat, arrays.shape[1])
+
+
+def feature_stats(x: np.ndarray) -> dict[str, np.ndarray]:
+    """lerobot's per-feature statistics of frames x (N, D): min, max, mean, std (population),
+    count (1,), and the quantiles q01, q10, q50, q90, q99; each (D,)."""
+    x = np.asarray(x, np.float64).reshape(len(x), -1)
+    out = {"min": x.min(0), "max": x.max(0), "mean": x.mean(0), "std": x.std(0), "count": np.array([len(x)])}
+    for q in QUANTILES:
+        out[f"q{int(round(q * 100)):02d}"] = np.quantile(x, q, axis=0) if len(x) > 1 else x.mean(0)
+    return out
+
+
+def aggregate_stats(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Dataset statistics from per-episode ones, as lerobot aggregates them: min / max elementwise,
+    count-weighted mean, the parallel variance formula, count-weighted quantiles."""
+    n = np.array([p["count"][0] for p in parts], np.float64)
+    total = n.sum()
+    mean = sum(p["mean"] * c for p, c in zip(parts, n)) / total
+    var = sum((p["std"] ** 2 + (p["mean"] - mean) ** 2) * c for p, c in zip(parts, n)) / total
+    out = {"min": np.min([p["min"] for p in parts], 0), "max": np.max([p["max"] for p in parts], 0), "mean": mean,
+           "std": np.sqrt(np.maximum(var, 0.0)), "count": np.array([int(total)])}
+    for q in QUANTILES:
+        k = f"q{int(round(q * 100)):02d}"
+        out[k] = sum(p[k] * c for p, c in zip(parts, n)) / total
+    return out
+
+
+def _tasks_table(instructions: list[str]) -> pa.Table:
+    """The tasks table as pandas writes `DataFrame({"task_index": ...}, index=Index(tasks, name="task"))`:
+    lerobot reads the instruction from that index."""
+    meta = {"index_columns": ["task"],
+            "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object",
+                                "metadata": {"encoding": "UTF-8"}}],
+            "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64",
+                         "metadata": None},
+                        {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object",
+                         "metadata": None}],
+            "attributes": {}, "creator": {"library": "pyarrow", "version": pa.__version__}, "pandas_version": "2.2.0"}
+    table = pa.table({"task_index": pa.array(np.arange(len(instructions), dtype=np.int64)),
+                      "task": pa.array(instructions, pa.string())})
+    return table.replace_schema_metadata({b"pandas": json.dumps(meta).encode()})
 
 
 def write_lerobot(path: str | os.PathLike, episodes: Sequence[Episode], *, fps: float, robot_type: str = "tapjax",
@@ -77,25 +129,45 @@ def write_lerobot(path: str | os.PathLike, episodes: Sequence[Episode], *, fps: 
         (tmp / "data/chunk-000").mkdir(parents=True)
         pq.write_table(data, tmp / DATA_PATH.format(chunk_index=0, file_index=0))
         (tmp / "meta/episodes/chunk-000").mkdir(parents=True)
-        pq.write_table(pa.table({"task": instructions, "task_index": np.arange(len(instructions), dtype=np.int64)}),
-                       tmp / "meta/tasks.parquet")
-        pq.write_table(pa.table({
+        pq.write_table(_tasks_table(instructions), tmp / "meta/tasks.parquet")
+        # Per-episode statistics of every feature (the columns lerobot's own episode table has).
+        columns = {"action": actions, "observation.state": states, "timestamp": (frame / fps)[:, None],
+                   "frame_index": frame[:, None], "episode_index": episode[:, None],
+                   "index": np.arange(len(frame))[:, None], "task_index": task[:, None]}
+        ints = {"frame_index", "episode_index", "index", "task_index"}
+        per_ep = [{f: feature_stats(col[a:a + n]) for f, col in columns.items()} for a, n in zip(starts, lengths)]
+        ep_cols = {
             "episode_index": np.arange(len(episodes), dtype=np.int64),
             "tasks": [[e.instruction] for e in episodes],
             "length": lengths.astype(np.int64),
-            "success": [bool(e.success) for e in episodes],
-            "suite_task_index": np.array([e.task_index for e in episodes], np.int64),
             "data/chunk_index": np.zeros(len(episodes), np.int64),
             "data/file_index": np.zeros(len(episodes), np.int64),
             "dataset_from_index": starts.astype(np.int64),
             "dataset_to_index": (starts + lengths).astype(np.int64),
-        }), tmp / EPISODES_PATH.format(chunk_index=0, file_index=0))
+            "meta/episodes/chunk_index": np.zeros(len(episodes), np.int64),
+            "meta/episodes/file_index": np.zeros(len(episodes), np.int64),
+        }
+        for f in columns:
+            for k in per_ep[0][f]:
+                vals = [st[f][k] for st in per_ep]
+                if k == "count" or (f in ints and k in ("min", "max")):
+                    ep_cols[f"stats/{f}/{k}"] = pa.array([v.astype(np.int64).tolist() for v in vals], pa.list_(pa.int64()))
+                else:
+                    ep_cols[f"stats/{f}/{k}"] = pa.array([v.astype(np.float64).tolist() for v in vals],
+                                                         pa.list_(pa.float64()))
+        pq.write_table(pa.table(ep_cols), tmp / EPISODES_PATH.format(chunk_index=0, file_index=0))
+        pq.write_table(pa.table({"episode_index": np.arange(len(episodes), dtype=np.int64),
+                                 "success": [bool(e.success) for e in episodes],
+                                 "suite_task_index": np.array([e.task_index for e in episodes], np.int64)}),
+                       tmp / "meta/tapjax_episodes.parquet")
+        stats = {f: {k: v.tolist() for k, v in aggregate_stats([st[f] for st in per_ep]).items()} for f in columns}
+        (tmp / "meta/stats.json").write_text(json.dumps(stats, indent=1))
         feature = lambda dim, names: {"dtype": "float32", "shape": [dim], "names": list(names) if names else None}  # noqa: E731
         info = {
             "codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "fps": fps,
             "total_episodes": len(episodes), "total_frames": int(lengths.sum()), "total_tasks": len(instructions),
-            "chunks_size": 1000, "splits": {"train": f"0:{len(episodes)}"},
-            "data_path": DATA_PATH, "video_path": None,
+            "chunks_size": 1000, "data_files_size_in_mb": 100, "video_files_size_in_mb": 500,
+            "splits": {"train": f"0:{len(episodes)}"}, "data_path": DATA_PATH, "video_path": None,
             "features": {
                 "action": feature(a_dim, action_names),
                 "observation.state": feature(s_dim, state_names),
@@ -122,30 +194,7 @@ def write_lerobot(path: str | os.PathLike, episodes: Sequence[Episode], *, fps: 
 
 
 def read_lerobot(path: str | os.PathLike) -> list[Episode]:
-    """Reads a LeRobot v3.0 dataset written by `write_lerobot` (or any v3.0 set with these columns)."""
-    path = pathlib.Path(path)
-    info_file = path / "meta/info.json"
-    if not info_file.exists():
-        raise FileNotFoundError(f"{info_file}: missing; not a LeRobot dataset folder")
-    info = json.loads(info_file.read_text())
-    if info.get("codebase_version") != CODEBASE_VERSION:
-        raise ValueError(f"{info_file}: codebase_version {info.get('codebase_version')!r}, expected {CODEBASE_VERSION!r}")
-    tasks = pq.read_table(path / "meta/tasks.parquet").to_pydict()
-    task_text = dict(zip(tasks["task_index"], tasks["task"]))
-    eps = pa.concat_tables([pq.read_table(f) for f in sorted((path / "meta/episodes").glob("chunk-*/file-*.parquet"))])
-    data = pa.concat_tables([pq.read_table(f) for f in sorted((path / "data").glob("chunk-*/file-*.parquet"))])
-    for col in ("action", "observation.state", "episode_index", "task_index"):
-        if col not in data.column_names:
-            raise ValueError(f"{path / 'data'}: column {col!r} missing; columns are {data.column_names}")
-    actions = np.stack(data["action"].to_numpy(zero_copy_only=False)).astype(np.float32)
-    states = np.stack(data["observation.state"].to_numpy(zero_copy_only=False)).astype(np.float32)
-    ep_index = data["episode_index"].to_numpy()
-    task_index = data["task_index"].to_numpy()
-    meta = eps.to_pydict()
-    out = []
-    for k, e in enumerate(meta["episode_index"]):
-        rows = np.nonzero(ep_index == e)[0]
-        success = bool(meta["success"][k]) if "success" in meta else True
-        suite = int(meta["suite_task_index"][k]) if "suite_task_index" in meta else int(task_index[rows[0]])
-        out.append(Episode(actions[rows], states[rows], task_text[int(task_index[rows[0]])], success, suite))
-    return out
+    """Reads a LeRobot dataset (v3.0, or v2.x) written by `write_lerobot`, lerobot, or anyone else."""
+    from tapjax.data.readers import read_lerobot_any
+
+    return read_lerobot_any(pathlib.Path(path))

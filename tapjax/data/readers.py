@@ -120,15 +120,27 @@ def read_lerobot_any(path: pathlib.Path, keys: KeyMap = KeyMap()) -> list[Episod
     _note_videos(info, path)
     if version.startswith("v3"):
         tasks = _read_parquet(path / "meta" / "tasks.parquet").to_pydict()
-        task_text = dict(zip(tasks["task_index"], tasks["task"]))
+        text_col = next((c for c in ("task", "__index_level_0__") if c in tasks), None)  # lerobot: the pandas index
+        if text_col is None:
+            raise ValueError(f"{path / 'meta' / 'tasks.parquet'}: no task strings; columns are {sorted(tasks)}")
+        task_text = dict(zip(tasks["task_index"], tasks[text_col]))
         files = sorted((path / "data").glob("chunk-*/file-*.parquet"))
         meta_files = sorted((path / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
         meta = {}
         if meta_files:
             import pyarrow as pa
 
-            m = pa.concat_tables([_read_parquet(f) for f in meta_files]).to_pydict()
+            tables = [_read_parquet(f) for f in meta_files]
+            cols = ("episode_index", "tasks", "success", "suite_task_index")
+            # Files of one dataset may differ in their stats columns (lerobot appends its own).
+            m = pa.concat_tables([t.select([c for c in cols if c in t.column_names]) for t in tables],
+                                 promote_options="permissive").to_pydict()
             meta = {e: {k: m[k][i] for k in m} for i, e in enumerate(m["episode_index"])}
+        ours = path / "meta" / "tapjax_episodes.parquet"  # what lerobot has no column for (tapjax.data.lerobot)
+        if ours.exists():
+            x = _read_parquet(ours).to_pydict()
+            for i, e in enumerate(x["episode_index"]):
+                meta.setdefault(e, {}).update(success=x["success"][i], suite_task_index=x["suite_task_index"][i])
     elif version.startswith("v2"):
         task_text = {r["task_index"]: r["task"] for r in _jsonl(path / "meta" / "tasks.jsonl")}
         files = sorted((path / "data").glob("chunk-*/episode_*.parquet"))
@@ -154,11 +166,34 @@ def read_lerobot_any(path: pathlib.Path, keys: KeyMap = KeyMap()) -> list[Episod
 
 # ---- robomimic / LIBERO HDF5 ----
 
+def instruction_from_libero_name(name: str) -> str:
+    """LIBERO's file names carry the instruction: "KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5" ->
+    "turn on the stove" (the upper-case scene prefix and the "_demo" suffix dropped)."""
+    stem = pathlib.Path(name).name.removesuffix(".hdf5").removesuffix("_demo")
+    words = stem.split("_")
+    while words and (words[0].isupper() or any(ch.isdigit() for ch in words[0])):
+        words = words[1:]
+    return " ".join(words)
+
+
 def read_hdf5(path: pathlib.Path, keys: KeyMap = KeyMap()) -> list[Episode]:
+    """A robomimic / LIBERO HDF5 file, or a folder of them (a LIBERO suite: one instruction per
+    file, each file's episodes get that file's index as their task index)."""
+    if path.is_dir():
+        files = sorted(path.glob("*.hdf5"))
+        if not files:
+            raise ValueError(f"{path}: a folder without .hdf5 files")
+        out = []
+        for i, f in enumerate(files):
+            out += [e._replace(task_index=i, instruction=e.instruction or instruction_from_libero_name(f.name))
+                    for e in _read_hdf5_file(f, keys)]
+        return out
+    return _read_hdf5_file(path, keys)
+
+
+def _read_hdf5_file(path: pathlib.Path, keys: KeyMap) -> list[Episode]:
     import h5py
 
-    if path.is_dir():
-        (path,) = sorted(path.glob("*.hdf5"))
     try:
         f = h5py.File(path, "r")
     except OSError as e:
