@@ -1,7 +1,8 @@
 """LeRobot both ways. The layout that tapjax writes, pinned with the pyarrow / pandas reads that
 lerobot itself makes (always run); and a round trip through the real `lerobot` package (open, read
 the task strings, append with `LeRobotDataset.resume`, read back with tapjax), run when lerobot is
-installed (it pulls torch, so it is no test dependency of CI)."""
+installed (it pulls torch, so it is no test dependency of CI). Checked with lerobot 0.6.1 on Python
+3.12 (torch 2.11): both tests pass; lerobot appends in new files of its own beside ours."""
 
 import json
 
@@ -57,7 +58,8 @@ def test_the_layout_reads_as_lerobot_reads_it(dataset):
 def test_real_lerobot_reads_task_strings_and_appends(dataset):
     lerobot_dataset = pytest.importorskip(
         "lerobot.datasets.lerobot_dataset",
-        reason="lerobot is not installed (it pulls torch); `pip install lerobot` to run the interoperability test")
+        reason="lerobot is not installed (it pulls torch; lerobot 0.6.1 needs Python >= 3.12 and torch < 2.12): "
+               "`pip install 'lerobot[dataset]==0.6.1'` in such an environment to run the interoperability test")
     path, eps = dataset
     ds = lerobot_dataset.LeRobotDataset("local/tapjax", root=path)
     assert len(ds) == 16 and ds[0]["task"] == "lift the red block" and ds[6]["task"] == "open the drawer"
