@@ -246,3 +246,16 @@ def test_episodes_render_to_gif_and_mp4(tmp_path):
     for name in ("ep.gif", "ep.mp4"):
         back = iio.imread(save_video(frames, tmp_path / name))
         assert back.shape[0] == 6 and back.shape[1:3] == (48, 64)
+
+
+def test_every_task_is_one_registered_spec():
+    """Each task is one TaskSpec in the registry (program, success, precondition, effect, setup,
+    instructions); the names, the instruction table and the task index all come from it."""
+    from tapjax.envs import language
+
+    assert tasks.TASKS == tuple(tasks.REGISTRY) and len(tasks.TASKS) == 21
+    for name, spec in tasks.REGISTRY.items():
+        assert spec.name == name and len(spec.program) >= tasks.SETUP_PHASES
+        assert language.INSTRUCTIONS[name] == (list(spec.instructions[0]), list(spec.instructions[1]))
+    with pytest.raises(ValueError, match="registered twice"):
+        tasks.register(tasks.REGISTRY["open_drawer"])
