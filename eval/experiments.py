@@ -4,7 +4,7 @@
     python -m eval.experiments default --models runs/default --only main_table sampling_ablation
     python -m eval.report                                # results/*.json -> results/REPORT.md
 
-Names (`--only`): main_table, sampling_ablation, mmd, ood_verification, step_count, num_samples,
+Names (`--only`): main_table, sampling_ablation, mmd, ood_verification, step_count, candidate_count,
 latent_dim, retry_bound, diagnosis, soak. Models come from a training run root (<models>/<stage>/
 checkpoints, as `python -m train.all` writes) or a set of exported files (<models>/<stage>.npz,
 `tapjax.pretrained`). Counts come from the preset (`configs.ExperimentCounts`); each is overridable.
@@ -41,7 +41,7 @@ from tapjax.inference import TapModels, make_sample_and_select
 from tapjax.sampling import sample_policy
 from tapjax.training import data as train_data
 
-EXPERIMENTS = ("main_table", "sampling_ablation", "mmd", "ood_verification", "step_count", "num_samples",
+EXPERIMENTS = ("main_table", "sampling_ablation", "mmd", "ood_verification", "step_count", "candidate_count",
                "latent_dim", "retry_bound", "diagnosis", "soak")
 POLICIES = ("flow", "token")
 SPLITS = ("train", "eval")  # seen and held-out instruction paraphrases
@@ -144,8 +144,9 @@ class Runner:
         self._runs: dict = {}
         self.timings: dict[str, float] = {}
 
-    def sampler(self, m_extra: int | None = None, strategy="posterior") -> SamplerConfig:
-        m = self.cfg.num_samples if m_extra is None else m_extra
+    def sampler(self, num_samples: int | None = None, strategy="posterior") -> SamplerConfig:
+        """N = cfg.num_policy, M = num_samples (default cfg.num_samples)."""
+        m = self.cfg.num_samples if num_samples is None else num_samples
         return SamplerConfig(num_policy=self.cfg.num_policy, num_samples=m, strategy=strategy, gripper_dims=(-1,))
 
     def run(self, name: str, decide, params, task_arg, seeds, knobs=None, env="chain", protocol: str | None = None,
@@ -165,11 +166,11 @@ class Runner:
         print(f"  [{label}] {len(task_arg)} episodes, {time.perf_counter() - t0:.1f} s", flush=True)
         return rec
 
-    def tap(self, p: str, chains_idx, knobs, seed: int, vae=None, m_extra=None, strategy="posterior",
+    def tap(self, p: str, chains_idx, knobs, seed: int, vae=None, num_samples=None, strategy="posterior",
             protocol=None, batch=None, splits=None, reset_ids=None) -> R.Record:
         """TapSampling arms of policy p (base = one active candidate, threshold NEVER)."""
         m = self.models.policies[p]
-        sc = self.sampler(m_extra, strategy)
+        sc = self.sampler(num_samples, strategy)
         st = "+".join(sc.strategies)
         name = f"tap-{p}-{st}-k{sc.num_candidates}"
         tapm = self.models.tap if vae is None else TapModels(self.models.tap.verifier, vae)
@@ -331,7 +332,7 @@ def ood_chunks(cfg: ExperimentConfig, vc, per: int = 16):
     val, arr = _held_arrays(cfg, vc)
 
     def one(actions, length, key):
-        return progress.progress_samples(actions, key, num_samples=per, horizon=vc.horizon, length=length)
+        return progress.progress_samples(actions, key, num_pairs=per, horizon=vc.horizon, length=length)
 
     s = jax.vmap(one)(arr["actions"], arr["length"], jax.random.split(jax.random.key(cfg.seed), len(val)))
     flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731
@@ -426,7 +427,8 @@ def step_count(rn: Runner, res: dict) -> dict:
     return out
 
 
-def num_samples(rn: Runner, res: dict) -> dict:
+def candidate_count(rn: Runner, res: dict) -> dict:
+    """App. G: average length against the number of candidates n (N policy draws + posterior samples)."""
     c = rn.cfg
     p = c.policies[0]
     n = c.ablation_chains
@@ -440,7 +442,7 @@ def num_samples(rn: Runner, res: dict) -> dict:
             continue
         kmax = k_main if max(g) <= k_main else max(g)
         kn = R.cat_knobs([R.knobs_for(n, thr, s) for s in g])
-        rec = rn.tap(p, np.tile(idx, len(g)), kn, c.seed, m_extra=kmax - c.num_policy)
+        rec = rn.tap(p, np.tile(idx, len(g)), kn, c.seed, num_samples=kmax - c.num_policy)
         for s, comp in zip(g, _arms(rec, [n] * len(g))):
             st = stats.chain_stats(comp)
             out["n"].append(int(s))
@@ -581,7 +583,7 @@ def soak(rn: Runner, res: dict) -> dict:
 
 
 RUNNERS = {"main_table": main_table, "sampling_ablation": sampling_ablation, "mmd": mmd_experiment,
-           "ood_verification": ood_verification, "step_count": step_count, "num_samples": num_samples,
+           "ood_verification": ood_verification, "step_count": step_count, "candidate_count": candidate_count,
            "latent_dim": latent_dim, "retry_bound": retry_bound, "diagnosis": diagnosis, "soak": soak}
 
 

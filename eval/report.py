@@ -95,7 +95,7 @@ def markdown(name: str, r: dict) -> str:
             a = r[arm]
             lines.append(f"| {arm}est-scoring | {_f(a['mean_steps'], 1)} | {100 * a['success']:.1f} | "
                          f"{a['avg_len']:.2f} {_ci(a['avg_len_ci'])} |")
-    elif name == "num_samples":
+    elif name == "candidate_count":
         lines += [f"Policy `{r['policy']}` (base avg len {r['base_avg_len']:.2f}), threshold {r['threshold']}.", "",
                   "| n | avg len (95% CI) |", "|---|---|"]
         lines += [f"| {n} | {a:.2f} {_ci(c)} |" for n, a, c in zip(r["n"], r["avg_len"], r["avg_len_ci"])]
@@ -167,8 +167,8 @@ def plot(name: str, r: dict, path: pathlib.Path) -> None:
         ax.bar(["highest", "lowest"], [float("nan") if r[a]["mean_steps"] is None else r[a]["mean_steps"]
                                        for a in ("high", "low")])
         ax.set(ylabel="steps per completed subtask", title="Step count")
-    elif name in ("num_samples", "latent_dim", "retry_bound"):
-        xs = r["n"] if name == "num_samples" else r["latent"] if name == "latent_dim" else r["retries"]
+    elif name in ("candidate_count", "latent_dim", "retry_bound"):
+        xs = r["n"] if name == "candidate_count" else r["latent"] if name == "latent_dim" else r["retries"]
         lo = [a - c[0] for a, c in zip(r["avg_len"], r["avg_len_ci"])]
         hi = [c[1] - a for a, c in zip(r["avg_len"], r["avg_len_ci"])]
         ax.errorbar(xs, r["avg_len"], yerr=[lo, hi], marker="o", capsize=3, label="average length")
@@ -176,7 +176,7 @@ def plot(name: str, r: dict, path: pathlib.Path) -> None:
             ax2 = ax.twinx()
             ax2.plot(xs, r["val_recon"], "s--", color="gray", label="val recon MSE")
             ax2.set_ylabel("val recon MSE")
-        ax.set(xlabel={"num_samples": "candidates n", "latent_dim": "latent size", "retry_bound": "retries"}[name],
+        ax.set(xlabel={"candidate_count": "candidates n", "latent_dim": "latent size", "retry_bound": "retries"}[name],
                ylabel="average length", title=name.replace("_", " "))
     elif name == "diagnosis":
         s = r["success"]
@@ -212,7 +212,7 @@ def write_experiment(out: pathlib.Path, name: str, r: dict) -> None:
     plot(name, clean, out / f"{name}.png")
 
 
-ORDER = ("main_table", "sampling_ablation", "mmd", "ood_verification", "step_count", "num_samples", "latent_dim",
+ORDER = ("main_table", "sampling_ablation", "mmd", "ood_verification", "step_count", "candidate_count", "latent_dim",
          "retry_bound", "diagnosis", "soak")
 
 

@@ -10,7 +10,7 @@ one backbone pass:
            sampled one at a time with temperature; trained by next-token cross-entropy.
 
     model = policies.init_model(PolicyConfig(kind="flow"), key)
-    chunks = policies.sample(model, obs, instruction, key, num_samples=4)    # (B, 4, H, A)
+    chunks = policies.sample(model, obs, instruction, key, num_draws=4)      # (B, 4, H, A)
     fn = policies.policy_fn(model.config)   # a tapjax PolicyFn: fn(model, obs, instruction, key) -> (B, H, A)
 """
 
@@ -73,15 +73,15 @@ class FlowPolicy(nnx.Module):
             h = blk(h, mem, mask)
         return self.out(self.out_norm(h[:, :, 1:]))
 
-    def sample(self, obs, instruction, key, num_samples: int):
+    def sample(self, obs, instruction, key, num_draws: int):
         c = self.config
         mem, mask = self.encoder(obs, instruction)
         b = obs.shape[0]
-        x = jax.random.normal(key, (b, num_samples, c.horizon, c.action_dim))
+        x = jax.random.normal(key, (b, num_draws, c.horizon, c.action_dim))
         dt = 1.0 / c.flow_steps
 
         def euler(i, x):
-            t = jnp.full((b, num_samples), i * dt)
+            t = jnp.full((b, num_draws), i * dt)
             return x + dt * self.velocity(mem, mask, x, t)
 
         x = jax.lax.fori_loop(0, c.flow_steps, euler, x)
@@ -127,7 +127,7 @@ class TokenPolicy(nnx.Module):
             h = blk(h, mem, mask, causal=True)
         return self.out(self.out_norm(h))
 
-    def sample(self, obs, instruction, key, num_samples: int):
+    def sample(self, obs, instruction, key, num_draws: int):
         """The H * A tokens one at a time with a key/value cache per block (one token's work per
         step, not a full pass); the memory's keys and values are computed once."""
         c = self.config
@@ -135,7 +135,7 @@ class TokenPolicy(nnx.Module):
         b, s = obs.shape[0], c.horizon * c.action_dim
         kv_mem = [blk.memory_kv(mem) for blk in self.blocks]
         nh = c.num_heads
-        empty = jnp.zeros((b, num_samples, s, nh, c.width // nh), mem.dtype)
+        empty = jnp.zeros((b, num_draws, s, nh, c.width // nh), mem.dtype)
         caches = [(empty, empty) for _ in self.blocks]
         pos = self.pos[...]
 
@@ -153,18 +153,18 @@ class TokenPolicy(nnx.Module):
                 tok = jax.random.categorical(jax.random.fold_in(key, i), logit / c.temperature)
             return tok.astype(jnp.int32), new, out.at[:, :, i].set(tok.astype(jnp.int32))
 
-        start = jnp.full((b, num_samples), c.num_bins, jnp.int32)
-        out = jnp.zeros((b, num_samples, s), jnp.int32)
+        start = jnp.full((b, num_draws), c.num_bins, jnp.int32)
+        out = jnp.zeros((b, num_draws, s), jnp.int32)
         _, _, out = jax.lax.fori_loop(0, s, step, (start, caches, out))
-        return from_bins(out.reshape(b, num_samples, c.horizon, c.action_dim), c)
+        return from_bins(out.reshape(b, num_draws, c.horizon, c.action_dim), c)
 
-    def sample_full_passes(self, obs, instruction, key, num_samples: int):
+    def sample_full_passes(self, obs, instruction, key, num_draws: int):
         """The same draw without a cache: a full causal pass per token (H * A passes; kept as the
         reference the cached sampler is tested and benchmarked against)."""
         c = self.config
         mem, mask = self.encoder(obs, instruction)
         b, s = obs.shape[0], c.horizon * c.action_dim
-        seq = jnp.full((b, num_samples, s + 1), c.num_bins, jnp.int32)
+        seq = jnp.full((b, num_draws, s + 1), c.num_bins, jnp.int32)
 
         def step(i, seq):
             logit = self.logits(mem, mask, seq[:, :, :s])[:, :, i]  # (B, K, num_bins)
@@ -175,7 +175,7 @@ class TokenPolicy(nnx.Module):
             return seq.at[:, :, i + 1].set(tok)
 
         out = jax.lax.fori_loop(0, s, step, seq)[:, :, 1:]
-        return from_bins(out.reshape(b, num_samples, c.horizon, c.action_dim), c)
+        return from_bins(out.reshape(b, num_draws, c.horizon, c.action_dim), c)
 
     def loss(self, obs, instruction, actions, key):
         del key
@@ -201,27 +201,27 @@ def check(name: str, model: Model) -> None:
     check_model(name, model, init, PolicyConfig)
 
 
-@functools.partial(jax.jit, static_argnames="num_samples")
-def _sample(model: Model, obs, instruction, key, num_samples):
-    return model.module().sample(obs, instruction, key, num_samples)
+@functools.partial(jax.jit, static_argnames="num_draws")
+def _sample(model: Model, obs, instruction, key, num_draws):
+    return model.module().sample(obs, instruction, key, num_draws)
 
 
-def sample(model: Model, obs: jax.Array, instruction: jax.Array, key: jax.Array, num_samples: int = 1) -> jax.Array:
-    """`num_samples` chunks per observation, one backbone pass.
+def sample(model: Model, obs: jax.Array, instruction: jax.Array, key: jax.Array, num_draws: int = 1) -> jax.Array:
+    """`num_draws` chunks per observation, one backbone pass.
 
     Args:
       model: a policy `Model`.
       obs: (B, O) observations; instruction: (B, E) instruction embeddings (`tapjax.language.embed`).
       key: PRNG key.
     Returns:
-      (B, num_samples, H, A) chunks in [action_low, action_high].
+      (B, num_draws, H, A) chunks in [action_low, action_high].
     """
     check(name="model", model=model)
     c = model.config
     _checks.check_array("obs", obs, shape=(None, c.obs_dim), finite=True)
     check_instruction(c.backbone, instruction, obs.shape[0])
-    _checks.check_int("num_samples", num_samples, minimum=1)
-    return _sample(model, obs, instruction, key, num_samples)
+    _checks.check_int("num_draws", num_draws, minimum=1)
+    return _sample(model, obs, instruction, key, num_draws)
 
 
 def policy_fn(config: PolicyConfig) -> Callable:

@@ -79,7 +79,7 @@ def progress_samples(
     actions: jax.Array,
     key: jax.Array,
     *,
-    num_samples: int | None = None,
+    num_pairs: int | None = None,
     horizon: int = 10,
     k_range: tuple[int, int] = (3, 12),
     action_type: str = "delta",
@@ -91,7 +91,7 @@ def progress_samples(
     Args:
       actions: (T, A) the expert's actions (rows past `length` are padding).
       key: PRNG key for k and the start indices.
-      num_samples: S, default T.
+      num_pairs: S, the (positive, negative) pairs drawn; default T.
       horizon: the chunk length the verifier reads.
       k_range: (k_min, k_max), k drawn uniformly in [k_min, min(k_max, length // 2)].
       action_type: "delta" or "absolute".
@@ -117,8 +117,8 @@ def progress_samples(
             )
     elif _checks.is_concrete(length) and not 2 * k_lo <= int(length) <= t:
         raise ValueError(f"length: expected an int in [{2 * k_lo}, {t}] (2 * k_min .. T), got {int(length)}")
-    s = t if num_samples is None else num_samples
-    _checks.check_int("num_samples", s, minimum=1)
+    s = t if num_pairs is None else num_pairs
+    _checks.check_int("num_pairs", s, minimum=1)
 
     length = jnp.asarray(length, jnp.int32)
     k_key, i_key = jax.random.split(key)

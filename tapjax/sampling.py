@@ -82,18 +82,19 @@ def gaussian_sample(key: jax.Array, actions: jax.Array, num_samples: int, std_fl
 
 
 def sample_policy(policy: PolicyFn, params: Any, obs: jax.Array, instruction: jax.Array, key: jax.Array,
-                  num_samples: int) -> jax.Array:
-    """`num_samples` independent policy draws for each env, with split keys, in one vmapped call.
+                  num_draws: int) -> jax.Array:
+    """`num_draws` independent policy draws for each env (N of sample_and_select; M more with the
+    "policy" strategy), with split keys, in one vmapped call.
 
     Args:
       policy: the policy function (see `PolicyFn`).
       params: its parameters (any pytree).
       obs: (B, O); instruction: (B, E).
       key: PRNG key, split into one key per draw.
-      num_samples: N.
+      num_draws: how many chunks per environment.
     Returns:
       (B, N, H, A) chunks.
     """
-    _checks.check_int("num_samples", num_samples, minimum=1)
-    keys = jax.random.split(key, num_samples)
+    _checks.check_int("num_draws", num_draws, minimum=1)
+    keys = jax.random.split(key, num_draws)
     return jax.vmap(policy, in_axes=(None, None, None, 0), out_axes=1)(params, obs, instruction, keys)

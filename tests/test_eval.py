@@ -116,7 +116,7 @@ def test_every_experiment_writes_well_formed_output(tiny_models, tmp_path):
     assert all(abs(sum(h) - 1) < 1e-6 for h in ood["histogram"].values()) and 0 <= ood["filtered_at_threshold"] <= 1
     sc = json.loads((tmp_path / "step_count.json").read_text())
     assert {"mean_steps", "success"} <= set(sc["high"]) and {"mean_steps", "success"} <= set(sc["low"])
-    ns = json.loads((tmp_path / "num_samples.json").read_text())
+    ns = json.loads((tmp_path / "candidate_count.json").read_text())
     assert ns["n"] == [4, 10, 12] and len(ns["avg_len"]) == len(ns["avg_len_ci"]) == 3
     ld = json.loads((tmp_path / "latent_dim.json").read_text())
     assert ld["latent"] == [8] and len(ld["val_recon"]) == len(ld["avg_len"]) == 1

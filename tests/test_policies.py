@@ -31,11 +31,11 @@ def inputs():
 def test_samples_have_the_chunk_shape_stay_in_range_and_differ(kind, inputs):
     obs, instr = inputs
     m = policies.init_model(_cfg(kind), 1)
-    x = np.asarray(policies.sample(m, obs, instr, jax.random.key(2), num_samples=5))
+    x = np.asarray(policies.sample(m, obs, instr, jax.random.key(2), num_draws=5))
     assert x.shape == (3, 5, 10, 7) and np.all(np.isfinite(x))
     assert x.min() >= -1.0 and x.max() <= 1.0
     assert np.std(x, axis=1).mean() > 1e-3  # different keys, different chunks
-    y = np.asarray(policies.sample(m, obs, instr, jax.random.key(2), num_samples=5))
+    y = np.asarray(policies.sample(m, obs, instr, jax.random.key(2), num_draws=5))
     np.testing.assert_array_equal(x, y)  # same key, same chunks
 
 

@@ -16,7 +16,7 @@ def _trajectory():
 
 def test_unresampled_positive_is_the_next_actions_and_negative_the_reversed_previous():
     a = _trajectory()
-    s = tapjax.progress_samples(a, jax.random.key(0), num_samples=64, horizon=4, k_range=(4, 4))
+    s = tapjax.progress_samples(a, jax.random.key(0), num_pairs=64, horizon=4, k_range=(4, 4))
     assert s.positive.shape == s.negative.shape == (64, 4, 3)
     for n in range(64):
         i = int(s.start[n])
@@ -31,7 +31,7 @@ def test_unresampled_positive_is_the_next_actions_and_negative_the_reversed_prev
 
 def test_absolute_actions_are_reversed_not_negated():
     a = _trajectory()
-    s = tapjax.progress_samples(a, jax.random.key(1), num_samples=16, horizon=3, k_range=(3, 3), action_type="absolute")
+    s = tapjax.progress_samples(a, jax.random.key(1), num_pairs=16, horizon=3, k_range=(3, 3), action_type="absolute")
     for n in range(16):
         i = int(s.start[n])
         np.testing.assert_array_equal(s.negative[n], a[i - 3 : i][::-1])
@@ -41,7 +41,7 @@ def test_delta_resampling_keeps_the_total_motion_and_takes_the_nearest_gripper()
     # Constant motion (1, 2) per step: k = 5 steps over horizon 10 are 10 steps of (0.5, 1).
     grip = np.where(np.arange(T) % 2 == 0, 1.0, -1.0)
     a = jnp.asarray(np.stack([np.ones(T), 2 * np.ones(T), grip], 1), jnp.float32)
-    s = tapjax.progress_samples(a, jax.random.key(2), num_samples=8, horizon=10, k_range=(5, 5))
+    s = tapjax.progress_samples(a, jax.random.key(2), num_pairs=8, horizon=10, k_range=(5, 5))
     np.testing.assert_allclose(s.positive[:, :, 0], 0.5, rtol=1e-6)
     np.testing.assert_allclose(s.positive[:, :, 1], 1.0, rtol=1e-6)
     np.testing.assert_allclose(s.negative[:, :, :2].sum(1), [[-5.0, -10.0]] * 8, rtol=1e-6)
@@ -53,7 +53,7 @@ def test_delta_resampling_keeps_the_total_motion_and_takes_the_nearest_gripper()
 
 def test_delta_resampling_of_varying_motion_keeps_the_sum():
     a = jax.random.normal(jax.random.key(3), (T, 4))
-    s = tapjax.progress_samples(a, jax.random.key(4), num_samples=32, horizon=10, k_range=(3, 8))
+    s = tapjax.progress_samples(a, jax.random.key(4), num_pairs=32, horizon=10, k_range=(3, 8))
     k = np.round(np.asarray(s.positive_target) * T).astype(int)
     assert k.min() >= 3 and k.max() <= 8
     for n in range(32):
@@ -66,7 +66,7 @@ def test_padded_trajectories_use_their_true_length_under_vmap():
     a = jnp.concatenate([_trajectory(), jnp.zeros((12, 3))])  # 20 real steps + 12 padding rows
     batch = jnp.stack([a, a])
     lengths = jnp.array([20, 10])
-    fn = jax.vmap(lambda x, n, k: tapjax.progress_samples(x, k, num_samples=50, horizon=4, k_range=(3, 4), length=n))
+    fn = jax.vmap(lambda x, n, k: tapjax.progress_samples(x, k, num_pairs=50, horizon=4, k_range=(3, 4), length=n))
     s = fn(batch, lengths, jax.random.split(jax.random.key(5), 2))
     for b, n in enumerate([20, 10]):
         k = np.round(np.asarray(s.positive_target[b]) * n).astype(int)
@@ -76,7 +76,7 @@ def test_padded_trajectories_use_their_true_length_under_vmap():
 
 def test_ood_variants_are_built_from_the_progress_samples():
     a = _trajectory()
-    s = tapjax.progress_samples(a, jax.random.key(6), num_samples=10, horizon=4, k_range=(4, 4))
+    s = tapjax.progress_samples(a, jax.random.key(6), num_pairs=10, horizon=4, k_range=(4, 4))
     pool = jnp.arange(30 * 3, dtype=jnp.float32).reshape(30, 3)
     o = tapjax.ood_variants(s, jax.random.key(7), pool)
     np.testing.assert_array_equal(o.forward, s.positive)

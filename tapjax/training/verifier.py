@@ -52,7 +52,7 @@ def _samples(data, key, per_episode, cfg: VerifierTrainConfig, horizon):
     e = data["actions"].shape[0]
 
     def one(actions, length, k):
-        return progress.progress_samples(actions, k, num_samples=per_episode, horizon=horizon, k_range=cfg.k_range,
+        return progress.progress_samples(actions, k, num_pairs=per_episode, horizon=horizon, k_range=cfg.k_range,
                                          action_type=cfg.action_type, gripper_dims=cfg.gripper_dims, length=length)
 
     s = jax.vmap(one)(data["actions"], data["length"], jax.random.split(key, e))  # fields (E, per, ...)
