@@ -154,3 +154,61 @@ def test_nan_policy_chunk_is_never_selected(models, batch):
     cfg = dataclasses.replace(CFG, strategy="gaussian", num_samples=0)
     out = tapjax.sample_and_select(models, obs, instr, jax.random.key(0), cfg, policy_chunks=bad)
     assert not bool(out.kept[:, 0].any()) and bool(jnp.all(jnp.isfinite(out.action)))
+
+
+def test_knobs_are_per_environment_and_default_to_the_config(models, batch):
+    obs, instr, chunks = batch
+    key = jax.random.key(11)
+    cfg = dataclasses.replace(CFG, threshold=0.0)
+    plain = tapjax.sample_and_select(models, obs, instr, key, cfg, policy_chunks=chunks)
+    same = tapjax.sample_and_select(models, obs, instr, key, cfg, policy_chunks=chunks,
+                                    knobs=tapjax.default_knobs(cfg, 3))
+    np.testing.assert_array_equal(plain.action, same.action)
+    # Env 0: nothing passes (the best candidate); env 1: only the first (policy) candidate counts;
+    # env 2: the lowest-scoring candidate (sign -1, nothing passes).
+    kn = tapjax.default_knobs(cfg, 3, threshold=np.array([1e9, 1e9, 1e9], np.float32),
+                              active=np.array([10, 1, 10], np.int32), sign=np.array([1, 1, -1], np.float32))
+    out = tapjax.sample_and_select(models, obs, instr, key, cfg, policy_chunks=chunks, knobs=kn)
+    sc = np.asarray(plain.scores)
+    binar = lambda x: tapjax.selection.binarize(x, (-1,))  # noqa: E731
+    np.testing.assert_allclose(out.action[0], binar(plain.candidates[0, sc[0].argmax()]), atol=1e-6)
+    np.testing.assert_allclose(out.action[1], binar(plain.candidates[1, 0]), atol=1e-6)
+    np.testing.assert_allclose(out.action[2], binar(plain.candidates[2, sc[2].argmin()]), atol=1e-6)
+    assert np.isnan(np.asarray(out.scores)[1, 1:]).all() and not np.isnan(np.asarray(out.scores)[1, 0])
+    with pytest.raises(ValueError, match=r"knobs.active: expected values in \[1, 10\]"):
+        tapjax.sample_and_select(models, obs, instr, key, cfg, policy_chunks=chunks,
+                                 knobs=tapjax.default_knobs(cfg, 3, active=11))
+    with pytest.raises(ValueError, match="knobs.sign"):
+        tapjax.sample_and_select(models, obs, instr, key, cfg, policy_chunks=chunks,
+                                 knobs=tapjax.default_knobs(cfg, 3, sign=0.5))
+
+
+def test_only_the_configured_samplers_are_compiled_and_knobs_pick_among_them(models, batch):
+    obs, instr, chunks = batch
+    key = jax.random.key(12)
+    both = dataclasses.replace(CFG, strategy=("gaussian", "posterior"))
+    g = tapjax.sample_and_select(models, obs, instr, key, dataclasses.replace(CFG, strategy="gaussian"),
+                                 policy_chunks=chunks)
+    p = tapjax.sample_and_select(models, obs, instr, key, CFG, policy_chunks=chunks)
+    mix = tapjax.sample_and_select(models, obs, instr, key, both, policy_chunks=chunks,
+                                   knobs=tapjax.default_knobs(both, 3, sampler=np.array([0, 1, 0], np.int32)))
+    np.testing.assert_allclose(mix.candidates[0], g.candidates[0], atol=1e-6)
+    np.testing.assert_allclose(mix.candidates[1], p.candidates[1], atol=1e-6)
+    # The Gaussian baseline compiled alone reads no VAE (it runs without one); compiled beside the
+    # posterior sampler, the VAE is required.
+    gauss_only = tapjax.TapModels(verifier=models.verifier, vae=None)
+    alone = tapjax.sample_and_select(gauss_only, obs, instr, key, dataclasses.replace(CFG, strategy="gaussian"),
+                                     policy_chunks=chunks)
+    np.testing.assert_allclose(alone.candidates, g.candidates, atol=1e-6)
+    with pytest.raises(ValueError, match="needs an Action-VAE"):
+        tapjax.sample_and_select(gauss_only, obs, instr, key, both, policy_chunks=chunks)
+    with pytest.raises(ValueError, match="not compiled in"):
+        tapjax.default_knobs(CFG, 3, sampler="gaussian")
+
+
+def test_the_gaussian_baseline_votes_the_gripper():
+    """RoboMonkey: the gripper of every Gaussian sample is the majority of the N chunks' (ties -> +1)."""
+    chunks = jnp.zeros((3, 4, 2)).at[:, :, 1].set(jnp.array([[1.0, -1, -1, 1], [-1, -1, 1, 1], [1, 1, -1, -1]]))
+    out = tapjax.gaussian_sample(jax.random.key(0), chunks, 50, gripper_dims=(-1,))
+    np.testing.assert_array_equal(out[:, :, 1], np.broadcast_to([1.0, -1.0, -1.0, 1.0], (50, 4)))
+    assert float(jnp.std(out[:, :, 0])) > 0  # the motion dims are still sampled (std floor)

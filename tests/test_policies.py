@@ -93,3 +93,14 @@ def test_bad_policy_config_and_inputs_are_named(inputs):
         policies.sample(m, obs[:, :9], instr, jax.random.key(0))
     with pytest.raises(ValueError, match="obs"):
         policies.sample(m, obs.at[0, 0].set(jnp.nan), instr, jax.random.key(0))
+
+
+def test_the_token_policy_kv_cache_draws_what_full_passes_draw(inputs):
+    """Sampling with a key/value cache is the same computation as H * A full causal passes: the
+    same tokens for the same key (greedy and sampled)."""
+    obs, instr = inputs
+    for temperature in (0.0, 1.0):
+        m = policies.init_model(_cfg("token", temperature=temperature), 5)
+        a = jax.jit(lambda mm, o, t, k: mm.module().sample(o, t, k, 3))(m, obs, instr, jax.random.key(3))
+        b = jax.jit(lambda mm, o, t, k: mm.module().sample_full_passes(o, t, k, 3))(m, obs, instr, jax.random.key(3))
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
