@@ -36,6 +36,7 @@ class ExperimentCounts:
     chains: int  # main table and soak batch: chains per arm
     ablation_chains: int  # sampling, number of samples, latent size, step count, retry
     tune_chains: int  # held-out chains (indices >= 1000) for threshold tuning
+    task_episodes: int  # single-task study: episodes per task and instruction split
     thresholds: tuple[float, ...]  # tried on the held-out chains
     sample_counts: tuple[int, ...]  # candidate counts n of the number-of-samples study
     latents: tuple[int, ...]  # latent sizes of the latent-size study
@@ -95,7 +96,7 @@ def _tiny() -> Preset:
     return Preset(
         vae=vae, verifier=verifier, sampler=tapjax.SamplerConfig(num_policy=4, num_samples=6, gripper_dims=(-1,)),
         policy=policy, collect=CollectConfig(out=root / "demos", episodes_per_task=3, batch=64), train=train,
-        experiments=ExperimentCounts(chains=24, ablation_chains=8, tune_chains=8, thresholds=(0.0, 0.04),
+        experiments=ExperimentCounts(chains=24, ablation_chains=8, tune_chains=8, task_episodes=1, thresholds=(0.0, 0.04),
                                      sample_counts=(4, 6, 10), latents=(4, 8), latent_steps=100, mmd_states=8,
                                      mmd_samples=16, diagnosis_states=2, soak_chains=48, batch=24, max_steps=48),
         bench=BenchSizes(sample_k=(4, 16, 64), verify_k=(1, 4, 16), robomonkey_k=(), qwen=qwen, e2e_k=(24,),
@@ -126,7 +127,7 @@ def _default() -> Preset:
     return Preset(
         vae=vae, verifier=verifier, sampler=tapjax.SamplerConfig(gripper_dims=(-1,)), policy=policy,
         collect=CollectConfig(out=root / "demos", episodes_per_task=200, batch=4200, dart=0.5), train=train,
-        experiments=ExperimentCounts(chains=1000, ablation_chains=400, tune_chains=256,
+        experiments=ExperimentCounts(chains=1000, ablation_chains=400, tune_chains=256, task_episodes=16,
                                      thresholds=(0.0, 0.02, 0.04, 0.06, 0.08), sample_counts=(4, 8, 16, 24, 32, 48, 64),
                                      latents=(8, 16, 24, 32), latent_steps=4000, mmd_states=1000, mmd_samples=256,
                                      diagnosis_states=64, soak_chains=10_000, batch=1024, max_steps=None),

@@ -41,7 +41,7 @@ from tapjax.inference import TapModels, make_sample_and_select
 from tapjax.sampling import sample_policy
 from tapjax.training import data as train_data
 
-EXPERIMENTS = ("main_table", "sampling_ablation", "mmd", "ood_verification", "step_count", "candidate_count",
+EXPERIMENTS = ("main_table", "single_task", "sampling_ablation", "mmd", "ood_verification", "step_count", "candidate_count",
                "latent_dim", "retry_bound", "diagnosis", "soak")
 POLICIES = ("flow", "token")
 SPLITS = ("train", "eval")  # seen and held-out instruction paraphrases
@@ -60,6 +60,8 @@ class ExperimentConfig:
     policies: tuple[str, ...] = POLICIES
     protocol: str = "hi3"  # the headline execution protocol (tapjax.rollout.PROTOCOLS)
     second_protocol: str | None = "chunk"  # the main table's second row (None: none)
+    main_splits: tuple[str, ...] = SPLITS  # the main table's instruction splits (headline protocol)
+    task_episodes: int | None = None  # single_task: episodes per task and split
     execute: int = 5  # the "chunk" protocol's actions per decision
     chains: int | None = None
     ablation_chains: int | None = None
@@ -93,6 +95,8 @@ def resolved(cfg: ExperimentConfig) -> ExperimentConfig:
     for p in (cfg.protocol, cfg.second_protocol):
         if p is not None and p not in R.PROTOCOLS:
             raise ValueError(f"protocol: expected one of {R.PROTOCOLS}, got {p!r}")
+    if not cfg.main_splits or set(cfg.main_splits) - set(SPLITS):
+        raise ValueError(f"main_splits: expected some of {SPLITS}, got {cfg.main_splits}")
     counts = dataclasses.asdict(preset.experiments)
     fill = {k: v for k, v in counts.items() if hasattr(cfg, k) and getattr(cfg, k) is None}
     if cfg.num_samples is None:
@@ -179,15 +183,17 @@ class Runner:
                         knobs, protocol=protocol, label=label, batch=batch, splits=splits,
                         reset_ids=np.asarray(chains_idx) if reset_ids is None else reset_ids)
 
-    def tap_all(self, chains_idx, knobs, policy_idx, seed: int, protocol=None, splits=None) -> R.Record:
+    def tap_all(self, chains_idx, knobs, policy_idx, seed: int, protocol=None, splits=None, env="chain",
+                reset_ids=None) -> R.Record:
         """TapSampling arms of every configured policy in one compiled rollout and one batch:
         environment i runs policy cfg.policies[policy_idx[i]] (every policy is evaluated)."""
         ms = tuple(self.models.policies[p] for p in self.cfg.policies)
         dec = R.tap_decider(self.sampler(), tuple(m.config for m in ms))
         kn = {**knobs._asdict(), "policy": np.asarray(policy_idx, np.int32)}
         name = f"tap-{'+'.join(self.cfg.policies)}"
-        return self.run(name, dec, (ms, self.models.tap), chains_idx, np.full(len(chains_idx), seed), kn,
-                        protocol=protocol, batch=len(chains_idx), splits=splits, reset_ids=np.asarray(chains_idx))
+        return self.run(name, dec, (ms, self.models.tap), chains_idx, np.full(len(chains_idx), seed), kn, env=env,
+                        protocol=protocol, batch=len(chains_idx), splits=splits,
+                        reset_ids=np.asarray(chains_idx) if reset_ids is None else reset_ids)
 
     def base(self, p: str, chains_idx, seed: int, protocol=None, splits=None) -> R.Record:
         """The base policy alone (its own compiled rollout: no candidates drawn or scored)."""
@@ -242,7 +248,7 @@ def main_table(rn: Runner, res: dict) -> dict:
     rows, records = {}, {}
     protocols = [c.protocol] + ([c.second_protocol] if c.second_protocol else [])
     for proto in protocols:
-        splits = SPLITS if proto == c.protocol else ("train",)
+        splits = c.main_splits if proto == c.protocol else ("train",)
         cells = [(p, s, arm, thr) for p in c.policies for s in splits
                  for arm, thr in (("base", None), ("tap_0.08", PAPER_THRESHOLD), ("tap_tuned", tuning[p]["threshold"]))]
         kn = R.cat_knobs([base_knobs(n, k) if thr is None else R.knobs_for(n, thr, k) for _, _, _, thr in cells])
@@ -266,6 +272,43 @@ def main_table(rn: Runner, res: dict) -> dict:
     return {"rows": rows, "tuning": tuning, "num_policy": c.num_policy, "num_samples": c.num_samples,
             "protocol": c.protocol, "second_protocol": c.second_protocol, "chains": n,
             "timings_s": dict(rn.timings)}
+
+
+def single_task(rn: Runner, res: dict) -> dict:
+    """Every policy x seen / held-out paraphrases x {base, + TapSampling}: success on each of the
+    suite's tasks alone, `task_episodes` episodes per task, all in one batch (the headline
+    protocol). Base and TapSampling start from the same states (paired); the threshold is the one
+    the main table tuned when it ran first, else the paper's 0.08."""
+    c = rn.cfg
+    k = c.num_policy + c.num_samples
+    tasks = rn.task_env.tasks
+    n = c.task_episodes
+    ids = np.repeat(np.arange(len(tasks)), n)
+    reset = np.arange(len(ids))
+    thr = {p: res.get("_thresholds", {}).get(p, PAPER_THRESHOLD) for p in c.policies}
+    cells = [(p, s, arm) for p in c.policies for s in SPLITS for arm in ("base", "tap")]
+    kn = R.cat_knobs([base_knobs(len(ids), k) if arm == "base" else R.knobs_for(len(ids), thr[p], k)
+                      for p, _, arm in cells])
+    which = np.concatenate([np.full(len(ids), c.policies.index(p)) for p, _, _ in cells])
+    sp = np.concatenate([np.full(len(ids), SPLITS.index(s)) for _, s, _ in cells])
+    rec = rn.tap_all(np.tile(ids, len(cells)), kn, which, c.seed + 200, splits=sp, env="task",
+                     reset_ids=np.tile(reset, len(cells)))
+    ok = dict(zip(cells, np.split(rec.success.astype(float), len(cells))))
+    rows = {}
+    for p in c.policies:
+        for s in SPLITS:
+            inst = "seen" if s == "train" else "held-out"
+            row = {"policy": p, "instructions": inst, "threshold": thr[p], "episodes_per_task": n}
+            for arm in ("base", "tap"):
+                per = ok[(p, s, arm)].reshape(len(tasks), n)
+                row[arm] = {"mean": float(per.mean()), "per_task": {t: float(per[i].mean()) for i, t in enumerate(tasks)}}
+            row["gain"] = stats.paired_gain(ok[(p, s, "base")], ok[(p, s, "tap")])
+            rows[f"{p}/{inst}"] = row
+    for p in c.policies:
+        rows[f"{p}/held-out"]["held_out_over_seen"] = {
+            arm: rows[f"{p}/held-out"][arm]["mean"] / max(rows[f"{p}/seen"][arm]["mean"], 1e-9) for arm in ("base", "tap")}
+    return {"rows": rows, "tasks": list(tasks), "protocol": c.protocol, "num_policy": c.num_policy,
+            "num_samples": c.num_samples, "timings_s": dict(rn.timings)}
 
 
 def _threshold(res: dict, rn: Runner, p: str) -> float:
@@ -582,7 +625,7 @@ def soak(rn: Runner, res: dict) -> dict:
     return out
 
 
-RUNNERS = {"main_table": main_table, "sampling_ablation": sampling_ablation, "mmd": mmd_experiment,
+RUNNERS = {"main_table": main_table, "single_task": single_task, "sampling_ablation": sampling_ablation, "mmd": mmd_experiment,
            "ood_verification": ood_verification, "step_count": step_count, "candidate_count": candidate_count,
            "latent_dim": latent_dim, "retry_bound": retry_bound, "diagnosis": diagnosis, "soak": soak}
 

@@ -61,6 +61,25 @@ def markdown(name: str, r: dict) -> str:
                   + "; ".join(f"{p}: {t['threshold']} (avg len " + ", ".join(f"{k}: {v:.2f}" for k, v in
                                                                             t["avg_len"].items()) + ")"
                               for p, t in r["tuning"].items())]
+    elif name == "single_task":
+        lines += [f"Success (%) on each task alone, {next(iter(r['rows'].values()))['episodes_per_task']} episodes per "
+                  f"task; base and + TapSampling (N = {r['num_policy']}, M = {r['num_samples']}) start from the same "
+                  f"states, gain paired with its bootstrap 95% CI. Protocol `{r['protocol']}`.", "",
+                  "| policy | instructions | base | + TapSampling (thr) | gain (points) |", "|---|---|---|---|---|"]
+        for row in r["rows"].values():
+            g = row["gain"]
+            lines.append(f"| {row['policy']} | {row['instructions']} | {100 * row['base']['mean']:.1f} | "
+                         f"{100 * row['tap']['mean']:.1f} ({row['threshold']}) | {100 * g['gain']:+.1f} "
+                         f"[{100 * g['gain_ci'][0]:+.1f}, {100 * g['gain_ci'][1]:+.1f}] |")
+        ratios = [f"{row['policy']}: {row['held_out_over_seen']['base']:.2f} (base), "
+                  f"{row['held_out_over_seen']['tap']:.2f} (+ TapSampling)"
+                  for row in r["rows"].values() if "held_out_over_seen" in row]
+        lines += ["", "Held-out / seen instructions: " + "; ".join(ratios), "",
+                  "| task | " + " | ".join(f"{k} {a}" for k in r["rows"] for a in ("base", "tap")) + " |",
+                  "|---|" + "---|" * (2 * len(r["rows"]))]
+        for t in r["tasks"]:
+            lines.append(f"| {t} | " + " | ".join(f"{100 * row[a]['per_task'][t]:.0f}" for row in r["rows"].values()
+                                                  for a in ("base", "tap")) + " |")
     elif name == "sampling_ablation":
         lines += [f"Policy `{r['policy']}`, {r['candidates']} candidates, threshold {r['threshold']}.", "",
                   "| strategy | avg len (95% CI) | task 5 | latency ms / decision | paper avg len | paper latency ms |",
@@ -147,6 +166,14 @@ def plot(name: str, r: dict, path: pathlib.Path) -> None:
             ax.bar(x + (j - 1) * 0.27, v, 0.27, yerr=[lo, hi], capsize=2, label=arm.replace("_", " "))
         ax.set_xticks(x, [k.replace("/", "\n") for k in keys], fontsize=6)
         ax.set(ylabel="average length (of 5)", title="Base policy vs + TapSampling")
+    elif name == "single_task":
+        keys = list(r["rows"])
+        x = np.arange(len(keys))
+        for j, arm in enumerate(("base", "tap")):
+            ax.bar(x + (j - 0.5) * 0.4, [100 * r["rows"][k][arm]["mean"] for k in keys], 0.4,
+                   label="base" if arm == "base" else "+ TapSampling")
+        ax.set_xticks(x, [k.replace("/", "\n") for k in keys], fontsize=7)
+        ax.set(ylabel="single-task success (%)", title="Each task alone", ylim=(0, 100))
     elif name in ("sampling_ablation",):
         arms = list(r["arms"])
         ax.bar(arms, [r["arms"][a]["avg_len"] for a in arms],
@@ -212,7 +239,7 @@ def write_experiment(out: pathlib.Path, name: str, r: dict) -> None:
     plot(name, clean, out / f"{name}.png")
 
 
-ORDER = ("main_table", "sampling_ablation", "mmd", "ood_verification", "step_count", "candidate_count", "latent_dim",
+ORDER = ("main_table", "single_task", "sampling_ablation", "mmd", "ood_verification", "step_count", "candidate_count", "latent_dim",
          "retry_bound", "diagnosis", "soak")
 
 

@@ -2,18 +2,21 @@
 # The default pipeline on a bare GPU machine, stage by stage: demonstrations, the four trainers, the
 # main table (both policies, seen / held-out instructions, base vs + TapSampling), the report.
 #
-#   bash scripts/gpu.sh                       # every stage: collect flow token vae verifier main report
+#   bash scripts/gpu.sh                       # every stage: collect policy-flow vae verifier policy-token main report
 #   bash scripts/gpu.sh main report           # some stages (the earlier ones' outputs must exist under ROOT)
+#   MODELS=shipped bash scripts/gpu.sh main   # the main table of exported models (a folder of <stage>.npz)
+#   PRESET=tiny ROOT=/tmp/smoke bash scripts/gpu.sh   # a CPU smoke test of this script
 #
-# ROOT (default runs/default) holds the run; OUT (default results/gpu; the device tool sets its own)
+# ROOT (default runs/$PRESET) holds the run; OUT (default results/gpu; the device tool sets its own)
 # receives, the moment each exists: log.txt, training.{md,json}, models.tgz (the inference-only
 # models, re-packed after every trainer, < 16 MiB) and results.tgz (main table + REPORT.md).
 # Wheels under .whl (../shared/tools/device-wheels.sh: MuJoCo, tyro, websockets) are installed when
 # MuJoCo or tyro is missing. Extra flags for every train.all call go in TRAIN_FLAGS, for the
-# experiments in EVAL_FLAGS. Re-running a trainer stage replaces that stage's run (--overwrite).
+# experiments in EVAL_FLAGS; the experiments of stage main in ONLY (default: main_table single_task). Re-running a trainer stage replaces that stage's run (--overwrite).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
-ROOT=${ROOT:-runs/default}
+PRESET=${PRESET:-default}  # configs preset: default (GPU) or tiny (a CPU smoke test of this script)
+ROOT=${ROOT:-runs/$PRESET}
 OUT=${OUT:-results/gpu}
 mkdir -p "$ROOT" "$OUT"
 exec > >(tee -a "$OUT/log.txt") 2>&1
@@ -23,15 +26,15 @@ if ! python3 -c "import mujoco, tyro" 2>/dev/null; then
 fi
 export PYTHONPATH=$PWD:${PYTHONPATH:-} PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$ROOT/jax-cache}  # a re-run on a warm machine skips compiles
-stages=${*:-collect policy-flow policy-token vae verifier main report}
+stages=${*:-collect policy-flow vae verifier policy-token main report}  # the flow policy and TapSampling first
 all=(collect policy-flow policy-token vae verifier)
-echo "gpu.sh: stages [$stages] root $ROOT, commit $(git rev-parse --short HEAD 2>/dev/null || echo '?'), $(date -u)"
+echo "gpu.sh: preset $PRESET, stages [$stages] root $ROOT, commit ${COMMIT:-$(git rev-parse --short HEAD 2>/dev/null || echo '?')}, $(date -u)"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null || true
 
 train_stage() {  # one stage of train.all: the others are skipped, earlier results kept in training.json
   local skip=()
   for s in "${all[@]}"; do [ "$s" = "$1" ] || skip+=("$s"); done
-  python3 -m train.all default --root "$ROOT" --skip "${skip[@]}" --report "$OUT/training.md" \
+  python3 -m train.all "$PRESET" --root "$ROOT" --skip "${skip[@]}" --report "$OUT/training.md" \
     --export "$ROOT/export" --overwrite ${TRAIN_FLAGS:-}
   if [ -d "$ROOT/export" ]; then tar czf "$OUT/models.tgz" -C "$ROOT" export; fi
 }
@@ -40,9 +43,12 @@ for stage in $stages; do
   t0=$SECONDS
   case $stage in
     collect|policy-flow|policy-token|vae|verifier) train_stage "$stage" ;;
-    main) python3 -m eval.experiments default --models "$ROOT" --only main_table --out "$ROOT/results" ${EVAL_FLAGS:-} ;;
+    main) for exp in ${ONLY:-main_table single_task}; do  # one process each: each result lands on its own
+            python3 -m eval.experiments "$PRESET" --models "${MODELS:-$ROOT}" --only "$exp" --out "$ROOT/results" ${EVAL_FLAGS:-}
+            tar czf "$OUT/results.tgz" -C "$ROOT" results
+          done ;;
     report) python3 -m eval.report --results "$ROOT/results" \
-              --command "bash scripts/gpu.sh (commit $(git rev-parse --short HEAD 2>/dev/null || echo '?'))" ;;
+              --command "bash scripts/gpu.sh (commit ${COMMIT:-$(git rev-parse --short HEAD 2>/dev/null || echo '?')})" ;;
     *) echo "gpu.sh: unknown stage $stage (stages: ${all[*]} main report)"; exit 2 ;;
   esac
   echo "gpu.sh: stage $stage done in $((SECONDS - t0)) s (total $SECONDS s)"
