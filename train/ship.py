@@ -1,0 +1,161 @@
+"""Ships a trained set as `tapjax.pretrained.load(name)` reads it: the four inference-only model
+files, MANIFEST.json (size + SHA-256 of each) and MODEL_CARD.md (data, command, commit, device,
+held-out and closed-loop metrics, size).
+
+    python -m train.ship runs/default --training results/gpu/training.json \
+        --results results/gpu/main --device "NVIDIA H200" --commit 46bac81 \
+        --command "bash scripts/gpu.sh"
+
+SOURCE is a `train.all` root (<root>/<stage>/checkpoints) or a folder of exports (<stage>.npz).
+The card reads the trainers' summaries from --training (train.all's training.json) and the
+closed-loop numbers from --results (eval.experiments' single_task.json / main_table.json), when
+given; every number in it comes from those files. The set is written to a temporary folder and
+swapped in, so a failure leaves the previous set intact.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import shutil
+
+import tyro
+
+from tapjax import pretrained
+
+STAGES = tuple(pretrained.FILES)
+
+
+@dataclasses.dataclass(frozen=True)
+class ShipConfig:
+    source: tyro.conf.Positional[pathlib.Path]  # a train.all root or a folder of <stage>.npz exports
+    name: str = "tabletop"  # the set's name (tapjax.pretrained.SETS)
+    out: pathlib.Path | None = None  # default: the package folder of `name`
+    training: pathlib.Path | None = None  # train.all's training.json
+    results: pathlib.Path | None = None  # eval.experiments' output folder
+    command: str = "bash scripts/gpu.sh"  # what trained the set
+    commit: str = "?"
+    device: str = "?"
+    max_mb: float = 25.0  # refuse a set larger than this
+
+
+def _fmt(x, spec=".4f") -> str:
+    return "n/a" if x is None else format(x, spec)
+
+
+def card(cfg: ShipConfig, meta: dict[str, dict], sizes: dict[str, int]) -> str:
+    training = json.loads(cfg.training.read_text()) if cfg.training else {}
+    stages = training.get("stages", {})
+    res = {}
+    for n in ("single_task", "main_table"):
+        f = (cfg.results / f"{n}.json") if cfg.results else None
+        if f is not None and f.is_file():
+            res[n] = json.loads(f.read_text())
+    col = stages.get("collect", {})
+    lines = [f"# Model card: the `{cfg.name}` set", "",
+             "Inference-only exports of the models the GPU pipeline trains, loaded with "
+             f"`tapjax.pretrained.load({cfg.name!r})`. Every number below is read from the files named here.", "",
+             f"- Trained by: `{cfg.command}` at commit `{cfg.commit}` on {cfg.device}"
+             + (f" (jax {training['jax']})" if "jax" in training else ""),
+             f"- Shipped by: `python -m train.ship {cfg.source}"
+             + (f" --training {cfg.training}" if cfg.training else "") + (f" --results {cfg.results}" if cfg.results else "")
+             + "`",
+             f"- Data: scripted-expert demonstrations of the 21-task MJX tabletop suite"
+             + (f", {col['episodes']} episodes ({col.get('episodes_per_task')} per task), DART noise "
+                f"{col.get('dart')}" if col else "") + "; generated, never downloaded (`python -m train.collect`).",
+             f"- Instructions: embedded by {meta['policy-flow']['config_encoder']} (shipped table, no model needed at "
+             "run time); 8 training paraphrases per task, 1 held out.",
+             f"- Size: {sum(sizes.values()) / 2**20:.2f} MiB in all (" + ", ".join(
+                 f"{pretrained.FILES[s]} {sizes[s] / 2**20:.2f} MiB" for s in STAGES) + ")", "",
+             "## Training and held-out metrics", "",
+             "| model | steps | batch | train loss | held-out metrics | wall s | steps/s |", "|---|---|---|---|---|---|---|"]
+    for s in STAGES:
+        st, m = stages.get(s, {}), meta[s]
+        optim = m.get("optim", {})
+        held = {k: v for k, v in st.items() if k.startswith("val_") and isinstance(v, float)
+                and not k.endswith(("_episodes", "_chunks"))}
+        lines.append(f"| {s} | {optim.get('steps', '?')} | {optim.get('batch_size', '?')} | "
+                     f"{_fmt(st.get('train_loss'))} | " + ", ".join(f"{k} {_fmt(v)}" for k, v in held.items())
+                     + f" | {_fmt(st.get('wall_s'), '.0f')} | {_fmt(st.get('steps_per_s'), '.1f')} |")
+    lines += ["", "## Closed loop", ""]
+    if "single_task" in res:
+        r = res["single_task"]
+        lines += [f"Single task ({next(iter(r['rows'].values()))['episodes_per_task']} episodes per task, protocol "
+                  f"`{r['protocol']}`, {r.get('device', '?')}):", "",
+                  "| policy | instructions | base | + TapSampling | gain (points, 95% CI) |", "|---|---|---|---|---|"]
+        for row in r["rows"].values():
+            g = row["gain"]
+            lines.append(f"| {row['policy']} | {row['instructions']} | {100 * row['base']['mean']:.1f}% | "
+                         f"{100 * row['tap']['mean']:.1f}% | {100 * g['gain']:+.1f} "
+                         f"[{100 * g['gain_ci'][0]:+.1f}, {100 * g['gain_ci'][1]:+.1f}] |")
+        lines.append("")
+    if "main_table" in res:
+        r = res["main_table"]
+        lines += [f"Five-task chains ({r['chains']} chains, average length of 5, protocol `{r['protocol']}`, "
+                  f"{r.get('device', '?')}):", "",
+                  "| policy | protocol | instructions | base | + TapSampling (tuned thr) | gain (95% CI) |",
+                  "|---|---|---|---|---|---|"]
+        for row in r["rows"].values():
+            g = row["gain_tap_tuned"]
+            lines.append(f"| {row['policy']} | {row['protocol']} | {row['instructions']} | "
+                         f"{row['base']['avg_len']:.2f} | {row['tap_tuned']['avg_len']:.2f} ({row['threshold_tuned']}) "
+                         f"| {g['gain']:+.2f} [{g['gain_ci'][0]:+.2f}, {g['gain_ci'][1]:+.2f}] |")
+        lines.append("")
+    if not res:
+        lines += ["Not measured for this set (no --results given).", ""]
+    lines += ["## Limits", "",
+              "Trained and evaluated only on this project's simulated tabletop suite (state observations, "
+              "no images); not a model of any real robot. The targets these numbers are judged against are "
+              "in the README's results section.", ""]
+    return "\n".join(lines)
+
+
+def main(cfg: ShipConfig) -> pathlib.Path:
+    out = cfg.out or pretrained.SETS.get(cfg.name)
+    if out is None:
+        raise SystemExit(f"ship: unknown set {cfg.name!r} and no --out given; known: {sorted(pretrained.SETS)}")
+    out = pathlib.Path(out)
+    for f in (cfg.training, cfg.results):
+        if f is not None and not f.exists():
+            raise SystemExit(f"ship: {f} does not exist")
+    tmp = out.with_name(out.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    mt = (cfg.results / "main_table.json") if cfg.results else None
+    tuned = ({p: t["threshold"] for p, t in json.loads(mt.read_text()).get("tuning", {}).items()}
+             if mt is not None and mt.is_file() else {})
+    meta, sizes = {}, {}
+    for s in STAGES:
+        try:
+            model, m = pretrained.model_dir_or_file(pathlib.Path(cfg.source), s)
+        except FileNotFoundError as e:
+            shutil.rmtree(tmp)
+            raise SystemExit(f"ship: {e}") from None
+        if s == "verifier" and tuned:  # eval.demo's default threshold: the one the main table tuned
+            m = {**m, "extra": {**m.get("extra", {}), "tuned_threshold": tuned}}
+        path = pretrained.export(tmp / pretrained.FILES[s], model, m)
+        sizes[s] = path.stat().st_size
+        c = model.config
+        meta[s] = {"optim": m.get("optim") or {},
+                   "config_encoder": getattr(getattr(c, "backbone", None), "encoder", None)}
+    total = sum(sizes.values()) / 2**20
+    if total > cfg.max_mb:
+        shutil.rmtree(tmp)
+        raise SystemExit(f"ship: the set is {total:.1f} MiB, over --max-mb {cfg.max_mb}")
+    pretrained.write_manifest(tmp)
+    (tmp / "MODEL_CARD.md").write_text(card(cfg, meta, sizes))
+    pretrained.load(folder=tmp)  # the set loads as users will load it
+    old = out.with_name(out.name + ".old")
+    shutil.rmtree(old, ignore_errors=True)
+    if out.exists():
+        os.replace(out, old)
+    os.replace(tmp, out)
+    shutil.rmtree(old, ignore_errors=True)
+    print(f"ship: {out} ({total:.2f} MiB)")
+    return out
+
+
+if __name__ == "__main__":
+    main(tyro.cli(ShipConfig))
