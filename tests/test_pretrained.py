@@ -1,0 +1,136 @@
+"""The shipped model set: it loads by name, its files match the manifest, its configs are the ones the
+suite and the code expect, a short CPU rollout with it runs; damage is refused with the file's name
+and the command that regenerates it; `train.ship` writes a set atomically."""
+
+import json
+import pathlib
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import configs
+import tapjax
+from tapjax import checkpoint, envs, policies, pretrained
+from tapjax import rollout as R
+from tapjax.envs.scene import OBS_TOKEN_SIZES
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+SHIPPED = pretrained.SETS["tabletop"]
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    return pretrained.load("tabletop")
+
+
+def test_shipped_set_matches_its_manifest_and_is_small():
+    man = pretrained.verify(SHIPPED)
+    assert set(man) == set(pretrained.FILES.values())
+    total = sum(e["bytes"] for e in man.values())
+    assert total < 25 * 2**20, f"the shipped set is {total / 2**20:.1f} MiB, over 25 MiB"
+    card = (SHIPPED / "MODEL_CARD.md").read_text()
+    for needed in ("commit", "Data:", "Size:", "Closed loop", "held-out"):
+        assert needed in card, f"MODEL_CARD.md says nothing of {needed!r}"
+
+
+def test_shipped_configs_are_the_ones_the_code_expects(shipped):
+    env = envs.make("tabletop")
+    for kind, m in shipped.policies.items():
+        c = m.config
+        assert c.kind == kind
+        assert (c.obs_dim, c.action_dim) == (env.obs_dim, env.action_dim)
+        assert c.backbone.encoder == "all-MiniLM-L6-v2" and c.backbone.instruction_dim == 384
+        assert c.backbone.obs_token_sizes == OBS_TOKEN_SIZES
+        policies.check(f"shipped {kind}", m)
+    vae, ver = shipped.tap.vae, shipped.tap.verifier
+    assert (vae.config.horizon, vae.config.action_dim) == (shipped.policies["flow"].config.horizon, env.action_dim)
+    assert ver.config.backbone.obs_token_sizes == OBS_TOKEN_SIZES
+    assert ver.config.horizon == vae.config.horizon
+    for stage, meta in shipped.meta.items():  # what trained each model travels with it
+        assert meta.get("optim", {}).get("steps", 0) > 0, stage
+        assert meta.get("data", {}).get("sha256"), stage
+
+
+def test_shipped_models_run_a_short_cpu_rollout(shipped):
+    """Two chains of a few control steps through the TapSampling decider (the main job's path)."""
+    env = envs.TabletopChain(envs.TabletopConfig(instructions="eval", max_steps=6))
+    pol = shipped.policies["flow"]
+    sampler = tapjax.SamplerConfig(num_policy=2, num_samples=4, gripper_dims=(-1,))
+    run = R.make_rollout(env, R.tap_decider(sampler, pol.config), R.rollout_config(env, "hi3", chain=True))
+    rec = R.run_batched(run, (pol, shipped.tap), np.arange(2), np.zeros(2, int),
+                        R.knobs_for(2, 0.08, sampler.num_candidates), 2)
+    assert rec.completed.shape == (2,) and np.all((rec.completed >= 0) & (rec.completed <= 5))
+    assert np.all(np.isfinite(rec.aux["scores"]))
+
+
+def _copy(tmp_path) -> pathlib.Path:
+    dst = tmp_path / "set"
+    shutil.copytree(SHIPPED, dst)
+    return dst
+
+
+def test_damaged_shipped_files_are_refused_by_name(tmp_path):
+    d = _copy(tmp_path)
+    f = d / "verifier.npz"
+    data = f.read_bytes()
+    f.write_bytes(data[: len(data) // 2])  # truncated
+    with pytest.raises(ValueError, match=r"verifier.npz: \d+ bytes, the manifest says .*train.ship"):
+        pretrained.load(folder=d)
+    f.write_bytes(data[:1000] + bytes(64) + data[1064:])  # same size, altered bytes
+    with pytest.raises(ValueError, match=r"verifier.npz: SHA-256 .* does not match .*train.ship"):
+        pretrained.load(folder=d)
+    f.unlink()
+    with pytest.raises(FileNotFoundError, match=r"verifier.npz: missing from the pretrained set.*train.ship"):
+        pretrained.load(folder=d)
+    (d / "MANIFEST.json").unlink()
+    with pytest.raises(FileNotFoundError, match="manifest is missing"):
+        pretrained.load(folder=d)
+    with pytest.raises(ValueError, match="unknown set 'nope'"):
+        pretrained.load("nope")
+
+
+def _tiny_exports(folder: pathlib.Path) -> None:
+    t = configs.get("tiny")
+    meta = lambda m: {"model_config": checkpoint.config_to_dict(m.config), "optim": {"steps": 1, "batch_size": 2},  # noqa: E731
+                      "data": {"sha256": "0" * 64}, "extra": {}}
+    for kind in ("flow", "token"):
+        m = policies.init_model(t.policy[kind], 0)
+        pretrained.export(folder / f"policy-{kind}.npz", m, meta(m))
+    pretrained.export(folder / "vae.npz", tapjax.vae.init_model(t.vae, 1), meta(tapjax.vae.init_model(t.vae, 1)))
+    v = tapjax.verifier.init_model(t.verifier, 2)
+    pretrained.export(folder / "verifier.npz", v, meta(v))
+
+
+def test_ship_writes_a_loadable_set_and_keeps_the_old_one_on_failure(tmp_path):
+    from train import ship
+
+    src = tmp_path / "export"
+    _tiny_exports(src)
+    results = tmp_path / "results"
+    results.mkdir()
+    (results / "main_table.json").write_text(json.dumps({"tuning": {"flow": {"threshold": 0.04}}, "rows": {},
+                                                         "chains": 0, "protocol": "hi3"}))
+    out = tmp_path / "shipped"
+    ship.main(ship.ShipConfig(src, out=out, results=results, commit="abc1234", device="test CPU"))
+    got = pretrained.load(folder=out)
+    assert got.meta["verifier"]["extra"]["tuned_threshold"] == {"flow": 0.04}  # eval.demo's default
+    card = (out / "MODEL_CARD.md").read_text()
+    assert "abc1234" in card and "test CPU" in card and "MiB" in card
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    (src / "vae.npz").unlink()
+    with pytest.raises(SystemExit, match="no checkpoint for 'vae'"):
+        ship.main(ship.ShipConfig(src, out=out))
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # the previous set is untouched
+    with pytest.raises(SystemExit, match="over --max-mb"):
+        _tiny_exports(src)
+        ship.main(ship.ShipConfig(src, out=out, max_mb=0.01))
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
+def test_ship_cli_says_what_is_missing(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "train.ship", str(tmp_path / "none"), "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert r.returncode != 0 and "no checkpoint for 'policy-flow'" in r.stderr
