@@ -62,15 +62,26 @@ def _unflatten(flat: dict[str, np.ndarray]) -> dict:
     return tree
 
 
-def export(path: str | os.PathLike, model: Model, meta: dict) -> pathlib.Path:
-    """Writes one model (weights, config, meta) to `path` (.npz), atomically."""
+STORE_DTYPES = ("float32", "float16")
+
+
+def export(path: str | os.PathLike, model: Model, meta: dict, dtype: str = "float32") -> pathlib.Path:
+    """Writes one model (weights, config, meta) to `path` (.npz), atomically. dtype "float16"
+    stores the floating-point weights at half size (loading casts them back to the model's dtype)."""
     path = pathlib.Path(path)
+    if dtype not in STORE_DTYPES:
+        raise ValueError(f"dtype: expected one of {STORE_DTYPES}, got {dtype!r}")
     path.parent.mkdir(parents=True, exist_ok=True)
     flat = _flatten(nnx.to_pure_dict(model.params))
     bad = [k for k, v in flat.items() if not np.all(np.isfinite(v))]
     if bad:
         raise ValueError(f"export: refusing to write non-finite weights ({bad[0]} and {len(bad) - 1} more) to {path}")
-    header = {"config": checkpoint.config_to_dict(model.config), "meta": checkpoint.jsonable(meta)}
+    if dtype == "float16":
+        big = [k for k, v in flat.items() if np.issubdtype(v.dtype, np.floating) and np.abs(v).max(initial=0) > 6e4]
+        if big:
+            raise ValueError(f"export: {big[0]} holds values beyond float16's range; export it as float32")
+        flat = {k: v.astype(np.float16) if np.issubdtype(v.dtype, np.floating) else v for k, v in flat.items()}
+    header = {"config": checkpoint.config_to_dict(model.config), "meta": checkpoint.jsonable(meta), "stored": dtype}
     tmp = path.with_name(path.name + ".tmp.npz")
     np.savez(tmp, __header__=np.frombuffer(json.dumps(header).encode(), np.uint8),
              **{f"params{_SEP}{k}": v for k, v in flat.items()})
@@ -106,7 +117,9 @@ def load_file(path: str | os.PathLike) -> tuple[Model, dict]:
         nnx.replace_by_pure_dict(params, _unflatten(flat))
     except (KeyError, ValueError, TypeError) as e:
         raise ValueError(f"{path}: its weights do not match its config: {e}") from e
-    model = model.replace(params=jax.tree.map(jax.numpy.asarray, params))
+    like = jax.eval_shape(lambda: init(cfg, 0)).params  # the dtypes the model computes in
+    params = jax.tree.map(lambda v, ref: jax.numpy.asarray(v, ref.dtype), params, like)
+    model = model.replace(params=params)
     check(f"model file {path}", model)
     return model, header["meta"]
 

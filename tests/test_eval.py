@@ -86,17 +86,20 @@ def tiny_models(tmp_path_factory):
     return root
 
 
-@pytest.mark.timeout(1800)  # a handful of rollout compilations on two CPU cores
-def test_every_experiment_writes_well_formed_output(tiny_models, tmp_path):
-    cfg = X.ExperimentConfig("tiny", models=tiny_models, out=tmp_path, max_steps=3, chains=4, ablation_chains=2,
-                             tune_chains=2, soak_chains=4, batch=4, mmd_states=2, mmd_samples=8, diagnosis_states=2,
-                             latents=(8,), latent_steps=4, retries=2, sample_counts=(4, 10, 12), step_count_k=2)
-    out = X.run(cfg)
-    assert set(out) == set(X.EXPERIMENTS)
-    for name in X.EXPERIMENTS:
-        for ext in ("json", "md", "png"):
-            assert (tmp_path / f"{name}.{ext}").stat().st_size > 0
-    mt = json.loads((tmp_path / "main_table.json").read_text())
+# The experiments in three groups of about equal cost (each compiles its own rollouts), so that the
+# test workers share them; together they are every experiment.
+GROUPS = {"tables": ("main_table", "single_task", "mmd", "ood_verification"),
+          "ablations": ("sampling_ablation", "step_count", "candidate_count"),
+          "studies": ("latent_dim", "retry_bound", "diagnosis", "soak")}
+
+
+def test_the_groups_are_every_experiment():
+    names = [n for g in GROUPS.values() for n in g]
+    assert sorted(names) == sorted(X.EXPERIMENTS) and len(names) == len(set(names))
+
+
+def _check_tables(d):
+    mt = json.loads((d / "main_table.json").read_text())
     # Both policies x seen / held-out (headline protocol) + seen (second protocol).
     assert set(mt["rows"]) == {f"{p}/{proto}/{i}" for p in ("flow", "token") for proto, i in
                                (("hi3", "seen"), ("hi3", "held-out"), ("chunk", "seen"))}
@@ -107,25 +110,52 @@ def test_every_experiment_writes_well_formed_output(tiny_models, tmp_path):
             assert a["avg_len_ci"][0] <= a["avg_len"] <= a["avg_len_ci"][1] and len(a["success_at"]) == 5
         g = row["gain_tap_tuned"]
         assert g["gain"] == pytest.approx(row["tap_tuned"]["avg_len"] - row["base"]["avg_len"])
-    sa = json.loads((tmp_path / "sampling_ablation.json").read_text())["arms"]
-    assert set(sa) == {"none", "gaussian", "posterior", "policy"} and all(v["latency_ms"] > 0 for v in sa.values())
-    mmd = json.loads((tmp_path / "mmd.json").read_text())
+    st = json.loads((d / "single_task.json").read_text())
+    assert set(st["rows"]) == {f"{p}/{i}" for p in ("flow", "token") for i in ("seen", "held-out")}
+    for row in st["rows"].values():
+        assert row["episodes_per_task"] == 1 and set(row["base"]["per_task"]) == set(st["tasks"])
+        assert row["gain"]["gain"] == pytest.approx(row["tap"]["mean"] - row["base"]["mean"])
+        assert row["threshold"] == mt["tuning"][row["policy"]]["threshold"]  # the main table's, run first
+    mmd = json.loads((d / "mmd.json").read_text())
     assert mmd["gamma"] == [2, 4, 6, 8, 10] and len(mmd["gaussian"]) == len(mmd["posterior"]) == 5
-    ood = json.loads((tmp_path / "ood_verification.json").read_text())
+    ood = json.loads((d / "ood_verification.json").read_text())
     assert set(ood["mean"]) == {"forward", "backward", "half_speed", "random", "corrupted"}
     assert all(abs(sum(h) - 1) < 1e-6 for h in ood["histogram"].values()) and 0 <= ood["filtered_at_threshold"] <= 1
-    sc = json.loads((tmp_path / "step_count.json").read_text())
+
+
+def _check_ablations(d):
+    sa = json.loads((d / "sampling_ablation.json").read_text())["arms"]
+    assert set(sa) == {"none", "gaussian", "posterior", "policy"} and all(v["latency_ms"] > 0 for v in sa.values())
+    sc = json.loads((d / "step_count.json").read_text())
     assert {"mean_steps", "success"} <= set(sc["high"]) and {"mean_steps", "success"} <= set(sc["low"])
-    ns = json.loads((tmp_path / "candidate_count.json").read_text())
+    ns = json.loads((d / "candidate_count.json").read_text())
     assert ns["n"] == [4, 10, 12] and len(ns["avg_len"]) == len(ns["avg_len_ci"]) == 3
-    ld = json.loads((tmp_path / "latent_dim.json").read_text())
+
+
+def _check_studies(d):
+    ld = json.loads((d / "latent_dim.json").read_text())
     assert ld["latent"] == [8] and len(ld["val_recon"]) == len(ld["avg_len"]) == 1
-    rb = json.loads((tmp_path / "retry_bound.json").read_text())
+    rb = json.loads((d / "retry_bound.json").read_text())
     assert rb["retries"] == [0, 1, 2] and all(a <= b for a, b in zip(rb["avg_len"], rb["avg_len"][1:]))
-    soak = json.loads((tmp_path / "soak.json").read_text())
+    soak = json.loads((d / "soak.json").read_text())
     assert soak["chains"] == 4 and soak["nonfinite_steps"] == 0
+
+
+@pytest.mark.timeout(1800)  # a handful of rollout compilations on two CPU cores
+@pytest.mark.parametrize("group", list(GROUPS))
+def test_every_experiment_writes_well_formed_output(group, tiny_models, tmp_path):
+    cfg = X.ExperimentConfig("tiny", models=tiny_models, out=tmp_path, max_steps=3, chains=4, ablation_chains=2,
+                             tune_chains=2, soak_chains=4, batch=4, mmd_states=2, mmd_samples=8, diagnosis_states=2,
+                             latents=(8,), latent_steps=4, retries=2, sample_counts=(4, 10, 12), step_count_k=2,
+                             only=GROUPS[group])
+    out = X.run(cfg)
+    assert set(out) == set(GROUPS[group])
+    for name in GROUPS[group]:
+        for ext in ("json", "md", "png"):
+            assert (tmp_path / f"{name}.{ext}").stat().st_size > 0
+    {"tables": _check_tables, "ablations": _check_ablations, "studies": _check_studies}[group](tmp_path)
     text = report.gather(report.ReportConfig(results=tmp_path))
-    assert "main_table" in text and "![soak](soak.png)" in text
+    assert all(f"![{n}]({n}.png)" in text for n in GROUPS[group])
 
 
 def test_the_ood_chunks_are_the_progress_variants(tiny_models):

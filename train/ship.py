@@ -39,6 +39,7 @@ class ShipConfig:
     commit: str = "?"
     device: str = "?"
     max_mb: float = 25.0  # refuse a set larger than this
+    store: str = "float16"  # the weights' storage dtype (pretrained.STORE_DTYPES): half keeps the set small
 
 
 def _fmt(x, spec=".4f") -> str:
@@ -67,7 +68,7 @@ def card(cfg: ShipConfig, meta: dict[str, dict], sizes: dict[str, int]) -> str:
                 f"{col.get('dart')}" if col else "") + "; generated, never downloaded (`python -m train.collect`).",
              f"- Instructions: embedded by {meta['policy-flow']['config_encoder']} (shipped table, no model needed at "
              "run time); 8 training paraphrases per task, 1 held out.",
-             f"- Size: {sum(sizes.values()) / 2**20:.2f} MiB in all (" + ", ".join(
+             f"- Size: {sum(sizes.values()) / 2**20:.2f} MiB in all, weights stored as {cfg.store} (" + ", ".join(
                  f"{pretrained.FILES[s]} {sizes[s] / 2**20:.2f} MiB" for s in STAGES) + ")", "",
              "## Training and held-out metrics", "",
              "| model | steps | batch | train loss | held-out metrics | wall s | steps/s |", "|---|---|---|---|---|---|---|"]
@@ -135,7 +136,7 @@ def main(cfg: ShipConfig) -> pathlib.Path:
             raise SystemExit(f"ship: {e}") from None
         if s == "verifier" and tuned:  # eval.demo's default threshold: the one the main table tuned
             m = {**m, "extra": {**m.get("extra", {}), "tuned_threshold": tuned}}
-        path = pretrained.export(tmp / pretrained.FILES[s], model, m)
+        path = pretrained.export(tmp / pretrained.FILES[s], model, m, dtype=cfg.store)
         sizes[s] = path.stat().st_size
         c = model.config
         meta[s] = {"optim": m.get("optim") or {},
