@@ -223,6 +223,9 @@ def tune_thresholds(rn: Runner) -> dict:
     c = rn.cfg
     k = c.num_policy + c.num_samples
     held = 1000 + np.arange(c.tune_chains)
+    if len(c.thresholds) == 1:  # nothing to choose: no tuning run
+        return {p: {"held_out_chains": 0, "split": "train", "protocol": c.protocol, "avg_len": {},
+                    "threshold": c.thresholds[0]} for p in c.policies}
     arms = [(p, t) for p in c.policies for t in c.thresholds]
     kn = R.cat_knobs([R.knobs_for(len(held), t, k) for _, t in arms])
     which = np.concatenate([np.full(len(held), c.policies.index(p)) for p, _ in arms])
@@ -250,12 +253,16 @@ def main_table(rn: Runner, res: dict) -> dict:
     for proto in protocols:
         splits = c.main_splits if proto == c.protocol else ("train",)
         cells = [(p, s, arm, thr) for p in c.policies for s in splits
-                 for arm, thr in (("base", None), ("tap_0.08", PAPER_THRESHOLD), ("tap_tuned", tuning[p]["threshold"]))]
+                 for arm, thr in (("base", None), ("tap_0.08", PAPER_THRESHOLD), ("tap_tuned", tuning[p]["threshold"]))
+                 if not (arm == "tap_tuned" and thr == PAPER_THRESHOLD)]  # tuned to 0.08: the same arm, run once
         kn = R.cat_knobs([base_knobs(n, k) if thr is None else R.knobs_for(n, thr, k) for _, _, _, thr in cells])
         which = np.concatenate([np.full(n, c.policies.index(p)) for p, _, _, _ in cells])
         sp = np.concatenate([np.full(n, SPLITS.index(s)) for _, s, _, _ in cells])
         rec = rn.tap_all(np.tile(evalc, len(cells)), kn, which, c.seed, protocol=proto, splits=sp)
         got = dict(zip([(p, s, arm) for p, s, arm, _ in cells], _arms(rec, [n] * len(cells))))
+        for p in c.policies:
+            for s in splits:
+                got.setdefault((p, s, "tap_tuned"), got[(p, s, "tap_0.08")])
         for p in c.policies:
             for s in splits:
                 inst = "seen" if s == "train" else "held-out"
