@@ -46,6 +46,9 @@ class DemoConfig:
     out: pathlib.Path = pathlib.Path("runs/demo")
     video: bool = True
     seed: int = 0
+    scratch_root: pathlib.Path = pathlib.Path("runs/tiny")  # --from-scratch trains here
+    scratch_episodes_per_task: int | None = None  # --from-scratch: demonstrations per task (tiny preset's when None)
+    max_steps: int | None = None  # control steps per subtask (None: the suite's)
 
 
 def _load(cfg: DemoConfig) -> tuple[pretrained.Pretrained, float]:
@@ -54,8 +57,9 @@ def _load(cfg: DemoConfig) -> tuple[pretrained.Pretrained, float]:
     if cfg.from_scratch:
         from train import all as train_all
 
-        train_all.run(train_all.AllConfig(preset="tiny", root=pathlib.Path("runs/tiny"), closed_loop=False))
-        models = X.load_models(pathlib.Path("runs/tiny"), (cfg.policy,), envs.make("tabletop"))
+        train_all.run(train_all.AllConfig(preset="tiny", root=cfg.scratch_root, closed_loop=False, overwrite=True,
+                                          episodes_per_task=cfg.scratch_episodes_per_task))
+        models = X.load_models(cfg.scratch_root, (cfg.policy,), envs.make("tabletop"))
     elif cfg.models in pretrained.SETS:
         models = pretrained.load(cfg.models)
     else:
@@ -74,7 +78,8 @@ def run(cfg: DemoConfig) -> dict:
         raise ValueError(f"chains: expected >= 1, got {cfg.chains}")
     models, thr = _load(cfg)
     pol = models.policies[cfg.policy]
-    env = envs.TabletopChain(envs.TabletopConfig(instructions=cfg.instructions))
+    over = {} if cfg.max_steps is None else {"max_steps": cfg.max_steps}
+    env = envs.TabletopChain(envs.TabletopConfig(instructions=cfg.instructions, **over))
     rc = R.rollout_config(env, cfg.protocol, chain=True)
     idx = np.arange(cfg.chains)
     seeds = np.full(cfg.chains, cfg.seed)
@@ -94,7 +99,7 @@ def run(cfg: DemoConfig) -> dict:
               "threshold": thr, "num_policy": cfg.num_policy, "num_samples": cfg.num_samples, "physics": env.physics,
               "base": stats.chain_stats(base.completed), "tapsampling": stats.chain_stats(tap.completed),
               "gain": stats.paired_gain(base.completed, tap.completed), "wall_s": {"base": t_base, "tapsampling": t_tap},
-              "models": cfg.models if not cfg.from_scratch else "runs/tiny (trained from scratch)"}
+              "models": cfg.models if not cfg.from_scratch else f"{cfg.scratch_root} (trained from scratch)"}
     cfg.out.mkdir(parents=True, exist_ok=True)
     md = markdown(result)
     print(md, flush=True)
