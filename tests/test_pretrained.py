@@ -63,7 +63,7 @@ def test_shipped_models_run_a_short_cpu_rollout(shipped):
     rec = R.run_batched(run, (pol, shipped.tap), np.arange(2), np.zeros(2, int),
                         R.knobs_for(2, 0.08, sampler.num_candidates), 2)
     assert rec.completed.shape == (2,) and np.all((rec.completed >= 0) & (rec.completed <= 5))
-    assert np.all(np.isfinite(rec.aux["scores"]))
+    assert np.all(np.isfinite(rec.aux["first_score"][0]))  # (decisions, B): the first decision scored
 
 
 def _copy(tmp_path) -> pathlib.Path:
