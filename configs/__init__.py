@@ -126,7 +126,7 @@ def _default() -> Preset:
         eval_every=2000, checkpoint_every=4000, ema_decay=None))
     return Preset(
         vae=vae, verifier=verifier, sampler=tapjax.SamplerConfig(gripper_dims=(-1,)), policy=policy,
-        collect=CollectConfig(out=root / "demos", episodes_per_task=200, batch=4200, dart=0.5), train=train,
+        collect=CollectConfig(out=root / "demos", episodes_per_task=200, batch=4200, dart=0.5, chains=1000), train=train,
         experiments=ExperimentCounts(chains=1000, ablation_chains=400, tune_chains=256, task_episodes=16,
                                      thresholds=(0.0, 0.02, 0.04, 0.06, 0.08), sample_counts=(4, 8, 16, 24, 32, 48, 64),
                                      latents=(8, 16, 24, 32), latent_steps=4000, mmd_states=1000, mmd_samples=256,

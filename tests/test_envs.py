@@ -195,6 +195,34 @@ def test_evaluation_chains_are_fixed_and_feasible():
     assert len({tuple(r) for r in c}) > 40  # varied
 
 
+def test_training_chains_are_not_the_evaluation_chains():
+    train, held = chains.evaluation_chains(200, chains.TRAIN_SEED), chains.evaluation_chains(200)
+    assert (train != held).any(axis=1).mean() > 0.9  # other task orders ...
+    a = np.asarray(scene.random_qpos(chains.scene_key(0, chains.TRAIN_SEED)))
+    b = np.asarray(scene.random_qpos(chains.scene_key(0)))
+    assert not np.allclose(a, b)  # ... and other scenes
+    with pytest.raises(ValueError, match="num_chains"):
+        envs.TabletopChain(num_chains=0)
+
+
+def test_chain_demonstrations_split_into_one_episode_per_subtask():
+    """A hand-made record of two chains (8 steps): env 0 did subtasks 0 and 1 and failed subtask 2
+    (steps 5-7); env 1 did all of subtask 0 (steps 0-2) and ended there (done at step 3)."""
+    from tapjax.envs.demonstrations import segments
+
+    completed_pre = np.array([[0, 0], [0, 0], [0, 0], [1, 1], [1, 1], [2, 1], [2, 1], [2, 1]])
+    done_pre = np.zeros((8, 2), bool)
+    done_pre[3:, 1] = True
+    task = np.array([[4, 9]] * 3 + [[7, 9]] * 2 + [[2, 9]] * 3)
+    traj = {"done": done_pre, "completed": completed_pre, "task": task, "paraphrase": task % 3}
+    final = np.array([2, 1])
+    got = [(list(r), t, p, ok) for r, t, p, ok in segments(traj, final, 0)]
+    assert got == [([0, 1, 2], 4, 1, True), ([3, 4], 7, 1, True)]
+    got = [(list(r), t, ok) for r, t, _, ok in segments(traj, final, 0, keep_failures=True)]
+    assert got[-1] == ([5, 6, 7], 2, False)
+    assert [(list(r), t, ok) for r, t, _, ok in segments(traj, final, 1, keep_failures=True)] == [([0, 1, 2], 9, True)]
+
+
 def test_demonstrations_read_back_exactly(tmp_path):
     rng = np.random.default_rng(0)
     eps = [Episode(rng.normal(size=(n, 7)).astype(np.float32), rng.normal(size=(n, 63)).astype(np.float32),

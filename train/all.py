@@ -36,6 +36,7 @@ class AllConfig:
     root: pathlib.Path | None = None  # default runs/<preset>
     episodes_per_task: int | None = None  # demonstrations to collect (preset default when None)
     dart: float | None = None  # DART noise of the collection (preset default when None)
+    chains: int | None = None  # training chains whose subtasks are collected too (preset default when None)
     skip: tuple[str, ...] = ()  # stages to skip (e.g. collect, when the demos exist)
     report: pathlib.Path | None = None
     closed_loop: bool | None = None  # single-task + chain success of each policy after training (default: not on tiny)
@@ -74,9 +75,11 @@ def run(cfg: AllConfig) -> dict:
                                      batch=min(21 * cfg.episodes_per_task, max(cc.batch, 64)))
         if cfg.dart is not None:
             cc = dataclasses.replace(cc, dart=cfg.dart)
+        if cfg.chains is not None:
+            cc = dataclasses.replace(cc, chains=cfg.chains)
         rates, count = demonstrations.write(cc)
         result["stages"]["collect"] = {"episodes": count, "expert_success": rates, "wall_s": time.perf_counter() - t0,
-                                       "dart": cc.dart, "episodes_per_task": cc.episodes_per_task}
+                                       "dart": cc.dart, "episodes_per_task": cc.episodes_per_task, "chains": cc.chains}
         write()
     trainers = {"policy-flow": policy.train, "policy-token": policy.train, "vae": vae.train, "verifier": verifier.train}
     for stage, fn in trainers.items():
@@ -105,7 +108,9 @@ def report(r: dict) -> str:
     if "collect" in st:
         c = st["collect"]
         mean = sum(c["expert_success"].values()) / len(c["expert_success"])
-        lines += [f"Demonstrations: {c['episodes']} successful expert episodes (expert success {mean:.1%}, "
+        src = (f"{c.get('episodes_per_task', '?')} single-task episodes per task"
+               + (f" + the subtasks of {c['chains']} training chains" if c.get("chains") else ""))
+        lines += [f"Demonstrations: {c['episodes']} successful expert episodes ({src}; expert success {mean:.1%}, "
                   f"DART noise {c.get('dart', 0.0)}), collected in {c['wall_s']:.0f} s.", ""]
     lines += ["| model | steps | train loss | held-out | wall s | steps/s |", "|---|---|---|---|---|---|"]
     for name in STAGES[1:]:

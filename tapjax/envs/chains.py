@@ -17,12 +17,13 @@ from tapjax.envs import scene, tasks
 
 CHAIN_LENGTH = 5
 NUM_EVAL_CHAINS = 1000
-SEED = 20260213
+SEED = 20260213  # the evaluation set (chains 0..999) and the threshold-tuning chains (1000..)
+TRAIN_SEED = 20261214  # the training chains of demonstration collection: other scenes, other orders
 
 
-def scene_key(index) -> jax.Array:
+def scene_key(index, seed: int = SEED) -> jax.Array:
     """The key of chain `index`'s initial scene (the same for every user of the set)."""
-    return jax.random.fold_in(jax.random.key(SEED), index)
+    return jax.random.fold_in(jax.random.key(seed), index)
 
 
 def initial_symbolic(qpos: np.ndarray, led: float) -> tasks.Symbolic:
@@ -62,12 +63,13 @@ def check_chain(chain, state: tasks.Symbolic) -> None:
 
 
 @functools.lru_cache(maxsize=4)
-def evaluation_chains(n: int = NUM_EVAL_CHAINS) -> np.ndarray:
-    """(n, 5) int32 task indices; chain i's scene is `initial_qpos(i)`."""
-    keys = jax.vmap(scene_key)(jnp.arange(n))
+def evaluation_chains(n: int = NUM_EVAL_CHAINS, seed: int = SEED) -> np.ndarray:
+    """(n, 5) int32 task indices; chain i's scene is `scene.random_qpos(scene_key(i, seed))`.
+    `seed` SEED is the evaluation set; TRAIN_SEED gives the training chains of collection."""
+    keys = jax.vmap(lambda i: scene_key(i, seed))(jnp.arange(n))
     qpos = np.asarray(jax.jit(jax.vmap(scene.random_qpos))(keys))
     led = np.asarray(jax.jit(jax.vmap(scene.random_led))(keys))
     out = np.zeros((n, CHAIN_LENGTH), np.int32)
     for i in range(n):
-        out[i] = sample_chain(np.random.default_rng([SEED, i]), initial_symbolic(qpos[i], led[i]))
+        out[i] = sample_chain(np.random.default_rng([seed, i]), initial_symbolic(qpos[i], led[i]))
     return out

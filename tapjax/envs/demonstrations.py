@@ -2,7 +2,12 @@
 episodes as a LeRobot v3.0 dataset.
 
     python -m train.collect --out runs/demos --episodes-per-task 8          # small, CPU
-    python -m train.collect --out runs/demos --episodes-per-task 200 --batch 4096   # GPU
+    python -m train.collect --out runs/demos --episodes-per-task 200 --chains 1000 --batch 4096   # GPU
+
+Two sources, one episode per (sub)task: single-task episodes from scenes prepared for their task,
+and (`chains` > 0) the subtasks of five-task training chains (chains.TRAIN_SEED: scenes and task
+orders disjoint from the evaluation set), which start wherever the previous subtask left the scene,
+a block in hand or the arm at the drawer: the states a policy meets in the evaluation chains.
 
 Only successful episodes are kept unless --keep-failures; each episode's success flag is recorded.
 Prints the expert's measured success rate per task.
@@ -20,8 +25,9 @@ from tqdm import tqdm
 
 import tapjax.envs as envs
 from tapjax.data import Episode, write_lerobot
-from tapjax.envs import scene
-from tapjax.envs.tabletop import expert_rollout
+from tapjax.envs import chains as chain_sets
+from tapjax.envs import scene, tasks
+from tapjax.envs.tabletop import TabletopChain, TabletopConfig, expert_rollout
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,48 +39,91 @@ class CollectConfig:
     expert_noise: float = 0.05
     dart: float = 0.0  # DART: executed motion = expert + correlated noise of scale U(0, dart) per episode
     dart_rho: float = 0.9
-    max_steps: int = 240
+    max_steps: int = 240  # control steps per (sub)task
     keep_failures: bool = False
+    chains: int = 0  # five-task training chains whose subtasks are recorded too (0: single tasks only)
+
+    def __post_init__(self):
+        if self.episodes_per_task < 0 or self.chains < 0 or self.batch < 1:
+            raise ValueError(f"CollectConfig: episodes_per_task and chains must be >= 0 and batch >= 1, got "
+                             f"{self.episodes_per_task}, {self.chains}, {self.batch}")
+        if self.episodes_per_task + self.chains == 0:
+            raise ValueError("CollectConfig: nothing to collect (episodes_per_task and chains are both 0)")
 
 
-def make_rollout(env, dart: float = 0.0, dart_rho: float = 0.9):
-    """A jitted expert rollout for B environments: (keys (B,), tasks (B,)) -> per-step arrays."""
+def make_rollout(env, dart: float = 0.0, dart_rho: float = 0.9, steps: int | None = None):
+    """A jitted expert rollout for B environments: (keys (B,), tasks or chain indices (B,)) ->
+    (per-step record of `expert_rollout`, subtasks completed at the end (B,))."""
 
     @jax.jit
-    def rollout(keys, task_ids):
-        last, (obs, act, was_done) = expert_rollout(env, keys, task_ids, env.max_steps, dart, dart_rho)
-        return obs, act, was_done, last.success, last.info["steps"], last.info["paraphrase"]
+    def rollout(keys, task_arg):
+        last, traj = expert_rollout(env, keys, task_arg, steps or env.max_steps, dart, dart_rho)
+        return traj, last.metrics["completed"]
 
     return rollout
 
 
-def collect(cfg: CollectConfig) -> tuple[list[Episode], dict[str, float]]:
-    env = envs.make("tabletop", max_steps=cfg.max_steps, expert_noise=cfg.expert_noise)
-    rollout = make_rollout(env, cfg.dart, cfg.dart_rho)
+def segments(traj: dict, completed: np.ndarray, b: int, keep_failures: bool = False):
+    """The (sub)task episodes of environment b: (rows of traj, task, paraphrase, success) for every
+    subtask k it completed (and the one it failed, with keep_failures). Subtask k's rows are the
+    steps taken while k subtasks were done and the episode was not over."""
+    done_pre, count = traj["done"][:, b], traj["completed"][:, b]
+    last = int(completed[b]) + (1 if keep_failures else 0)
+    for k in range(last):
+        rows = np.flatnonzero((count == k) & ~done_pre)
+        if len(rows):
+            yield rows, int(traj["task"][rows[0], b]), int(traj["paraphrase"][rows[0], b]), k < int(completed[b])
+
+
+def _run(env, rollout, task_arg: np.ndarray, keys, cfg: CollectConfig, desc: str):
+    """Rolls out every row of task_arg in batches; returns (episodes, attempts per task, successes per task)."""
     n_tasks = len(env.tasks)
-    task_ids = np.repeat(np.arange(n_tasks), cfg.episodes_per_task)
-    keys = jax.random.split(jax.random.key(cfg.seed), len(task_ids))
-    episodes, wins = [], np.zeros(n_tasks)
-    for lo in tqdm(range(0, len(task_ids), cfg.batch), desc="collect", unit="batch"):
-        ids = task_ids[lo : lo + cfg.batch]
-        rows = np.resize(np.arange(lo, lo + len(ids)), cfg.batch)  # a short last batch repeats rows: one shape
-        k, t = keys[rows], jnp.asarray(task_ids[rows], jnp.int32)
-        obs, act, was_done, success, steps, para = map(np.asarray, rollout(k, t))
-        for b in range(len(ids)):
-            n = int(steps[b])
-            ok = bool(success[b])
-            wins[ids[b]] += ok
-            if ok or cfg.keep_failures:
-                episodes.append(Episode(act[:n, b].astype(np.float32), obs[:n, b].astype(np.float32),
-                                        env.instruction_text(ids[b], para[b]), ok, int(ids[b])))
-    rates = {name: float(wins[i] / cfg.episodes_per_task) for i, name in enumerate(env.tasks)}
+    batch = min(cfg.batch, len(task_arg))
+    episodes, tries, wins = [], np.zeros(n_tasks), np.zeros(n_tasks)
+    for lo in tqdm(range(0, len(task_arg), batch), desc=desc, unit="batch"):
+        n = min(batch, len(task_arg) - lo)
+        rows = np.resize(np.arange(lo, lo + n), batch)  # a short last batch repeats rows: one shape
+        traj, completed = rollout(keys[rows], jnp.asarray(task_arg[rows], jnp.int32))
+        traj, completed = jax.tree.map(np.asarray, traj), np.asarray(completed)
+        for b in range(n):
+            for r, task, para, ok in segments(traj, completed, b, keep_failures=True):
+                tries[task] += 1
+                wins[task] += ok
+                if ok or cfg.keep_failures:
+                    episodes.append(Episode(traj["action"][r, b].astype(np.float32),
+                                            traj["state"][r, b].astype(np.float32),
+                                            env.instruction_text(task, para), ok, task))
+    return episodes, tries, wins
+
+
+def collect(cfg: CollectConfig) -> tuple[list[Episode], dict[str, float]]:
+    """Single-task episodes, then (cfg.chains > 0) the subtasks of training chains. Returns (episodes,
+    the expert's success rate per task over both sources)."""
+    over = dict(max_steps=cfg.max_steps, expert_noise=cfg.expert_noise)
+    n_tasks = len(tasks.TASKS)
+    episodes, tries, wins = [], np.zeros(n_tasks), np.zeros(n_tasks)
+    key_tasks = jax.random.key(cfg.seed)
+    key_chains = jax.random.fold_in(key_tasks, 1 << 20)
+    if cfg.episodes_per_task:
+        env = envs.make("tabletop", **over)
+        task_ids = np.repeat(np.arange(n_tasks), cfg.episodes_per_task)
+        got = _run(env, make_rollout(env, cfg.dart, cfg.dart_rho), task_ids,
+                   jax.random.split(key_tasks, len(task_ids)), cfg, "collect tasks")
+        episodes, tries, wins = got[0], tries + got[1], wins + got[2]
+    if cfg.chains:
+        env = TabletopChain(TabletopConfig(**over), num_chains=cfg.chains, seed=chain_sets.TRAIN_SEED)
+        rollout = make_rollout(env, cfg.dart, cfg.dart_rho, steps=chain_sets.CHAIN_LENGTH * cfg.max_steps)
+        got = _run(env, rollout, np.arange(cfg.chains), jax.random.split(key_chains, cfg.chains), cfg,
+                   "collect chains")
+        episodes, tries, wins = episodes + got[0], tries + got[1], wins + got[2]
+        print(f"training chains: {int(got[2].sum())} subtasks done of {cfg.chains * chain_sets.CHAIN_LENGTH} "
+              f"(avg len {got[2].sum() / cfg.chains:.2f})")
+    rates = {name: float(wins[i] / max(tries[i], 1)) for i, name in enumerate(tasks.TASKS)}
     return episodes, rates
 
 
 def write(cfg: CollectConfig) -> tuple[dict[str, float], int]:
     """Collects and writes the dataset; returns (expert success per task, episodes written)."""
-    if cfg.episodes_per_task < 1 or cfg.batch < 1:
-        raise ValueError(f"episodes_per_task and batch must be >= 1, got {cfg.episodes_per_task}, {cfg.batch}")
     episodes, rates = collect(cfg)
     for name, r in rates.items():
         print(f"{name:32s} expert success {r:6.1%}")

@@ -278,13 +278,19 @@ class TabletopChain(Tabletop):
 
     `reset(key, task=i)` starts evaluation chain i (random when None); `metrics["completed"]` counts
     the subtasks done, `success` is True on a step where a subtask succeeded, `done` when the chain
-    is complete or failed. `info["subtask"]` is the index of the current subtask.
+    is complete or failed. `info["subtask"]` is the index of the current subtask. `seed`
+    chains.TRAIN_SEED gives the training chains of demonstration collection instead of the
+    evaluation set.
     """
 
-    def __init__(self, config: TabletopConfig = TabletopConfig(), num_chains: int = chains.NUM_EVAL_CHAINS):
+    def __init__(self, config: TabletopConfig = TabletopConfig(), num_chains: int = chains.NUM_EVAL_CHAINS,
+                 seed: int = chains.SEED):
         super().__init__(config)
-        self.chains = chains.evaluation_chains(num_chains)
+        if num_chains < 1:
+            raise ValueError(f"num_chains: expected >= 1, got {num_chains}")
+        self.chains = chains.evaluation_chains(num_chains, seed)
         self.num_chains = num_chains
+        self.seed = seed
         self._chains = jnp.asarray(self.chains)
 
     def reset(self, key: jax.Array, task: Any = None, split: Any = None) -> State:
@@ -302,7 +308,7 @@ class TabletopChain(Tabletop):
             _check_index_dtype("task", task)
             raw = jnp.asarray(task, jnp.int32)
             idx, bad = jnp.clip(raw, 0, self.num_chains - 1), (raw < 0) | (raw >= self.num_chains)
-        k_scene = chains.scene_key(idx)
+        k_scene = chains.scene_key(idx, self.seed)
         chain = self._chains[idx]
         state = self._initial(k_rest, chain[0], scene.random_qpos(k_scene), scene.random_led(k_scene),
                               self._split_from(split), bad)
@@ -338,8 +344,11 @@ def expert_rollout(env: Tabletop, keys: jax.Array, task_arg: jax.Array, steps: i
     drawn uniformly in [0, dart] per episode (so clean and perturbed episodes are mixed); the
     gripper command is never perturbed. The recorded action is the expert's own.
 
-    Environments that are done stay frozen. Returns (last state, (obs["state"] (steps, B, O), expert
-    actions (steps, B, A), done-before-the-step (steps, B))).
+    Works for a chain environment too: the expert follows each subtask's program in turn.
+    Environments that are done stay frozen. Returns (last state, traj), traj a dict of per-step
+    arrays taken before each step: "state" obs["state"] (steps, B, O), "action" the expert's
+    (steps, B, A), "done" (steps, B), "completed" subtasks done so far (steps, B), "task" and
+    "paraphrase" of the current instruction (steps, B).
     """
     if dart < 0 or not 0 <= dart_rho < 1:
         raise ValueError(f"dart: expected a noise scale >= 0 and 0 <= dart_rho < 1, got {dart}, {dart_rho}")
@@ -356,7 +365,9 @@ def expert_rollout(env: Tabletop, keys: jax.Array, task_arg: jax.Array, steps: i
         noise = dart_rho * noise + jnp.sqrt(1 - dart_rho**2) * scale * jax.random.normal(k_noise, (b, 6))
         pad = jnp.zeros((b, env.action_dim - 6))
         executed = jnp.where(motion, jnp.clip(a + jnp.concatenate([noise, pad], 1), -1.0, 1.0), a)
-        return (step(s, executed), noise), (s.obs["state"], a, s.done)
+        rec = dict(state=s.obs["state"], action=a, done=s.done, completed=s.metrics["completed"],
+                   task=s.info["task"], paraphrase=s.info["paraphrase"])
+        return (step(s, executed), noise), rec
 
     (last, _), traj = jax.lax.scan(body, (s0, jnp.zeros((b, 6))), jax.random.split(keys[0], steps))
     return last, traj
