@@ -42,6 +42,7 @@ class CollectConfig:
     max_steps: int = 240  # control steps per (sub)task
     keep_failures: bool = False
     chains: int = 0  # five-task training chains whose subtasks are recorded too (0: single tasks only)
+    min_steps: int = 16  # shorter episodes are dropped (a subtask that the previous one had all but done)
 
     def __post_init__(self):
         if self.episodes_per_task < 0 or self.chains < 0 or self.batch < 1:
@@ -87,6 +88,8 @@ def _run(env, rollout, task_arg: np.ndarray, keys, cfg: CollectConfig, desc: str
         traj, completed = jax.tree.map(np.asarray, traj), np.asarray(completed)
         for b in range(n):
             for r, task, para, ok in segments(traj, completed, b, keep_failures=True):
+                if len(r) < cfg.min_steps:
+                    continue
                 tries[task] += 1
                 wins[task] += ok
                 if ok or cfg.keep_failures:
