@@ -40,6 +40,7 @@ class ShipConfig:
     device: str = "?"
     max_mb: float = 25.0  # refuse a set larger than this
     store: str = "float16"  # the weights' storage dtype (pretrained.STORE_DTYPES): half keeps the set small
+    note: str = ""  # a line of provenance for the card (e.g. a model kept from an earlier run)
 
 
 def _fmt(x, spec=".4f") -> str:
@@ -64,10 +65,12 @@ def card(cfg: ShipConfig, meta: dict[str, dict], sizes: dict[str, int]) -> str:
              + (f" --training {cfg.training}" if cfg.training else "") + (f" --results {cfg.results}" if cfg.results else "")
              + "`",
              f"- Data: scripted-expert demonstrations of the 21-task MJX tabletop suite"
-             + (f", {col['episodes']} episodes ({col.get('episodes_per_task')} per task), DART noise "
-                f"{col.get('dart')}" if col else "") + "; generated, never downloaded (`python -m train.collect`).",
+             + (f", {col['episodes']} episodes ({col.get('episodes_per_task')} single-task episodes per task"
+                + (f" + the subtasks of {col['chains']} training chains" if col.get("chains") else "")
+                + f"), DART noise {col.get('dart')}" if col else "") + "; generated, never downloaded (`python -m train.collect`).",
              f"- Instructions: embedded by {meta['policy-flow']['config_encoder']} (shipped table, no model needed at "
              "run time); 8 training paraphrases per task, 1 held out.",
+             *([f"- Note: {cfg.note}"] if cfg.note else []),
              f"- Size: {sum(sizes.values()) / 2**20:.2f} MiB in all, weights stored as {cfg.store} (" + ", ".join(
                  f"{pretrained.FILES[s]} {sizes[s] / 2**20:.2f} MiB" for s in STAGES) + ")", "",
              "## Training and held-out metrics", "",
