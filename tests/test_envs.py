@@ -226,7 +226,8 @@ def test_chain_demonstrations_split_into_one_episode_per_subtask():
 def test_demonstrations_read_back_exactly(tmp_path):
     rng = np.random.default_rng(0)
     eps = [Episode(rng.normal(size=(n, 7)).astype(np.float32), rng.normal(size=(n, 63)).astype(np.float32),
-                   f"open the drawer {i % 2}", bool(i % 3), i) for i, n in enumerate([5, 9, 3])]
+                   f"open the drawer {i % 2}", bool(i % 3), i, None if i == 1 else rng.random(n) < 0.5)
+           for i, n in enumerate([5, 9, 3])]
     path = write_lerobot(tmp_path / "demos", eps, fps=50.0)
     back = read_lerobot(path)
     assert len(back) == 3
@@ -234,6 +235,7 @@ def test_demonstrations_read_back_exactly(tmp_path):
         np.testing.assert_array_equal(a.actions, b.actions)
         np.testing.assert_array_equal(a.states, b.states)
         assert (a.instruction, a.success, a.task_index) == (b.instruction, b.success, b.task_index)
+        np.testing.assert_array_equal(np.zeros(len(a.actions), bool) if a.perturbed is None else a.perturbed, b.perturbed)
     write_lerobot(path, eps[:1], fps=50.0)  # replaced as a whole
     assert len(read_lerobot(path)) == 1
     with pytest.raises(ValueError, match="non-finite"):
@@ -241,6 +243,22 @@ def test_demonstrations_read_back_exactly(tmp_path):
     assert len(read_lerobot(path)) == 1 and [p.name for p in tmp_path.iterdir()] == ["demos"]
     with pytest.raises(FileNotFoundError, match="info.json"):
         read_lerobot(tmp_path / "missing")
+
+
+def test_dart_noise_comes_in_bursts_and_is_recorded(env):
+    """DART with bursts of 3 noisy steps every 10: each environment's record says exactly that
+    pattern (from its own phase); without DART nothing is perturbed."""
+    from tapjax.envs.tabletop import expert_rollout
+
+    keys, task_arg = jax.random.split(jax.random.key(5), 3), jnp.array([0, 9, 13])
+    run = jax.jit(lambda k, t, dart: expert_rollout(env, k, t, 30, dart, 0.9, 3, 7)[1]["perturbed"])
+    pushed = np.asarray(run(keys, task_arg, 0.5))  # (30, 3)
+    t = np.arange(30)
+    for b in range(3):
+        assert any(np.array_equal(pushed[:, b], (t + ph) % 10 < 3) for ph in range(10)), pushed[:, b]
+    assert not np.asarray(run(keys, task_arg, 0.0)).any()
+    with pytest.raises(ValueError, match="clean steps after every burst"):
+        expert_rollout(env, keys, task_arg, 30, 0.5, 0.9, 3, 0)
 
 
 def test_joint_action_mode_maps_actions_to_joint_targets():

@@ -225,6 +225,26 @@ def test_chunks_pad_with_hold_still():
     np.testing.assert_array_equal(last[0], e.actions[-1])
     assert np.all(last[1:, :6] == 0) and np.all(last[1:, 6] == e.actions[-1, 6])
     assert c["valid"][n - 1].sum() == 1
+    assert c["open_loop"].all()  # no perturbed steps recorded: every chunk is a target
+
+
+def test_chunks_spanning_a_perturbed_step_are_not_open_loop_targets():
+    """20 steps, H = 4, DART noise executed at step 10: the chunks at t = 8, 9, 10 run through it
+    (their actions after step 10 correct the push), t = 7 ends on it (a[7..10]: executed 7, 8, 9
+    clean) and t = 11 starts after it (a state off the path, then clean): both targets."""
+    from tapjax.data.chunks import open_loop_chunks
+
+    (e,) = synthetic_episodes(1)
+    e = e._replace(actions=e.actions[:20], states=e.states[:20], perturbed=np.arange(20) == 10)
+    c = chunk_arrays([e], horizon=4)
+    assert np.flatnonzero(~c["open_loop"]).tolist() == [8, 9, 10]
+    kept = open_loop_chunks([e], 4)
+    assert len(kept["obs"]) == 17
+    np.testing.assert_array_equal(kept["obs"][8], e.states[11])
+    with pytest.raises(ValueError, match="perturbed step"):
+        open_loop_chunks([e._replace(perturbed=np.ones(20, bool))], 4)
+    with pytest.raises(ValueError, match="perturbed mask of shape"):
+        check_episodes([e._replace(perturbed=np.ones(19, bool))], 4)
 
 
 def test_the_tiny_chain_runs_end_to_end(tmp_path):

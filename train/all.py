@@ -36,6 +36,8 @@ class AllConfig:
     root: pathlib.Path | None = None  # default runs/<preset>
     episodes_per_task: int | None = None  # demonstrations to collect (preset default when None)
     dart: float | None = None  # DART noise of the collection (preset default when None)
+    dart_on: int | None = None  # DART bursts: noisy steps (0: every step) ... (preset default when None)
+    dart_off: int | None = None  # ... and clean steps between bursts (preset default when None)
     chains: int | None = None  # training chains whose subtasks are collected too (preset default when None)
     skip: tuple[str, ...] = ()  # stages to skip (e.g. collect, when the demos exist)
     report: pathlib.Path | None = None
@@ -77,9 +79,13 @@ def run(cfg: AllConfig) -> dict:
             cc = dataclasses.replace(cc, dart=cfg.dart)
         if cfg.chains is not None:
             cc = dataclasses.replace(cc, chains=cfg.chains)
+        for name in ("dart_on", "dart_off"):
+            if getattr(cfg, name) is not None:
+                cc = dataclasses.replace(cc, **{name: getattr(cfg, name)})
         rates, count = demonstrations.write(cc)
         result["stages"]["collect"] = {"episodes": count, "expert_success": rates, "wall_s": time.perf_counter() - t0,
-                                       "dart": cc.dart, "episodes_per_task": cc.episodes_per_task, "chains": cc.chains}
+                                       "dart": cc.dart, "dart_on": cc.dart_on, "dart_off": cc.dart_off,
+                                       "episodes_per_task": cc.episodes_per_task, "chains": cc.chains}
         write()
     trainers = {"policy-flow": policy.train, "policy-token": policy.train, "vae": vae.train, "verifier": verifier.train}
     for stage, fn in trainers.items():
@@ -110,8 +116,13 @@ def report(r: dict) -> str:
         mean = sum(c["expert_success"].values()) / len(c["expert_success"])
         src = (f"{c.get('episodes_per_task', '?')} single-task episodes per task"
                + (f" + the subtasks of {c['chains']} training chains" if c.get("chains") else ""))
+        dart = f"DART noise {c.get('dart', 0.0)}"
+        if c.get("dart") and c.get("dart_on"):
+            dart += f" in bursts of {c['dart_on']} steps every {c['dart_on'] + c['dart_off']}"
+        elif c.get("dart") and "dart_on" in c:
+            dart += " on every step"
         lines += [f"Demonstrations: {c['episodes']} successful expert episodes ({src}; expert success {mean:.1%}, "
-                  f"DART noise {c.get('dart', 0.0)}), collected in {c['wall_s']:.0f} s.", ""]
+                  f"{dart}), collected in {c['wall_s']:.0f} s.", ""]
     lines += ["| model | steps | train loss | held-out | wall s | steps/s |", "|---|---|---|---|---|---|"]
     for name in STAGES[1:]:
         if name not in st:

@@ -2,7 +2,8 @@
 
     check_episodes(episodes, horizon)           # clear errors for empty / short / NaN / ragged data
     train, val = split_episodes(episodes, 0.1, seed=0)
-    chunks = chunk_arrays(train, horizon=10)     # per frame: obs (N, O), actions (N, H, A), instruction_id (N,)
+    chunks = chunk_arrays(train, horizon=10)     # per frame: obs (N, O), actions (N, H, A), episode (N,), open_loop (N,)
+    chunks = open_loop_chunks(train, 10)          # the same, only the chunks no DART push runs through
     padded = episode_arrays(train)               # obs (E, T, O), actions (E, T, A), length (E,), instruction (E, D)
     ids, vectors = instruction_vectors(train)    # per episode an index into the (U, D) unique instruction vectors
 """
@@ -32,6 +33,9 @@ def check_episodes(episodes: Sequence[Episode], horizon: int, name: str = "data"
             raise ValueError(f"{name}: episode {i} has {a.shape[0]} actions but {s.shape[0]} states")
         if a.shape[0] < horizon:
             raise ValueError(f"{name}: episode {i} has {a.shape[0]} steps, shorter than one chunk (horizon={horizon})")
+        if e.perturbed is not None and np.shape(e.perturbed) != (a.shape[0],):
+            raise ValueError(f"{name}: episode {i} has a perturbed mask of shape {np.shape(e.perturbed)}; expected "
+                             f"({a.shape[0]},), one flag per step")
         for what, x in (("actions", a), ("states", s)):
             if not np.all(np.isfinite(x)):
                 row = int(np.argwhere(~np.isfinite(x))[0, 0])
@@ -66,9 +70,12 @@ def chunk_arrays(episodes: Sequence[Episode], horizon: int, gripper_dims: Sequen
     Chunks that run past the episode's end are padded with "hold still": zero for the motion dims
     and the last gripper command for `gripper_dims` (the episode ends at success, so this is what a
     policy should do there). `valid` (N, H) marks the real steps; `episode` (N,) is each frame's
-    episode index (into `episodes`, e.g. for `instruction_vectors`).
+    episode index (into `episodes`, e.g. for `instruction_vectors`). `open_loop` (N,) bool is False
+    where the chunk spans a perturbed step (`Episode.perturbed`: DART noise executed at one of steps
+    t .. t + H - 2, so a[t + 1 :] corrects pushes that open-loop execution never gets); trainers of
+    open-loop chunks keep only the True rows (`open_loop_chunks`).
     """
-    obs, ep, act, valid = [], [], [], []
+    obs, ep, act, valid, open_loop = [], [], [], [], []
     for i, e in enumerate(episodes):
         a = np.asarray(e.actions, np.float32)
         n, a_dim = a.shape
@@ -79,10 +86,25 @@ def chunk_arrays(episodes: Sequence[Episode], horizon: int, gripper_dims: Sequen
         idx = np.arange(n)[:, None] + np.arange(horizon)[None, :]
         act.append(ap[idx])
         valid.append(idx < n)
+        pushed = np.zeros(n + horizon, bool)
+        if e.perturbed is not None:
+            pushed[:n] = np.asarray(e.perturbed, bool)
+        open_loop.append(~pushed[idx[:, :-1]].any(axis=1) if horizon > 1 else np.ones(n, bool))
         obs.append(np.asarray(e.states, np.float32))
         ep.append(np.full((n,), i, np.int32))
     return {"obs": np.concatenate(obs), "episode": np.concatenate(ep), "actions": np.concatenate(act),
-            "valid": np.concatenate(valid)}
+            "valid": np.concatenate(valid), "open_loop": np.concatenate(open_loop)}
+
+
+def open_loop_chunks(episodes: Sequence[Episode], horizon: int, gripper_dims: Sequence[int] = (-1,)) -> dict[str, np.ndarray]:
+    """`chunk_arrays` restricted to its "open_loop" rows: the chunks a policy or an Action-VAE learns
+    (what the expert does open loop from the chunk's first state). ValueError when none is left."""
+    ch = chunk_arrays(episodes, horizon, gripper_dims)
+    keep = ch["open_loop"]
+    if not keep.any():
+        raise ValueError(f"data: every one of the {len(keep)} chunks spans a perturbed step (Episode.perturbed); "
+                         f"collect with gaps between DART bursts of at least the horizon ({horizon}) steps")
+    return {k: v[keep] for k, v in ch.items()}
 
 
 def episode_arrays(episodes: Sequence[Episode], encoder: str = DEFAULT_ENCODER) -> dict[str, np.ndarray]:

@@ -7,7 +7,7 @@
                                                data/file_index, dataset_from_index, dataset_to_index,
                                                meta/episodes/chunk_index, meta/episodes/file_index,
                                                stats/<feature>/<stat>
-    meta/tapjax_episodes.parquet               episode_index, success, suite_task_index (ours)
+    meta/tapjax_episodes.parquet               episode_index, success, suite_task_index, [perturbed] (ours)
     data/chunk-000/file-000.parquet            action, observation.state, timestamp, frame_index,
                                                episode_index, index, task_index
 
@@ -156,10 +156,12 @@ def write_lerobot(path: str | os.PathLike, episodes: Sequence[Episode], *, fps: 
                     ep_cols[f"stats/{f}/{k}"] = pa.array([v.astype(np.float64).tolist() for v in vals],
                                                          pa.list_(pa.float64()))
         pq.write_table(pa.table(ep_cols), tmp / EPISODES_PATH.format(chunk_index=0, file_index=0))
-        pq.write_table(pa.table({"episode_index": np.arange(len(episodes), dtype=np.int64),
-                                 "success": [bool(e.success) for e in episodes],
-                                 "suite_task_index": np.array([e.task_index for e in episodes], np.int64)}),
-                       tmp / "meta/tapjax_episodes.parquet")
+        ours = {"episode_index": np.arange(len(episodes), dtype=np.int64), "success": [bool(e.success) for e in episodes],
+                "suite_task_index": np.array([e.task_index for e in episodes], np.int64)}
+        if any(e.perturbed is not None for e in episodes):  # DART bursts (Episode.perturbed), per step
+            ours["perturbed"] = pa.array([(np.zeros(n, bool) if e.perturbed is None else np.asarray(e.perturbed, bool)
+                                           ).tolist() for e, n in zip(episodes, lengths)], pa.list_(pa.bool_()))
+        pq.write_table(pa.table(ours), tmp / "meta/tapjax_episodes.parquet")
         stats = {f: {k: v.tolist() for k, v in aggregate_stats([st[f] for st in per_ep]).items()} for f in columns}
         (tmp / "meta/stats.json").write_text(json.dumps(stats, indent=1))
         feature = lambda dim, names: {"dtype": "float32", "shape": [dim], "names": list(names) if names else None}  # noqa: E731

@@ -141,6 +141,8 @@ def read_lerobot_any(path: pathlib.Path, keys: KeyMap = KeyMap()) -> list[Episod
             x = _read_parquet(ours).to_pydict()
             for i, e in enumerate(x["episode_index"]):
                 meta.setdefault(e, {}).update(success=x["success"][i], suite_task_index=x["suite_task_index"][i])
+                if "perturbed" in x:
+                    meta[e]["perturbed"] = np.asarray(x["perturbed"][i], bool)
     elif version.startswith("v2"):
         task_text = {r["task_index"]: r["task"] for r in _jsonl(path / "meta" / "tasks.jsonl")}
         files = sorted((path / "data").glob("chunk-*/episode_*.parquet"))
@@ -159,8 +161,11 @@ def read_lerobot_any(path: pathlib.Path, keys: KeyMap = KeyMap()) -> list[Episod
         text = task_text.get(int(task_index[rows[0]]))
         if text is None:
             text = (m.get("tasks") or [""])[0]
+        pushed = m.get("perturbed")
+        if pushed is not None and len(pushed) != len(rows):
+            raise ValueError(f"{path / 'meta' / 'tapjax_episodes.parquet'}: episode {e} has {len(pushed)} perturbed flags but {len(rows)} frames")
         out.append(Episode(actions[rows], states[rows], str(text), bool(m.get("success", True)),
-                           int(m.get("suite_task_index", task_index[rows[0]]))))
+                           int(m.get("suite_task_index", task_index[rows[0]])), pushed))
     return out
 
 

@@ -39,6 +39,8 @@ class CollectConfig:
     expert_noise: float = 0.05
     dart: float = 0.0  # DART: executed motion = expert + correlated noise of scale U(0, dart) per episode
     dart_rho: float = 0.9
+    dart_on: int = 5  # the noise comes in bursts of this many steps (0: on every step) ... (see expert_rollout)
+    dart_off: int = 20  # ... separated by this many clean steps; chunks spanning a burst are not policy targets
     max_steps: int = 240  # control steps per (sub)task
     keep_failures: bool = False
     chains: int = 0  # five-task training chains whose subtasks are recorded too (0: single tasks only)
@@ -50,15 +52,19 @@ class CollectConfig:
                              f"{self.episodes_per_task}, {self.chains}, {self.batch}")
         if self.episodes_per_task + self.chains == 0:
             raise ValueError("CollectConfig: nothing to collect (episodes_per_task and chains are both 0)")
+        if self.dart_on < 0 or self.dart_off < 0 or (self.dart_on > 0 and self.dart_off == 0):
+            raise ValueError(f"CollectConfig: dart_on and dart_off must be >= 0, with dart_off > 0 when dart_on > 0 "
+                             f"(clean steps after every burst), got {self.dart_on}, {self.dart_off}")
 
 
-def make_rollout(env, dart: float = 0.0, dart_rho: float = 0.9, steps: int | None = None):
+def make_rollout(env, dart: float = 0.0, dart_rho: float = 0.9, steps: int | None = None, dart_on: int = 5,
+                 dart_off: int = 20):
     """A jitted expert rollout for B environments: (keys (B,), tasks or chain indices (B,)) ->
     (per-step record of `expert_rollout`, subtasks completed at the end (B,))."""
 
     @jax.jit
     def rollout(keys, task_arg):
-        last, traj = expert_rollout(env, keys, task_arg, steps or env.max_steps, dart, dart_rho)
+        last, traj = expert_rollout(env, keys, task_arg, steps or env.max_steps, dart, dart_rho, dart_on, dart_off)
         return traj, last.metrics["completed"]
 
     return rollout
@@ -95,7 +101,8 @@ def _run(env, rollout, task_arg: np.ndarray, keys, cfg: CollectConfig, desc: str
                 if ok or cfg.keep_failures:
                     episodes.append(Episode(traj["action"][r, b].astype(np.float32),
                                             traj["state"][r, b].astype(np.float32),
-                                            env.instruction_text(task, para), ok, task))
+                                            env.instruction_text(task, para), ok, task,
+                                            traj["perturbed"][r, b].astype(bool)))
     return episodes, tries, wins
 
 
@@ -110,12 +117,13 @@ def collect(cfg: CollectConfig) -> tuple[list[Episode], dict[str, float]]:
     if cfg.episodes_per_task:
         env = envs.make("tabletop", **over)
         task_ids = np.repeat(np.arange(n_tasks), cfg.episodes_per_task)
-        got = _run(env, make_rollout(env, cfg.dart, cfg.dart_rho), task_ids,
+        got = _run(env, make_rollout(env, cfg.dart, cfg.dart_rho, None, cfg.dart_on, cfg.dart_off), task_ids,
                    jax.random.split(key_tasks, len(task_ids)), cfg, "collect tasks")
         episodes, tries, wins = got[0], tries + got[1], wins + got[2]
     if cfg.chains:
         env = TabletopChain(TabletopConfig(**over), num_chains=cfg.chains, seed=chain_sets.TRAIN_SEED)
-        rollout = make_rollout(env, cfg.dart, cfg.dart_rho, steps=chain_sets.CHAIN_LENGTH * cfg.max_steps)
+        rollout = make_rollout(env, cfg.dart, cfg.dart_rho, chain_sets.CHAIN_LENGTH * cfg.max_steps, cfg.dart_on,
+                               cfg.dart_off)
         got = _run(env, rollout, np.arange(cfg.chains), jax.random.split(key_chains, cfg.chains), cfg,
                    "collect chains")
         episodes, tries, wins = episodes + got[0], tries + got[1], wins + got[2]

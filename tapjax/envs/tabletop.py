@@ -335,7 +335,7 @@ class TabletopChain(Tabletop):
 
 
 def expert_rollout(env: Tabletop, keys: jax.Array, task_arg: jax.Array, steps: int, dart: float = 0.0,
-                   dart_rho: float = 0.9):
+                   dart_rho: float = 0.9, dart_on: int = 5, dart_off: int = 20):
     """The scripted expert in B environments for `steps` control steps (not jitted; jit the caller).
 
     With `dart` > 0 the executed motion is the expert's plus temporally correlated noise (DART:
@@ -344,30 +344,47 @@ def expert_rollout(env: Tabletop, keys: jax.Array, task_arg: jax.Array, steps: i
     drawn uniformly in [0, dart] per episode (so clean and perturbed episodes are mixed); the
     gripper command is never perturbed. The recorded action is the expert's own.
 
+    With `dart_on` > 0 the noise is executed in bursts: `dart_on` noisy steps, then `dart_off` clean
+    ones, repeating, from a random phase per environment. A policy that runs its chunks open loop
+    needs chunk labels that are the expert's open-loop plan: inside a burst the expert's later
+    actions correct pushes that open-loop execution never gets, so chunks that span a burst step
+    are not training targets (`traj["perturbed"]`, `Episode.perturbed`); the clean steps after a
+    burst start from the off-path states DART is for. dart_on = 0: noise on every step (DART's
+    original, for one-step policies).
+
     Works for a chain environment too: the expert follows each subtask's program in turn.
     Environments that are done stay frozen. Returns (last state, traj), traj a dict of per-step
     arrays taken before each step: "state" obs["state"] (steps, B, O), "action" the expert's
     (steps, B, A), "done" (steps, B), "completed" subtasks done so far (steps, B), "task" and
-    "paraphrase" of the current instruction (steps, B).
+    "paraphrase" of the current instruction (steps, B), "perturbed" (steps, B) whether noise was
+    added to this step's executed motion.
     """
-    if dart < 0 or not 0 <= dart_rho < 1:
+    if (not isinstance(dart, jax.Array) and dart < 0) or not 0 <= dart_rho < 1:  # dart may be traced
         raise ValueError(f"dart: expected a noise scale >= 0 and 0 <= dart_rho < 1, got {dart}, {dart_rho}")
+    if dart_on < 0 or dart_off < 0 or (dart_on > 0 and dart_off == 0):
+        raise ValueError(f"dart_on, dart_off: expected steps >= 0, and clean steps after every burst (dart_off > 0) "
+                         f"when bursts are on, got {dart_on}, {dart_off}")
     b = keys.shape[0]
     s0 = jax.vmap(env.reset)(keys, task_arg)
     step = wrappers.batch_step(env)
     scale = dart * jax.random.uniform(jax.random.fold_in(keys[0], 17), (b, 1))
+    period = dart_on + dart_off
+    phase = jax.random.randint(jax.random.fold_in(keys[0], 18), (b,), 0, max(period, 1))
     motion = jnp.arange(env.action_dim) < 6
 
-    def body(carry, k):
-        s, noise = carry
+    def body(carry, xs):
+        (s, noise), (k, t) = carry, xs
         k_exp, k_noise = jax.random.split(k)
         a = jax.vmap(env.expert)(s, jax.random.split(k_exp, b))
         noise = dart_rho * noise + jnp.sqrt(1 - dart_rho**2) * scale * jax.random.normal(k_noise, (b, 6))
+        burst = (t + phase) % period < dart_on if dart_on else jnp.ones((b,), bool)
+        pushed = burst & (scale[:, 0] > 0)
         pad = jnp.zeros((b, env.action_dim - 6))
-        executed = jnp.where(motion, jnp.clip(a + jnp.concatenate([noise, pad], 1), -1.0, 1.0), a)
+        noisy = jnp.where(motion, jnp.clip(a + jnp.concatenate([noise, pad], 1), -1.0, 1.0), a)
+        executed = jnp.where(pushed[:, None], noisy, a)
         rec = dict(state=s.obs["state"], action=a, done=s.done, completed=s.metrics["completed"],
-                   task=s.info["task"], paraphrase=s.info["paraphrase"])
+                   task=s.info["task"], paraphrase=s.info["paraphrase"], perturbed=pushed)
         return (step(s, executed), noise), rec
 
-    (last, _), traj = jax.lax.scan(body, (s0, jnp.zeros((b, 6))), jax.random.split(keys[0], steps))
+    (last, _), traj = jax.lax.scan(body, (s0, jnp.zeros((b, 6))), (jax.random.split(keys[0], steps), jnp.arange(steps)))
     return last, traj

@@ -22,7 +22,7 @@ import numpy as np
 
 from tapjax import checkpoint, policies
 from tapjax.config import PolicyConfig
-from tapjax.data.chunks import action_stats, chunk_arrays, instruction_vectors, obs_stats, split_episodes
+from tapjax.data.chunks import action_stats, instruction_vectors, obs_stats, open_loop_chunks, split_episodes
 from tapjax.policies import PolicyBatch
 from tapjax.data.readers import KeyMap
 from tapjax.training import data as common
@@ -53,9 +53,10 @@ class PolicyTrainConfig:
 
 def _frames(episodes, c: PolicyConfig) -> dict:
     """Training frames: rows {obs (N, O), actions (N, H, A), instruction_id (N,)} and the (U, E)
-    instruction vectors they index (one copy per distinct instruction, not per frame)."""
+    instruction vectors they index (one copy per distinct instruction, not per frame). Only chunks
+    that are the expert's open-loop plan from their state (none spans a DART-perturbed step)."""
     ids, vectors = instruction_vectors(episodes, c.backbone.encoder)
-    ch = chunk_arrays(episodes, c.horizon)
+    ch = open_loop_chunks(episodes, c.horizon)
     return {"rows": {"obs": ch["obs"], "actions": ch["actions"], "instruction_id": ids[ch["episode"]]},
             "vectors": vectors}
 
@@ -129,7 +130,7 @@ def train(cfg: PolicyTrainConfig) -> dict:
     hist = fit(spec, cfg.optim, cfg.out, resume=cfg.resume, stop_at=cfg.stop_at, overwrite=cfg.overwrite)
     summary = {"model": f"policy-{c.kind}", "train_loss": hist["train_loss"][-1][1], **hist["final"],
                "wall_s": hist["wall_s"], "steps_per_s": hist["steps_per_s"], "train_episodes": len(train_eps),
-               "val_episodes": len(val_eps)}
+               "val_episodes": len(val_eps), "train_frames": int(len(tr["rows"]["obs"]))}
     if cfg.eval_episodes_per_task or cfg.eval_chains:
         trained, _ = checkpoint.load_model(pathlib.Path(cfg.out) / "checkpoints")
         summary["closed_loop"] = closed_loop(trained, cfg.eval_episodes_per_task, cfg.eval_chains, cfg.protocol,

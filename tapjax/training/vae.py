@@ -19,7 +19,7 @@ import numpy as np
 
 from tapjax import checkpoint, vae as vae_lib
 from tapjax.config import VAEConfig
-from tapjax.data.chunks import action_stats, chunk_arrays, split_episodes
+from tapjax.data.chunks import action_stats, open_loop_chunks, split_episodes
 from tapjax.data.readers import KeyMap
 from tapjax.training import data as common
 from tapjax.training.loop import FitSpec, OptimConfig, fit, uniform_batch
@@ -66,8 +66,8 @@ def train(cfg: VAETrainConfig) -> dict:
         raise ValueError(f"model.action_dim: {c.action_dim}, but the data's actions have "
                          f"{episodes[0].actions.shape[1]} dims")
     train_eps, val_eps = split_episodes(episodes, cfg.val_fraction, cfg.split_seed)
-    tr = chunk_arrays(train_eps, c.horizon)["actions"]
-    va = chunk_arrays(val_eps, c.horizon)["actions"] if val_eps else tr
+    tr = open_loop_chunks(train_eps, c.horizon)["actions"]
+    va = open_loop_chunks(val_eps, c.horizon)["actions"] if val_eps else tr
     va = va[np.random.default_rng(0).permutation(len(va))[: cfg.max_val_chunks]]
     model = vae_lib.init_model(c, jax.random.key(cfg.optim.seed))
     meta = {"model_config": checkpoint.config_to_dict(c), "train_config": common.run_dict(cfg),
