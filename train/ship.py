@@ -67,7 +67,9 @@ def card(cfg: ShipConfig, meta: dict[str, dict], sizes: dict[str, int]) -> str:
              f"- Data: scripted-expert demonstrations of the 21-task MJX tabletop suite"
              + (f", {col['episodes']} episodes ({col.get('episodes_per_task')} single-task episodes per task"
                 + (f" + the subtasks of {col['chains']} training chains" if col.get("chains") else "")
-                + f"), DART noise {col.get('dart')}" if col else "") + "; generated, never downloaded (`python -m train.collect`).",
+                + f"), DART noise {col.get('dart')}"
+                + (f" in bursts of {col['dart_on']} steps every {col['dart_on'] + col['dart_off']} (chunks through a burst "
+                   "not trained on)" if col.get("dart_on") else "") if col else "") + "; generated, never downloaded (`python -m train.collect`).",
              f"- Instructions: embedded by {meta['policy-flow']['config_encoder']} (shipped table, no model needed at "
              "run time); 8 training paraphrases per task, 1 held out.",
              *([f"- Note: {cfg.note}"] if cfg.note else []),

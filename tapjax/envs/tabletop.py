@@ -334,6 +334,19 @@ class TabletopChain(Tabletop):
         return State(d, self._obs(d, info), success.astype(jnp.float32), done, success, metrics, info)
 
 
+def dart_perturb(a, noise, scale, phase, t, key, rho: float, on: int, off: int):
+    """One step of DART noise: a (B, A) the expert's actions, noise (B, 6) the AR(1) state, scale
+    (B, 1), phase (B,) int, t the step. Returns (executed (B, A), perturbed (B,) bool, new noise):
+    the first six (motion) dims get the noise, clipped to [-1, 1], on burst steps ((t + phase) mod
+    (on + off) < on; every step when on = 0) of environments with scale > 0."""
+    noise = rho * noise + jnp.sqrt(1 - rho**2) * scale * jax.random.normal(key, noise.shape)
+    burst = (t + phase) % (on + off) < on if on else jnp.ones(a.shape[:1], bool)
+    pushed = burst & (scale[:, 0] > 0)
+    pad = jnp.zeros((a.shape[0], a.shape[1] - 6), a.dtype)
+    noisy = jnp.where(jnp.arange(a.shape[1]) < 6, jnp.clip(a + jnp.concatenate([noise, pad], 1), -1.0, 1.0), a)
+    return jnp.where(pushed[:, None], noisy, a), pushed, noise
+
+
 def expert_rollout(env: Tabletop, keys: jax.Array, task_arg: jax.Array, steps: int, dart: float = 0.0,
                    dart_rho: float = 0.9, dart_on: int = 5, dart_off: int = 20):
     """The scripted expert in B environments for `steps` control steps (not jitted; jit the caller).
@@ -368,20 +381,13 @@ def expert_rollout(env: Tabletop, keys: jax.Array, task_arg: jax.Array, steps: i
     s0 = jax.vmap(env.reset)(keys, task_arg)
     step = wrappers.batch_step(env)
     scale = dart * jax.random.uniform(jax.random.fold_in(keys[0], 17), (b, 1))
-    period = dart_on + dart_off
-    phase = jax.random.randint(jax.random.fold_in(keys[0], 18), (b,), 0, max(period, 1))
-    motion = jnp.arange(env.action_dim) < 6
+    phase = jax.random.randint(jax.random.fold_in(keys[0], 18), (b,), 0, max(dart_on + dart_off, 1))
 
     def body(carry, xs):
         (s, noise), (k, t) = carry, xs
         k_exp, k_noise = jax.random.split(k)
         a = jax.vmap(env.expert)(s, jax.random.split(k_exp, b))
-        noise = dart_rho * noise + jnp.sqrt(1 - dart_rho**2) * scale * jax.random.normal(k_noise, (b, 6))
-        burst = (t + phase) % period < dart_on if dart_on else jnp.ones((b,), bool)
-        pushed = burst & (scale[:, 0] > 0)
-        pad = jnp.zeros((b, env.action_dim - 6))
-        noisy = jnp.where(motion, jnp.clip(a + jnp.concatenate([noise, pad], 1), -1.0, 1.0), a)
-        executed = jnp.where(pushed[:, None], noisy, a)
+        executed, pushed, noise = dart_perturb(a, noise, scale, phase, t, k_noise, dart_rho, dart_on, dart_off)
         rec = dict(state=s.obs["state"], action=a, done=s.done, completed=s.metrics["completed"],
                    task=s.info["task"], paraphrase=s.info["paraphrase"], perturbed=pushed)
         return (step(s, executed), noise), rec
