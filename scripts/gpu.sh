@@ -9,7 +9,7 @@
 #
 # ROOT (default runs/$PRESET) holds the run; OUT (default results/gpu; the device tool sets its own)
 # receives, the moment each exists: log.txt, training.{md,json}, models.tgz (the inference-only
-# models, re-packed after every trainer, < 16 MiB) and results.tgz (main table + REPORT.md).
+# models stored as float16, re-packed after every trainer, < 16 MiB: the float32 VAE alone is 25 MB) and results.tgz (main table + REPORT.md).
 # Wheels under .whl (../shared/tools/device-wheels.sh: MuJoCo, tyro, websockets) are installed when
 # MuJoCo or tyro is missing. Extra flags for every train.all call go in TRAIN_FLAGS, for the
 # experiments in EVAL_FLAGS; the experiments of stage main in ONLY (default: main_table single_task). Re-running a trainer stage replaces that stage's run (--overwrite).
@@ -35,7 +35,7 @@ train_stage() {  # one stage of train.all: the others are skipped, earlier resul
   local skip=()
   for s in "${all[@]}"; do [ "$s" = "$1" ] || skip+=("$s"); done
   python3 -m train.all "$PRESET" --root "$ROOT" --skip "${skip[@]}" --report "$OUT/training.md" \
-    --export "$ROOT/export" --overwrite ${TRAIN_FLAGS:-}
+    --export "$ROOT/export" --export-dtype float16 --overwrite ${TRAIN_FLAGS:-}
   if [ -d "$ROOT/export" ]; then tar czf "$OUT/models.tgz" -C "$ROOT" export; fi
 }
 

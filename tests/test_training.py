@@ -254,6 +254,9 @@ def test_the_tiny_chain_runs_end_to_end(tmp_path):
 
     from tapjax import pretrained
 
+    with pytest.raises(ValueError, match="export_dtype"):  # refused before anything is collected
+        train_all.run(train_all.AllConfig(preset="tiny", root=tmp_path / "bad", export_dtype="int8"))
+    assert not (tmp_path / "bad").exists()
     # The experiments on these models are tested in test_eval.py; the export here.
     r = train_all.run(train_all.AllConfig(preset="tiny", root=tmp_path, episodes_per_task=1, closed_loop=False,
                                           export=tmp_path / "export"))

@@ -43,6 +43,7 @@ class AllConfig:
     report: pathlib.Path | None = None
     closed_loop: bool | None = None  # single-task + chain success of each policy after training (default: not on tiny)
     export: pathlib.Path | None = None  # also write inference-only models to <export>/<stage>.npz
+    export_dtype: str = "float32"  # their weights' storage (tapjax.pretrained.STORE_DTYPES; float16 halves them)
     overwrite: bool = False  # re-train stages whose folders already hold a run (otherwise refused)
 
 
@@ -51,6 +52,10 @@ def run(cfg: AllConfig) -> dict:
     bad = sorted(set(cfg.skip) - set(STAGES))
     if bad:
         raise ValueError(f"skip: unknown stage(s) {bad}; stages are {list(STAGES)}")
+    from tapjax.pretrained import STORE_DTYPES
+
+    if cfg.export_dtype not in STORE_DTYPES:  # before any training, not after it
+        raise ValueError(f"export_dtype: expected one of {STORE_DTYPES}, got {cfg.export_dtype!r}")
     root = cfg.root or pathlib.Path("runs") / cfg.preset
     data = root / "demos"
     result = {"preset": cfg.preset, "device": jax.devices()[0].device_kind, "platform": jax.devices()[0].platform,
@@ -102,7 +107,7 @@ def run(cfg: AllConfig) -> dict:
             from tapjax import pretrained
 
             model, meta = checkpoint.load_model(root / stage / "checkpoints")
-            pretrained.export(cfg.export / f"{stage}.npz", model, meta)
+            pretrained.export(cfg.export / f"{stage}.npz", model, meta, dtype=cfg.export_dtype)
     md = write()
     print(md)
     return result
