@@ -27,7 +27,7 @@ import tapjax.envs as envs
 from tapjax.data import Episode, write_lerobot
 from tapjax.envs import chains as chain_sets
 from tapjax.envs import scene, tasks
-from tapjax.envs.tabletop import TabletopChain, TabletopConfig, expert_rollout
+from tapjax.envs.tabletop import TabletopChain, TabletopConfig, check_dart_bursts, expert_rollout
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,9 +52,7 @@ class CollectConfig:
                              f"{self.episodes_per_task}, {self.chains}, {self.batch}")
         if self.episodes_per_task + self.chains == 0:
             raise ValueError("CollectConfig: nothing to collect (episodes_per_task and chains are both 0)")
-        if self.dart_on < 0 or self.dart_off < 0 or (self.dart_on > 0 and self.dart_off == 0):
-            raise ValueError(f"CollectConfig: dart_on and dart_off must be >= 0, with dart_off > 0 when dart_on > 0 "
-                             f"(clean steps after every burst), got {self.dart_on}, {self.dart_off}")
+        check_dart_bursts(self.dart_on, self.dart_off)
 
 
 def make_rollout(env, dart: float = 0.0, dart_rho: float = 0.9, steps: int | None = None, dart_on: int = 5,
@@ -117,13 +115,13 @@ def collect(cfg: CollectConfig) -> tuple[list[Episode], dict[str, float]]:
     if cfg.episodes_per_task:
         env = envs.make("tabletop", **over)
         task_ids = np.repeat(np.arange(n_tasks), cfg.episodes_per_task)
-        got = _run(env, make_rollout(env, cfg.dart, cfg.dart_rho, None, cfg.dart_on, cfg.dart_off), task_ids,
+        got = _run(env, make_rollout(env, cfg.dart, cfg.dart_rho, dart_on=cfg.dart_on, dart_off=cfg.dart_off), task_ids,
                    jax.random.split(key_tasks, len(task_ids)), cfg, "collect tasks")
         episodes, tries, wins = got[0], tries + got[1], wins + got[2]
     if cfg.chains:
         env = TabletopChain(TabletopConfig(**over), num_chains=cfg.chains, seed=chain_sets.TRAIN_SEED)
-        rollout = make_rollout(env, cfg.dart, cfg.dart_rho, chain_sets.CHAIN_LENGTH * cfg.max_steps, cfg.dart_on,
-                               cfg.dart_off)
+        rollout = make_rollout(env, cfg.dart, cfg.dart_rho, chain_sets.CHAIN_LENGTH * cfg.max_steps,
+                               dart_on=cfg.dart_on, dart_off=cfg.dart_off)
         got = _run(env, rollout, np.arange(cfg.chains), jax.random.split(key_chains, cfg.chains), cfg,
                    "collect chains")
         episodes, tries, wins = episodes + got[0], tries + got[1], wins + got[2]

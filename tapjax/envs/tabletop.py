@@ -334,6 +334,13 @@ class TabletopChain(Tabletop):
         return State(d, self._obs(d, info), success.astype(jnp.float32), done, success, metrics, info)
 
 
+def check_dart_bursts(on: int, off: int) -> None:
+    """DART bursts need steps >= 0 and clean steps after every burst (off > 0 when on > 0)."""
+    if on < 0 or off < 0 or (on > 0 and off == 0):
+        raise ValueError(f"dart_on, dart_off: expected steps >= 0, and clean steps after every burst (dart_off > 0) "
+                         f"when bursts are on, got {on}, {off}")
+
+
 def dart_perturb(a, noise, scale, phase, t, key, rho: float, on: int, off: int):
     """One step of DART noise: a (B, A) the expert's actions, noise (B, 6) the AR(1) state, scale
     (B, 1), phase (B,) int, t the step. Returns (executed (B, A), perturbed (B,) bool, new noise):
@@ -374,9 +381,7 @@ def expert_rollout(env: Tabletop, keys: jax.Array, task_arg: jax.Array, steps: i
     """
     if (not isinstance(dart, jax.Array) and dart < 0) or not 0 <= dart_rho < 1:  # dart may be traced
         raise ValueError(f"dart: expected a noise scale >= 0 and 0 <= dart_rho < 1, got {dart}, {dart_rho}")
-    if dart_on < 0 or dart_off < 0 or (dart_on > 0 and dart_off == 0):
-        raise ValueError(f"dart_on, dart_off: expected steps >= 0, and clean steps after every burst (dart_off > 0) "
-                         f"when bursts are on, got {dart_on}, {dart_off}")
+    check_dart_bursts(dart_on, dart_off)
     b = keys.shape[0]
     s0 = jax.vmap(env.reset)(keys, task_arg)
     step = wrappers.batch_step(env)
