@@ -38,7 +38,7 @@ class BenchConfig:
     models: pathlib.Path | None = None  # trained models for the rollout part (a train.all root or an export)
     out: pathlib.Path = pathlib.Path("results")
     name: str = "bench"  # output file stem
-    only: tuple[str, ...] = ()  # sections: sampling, verification, sample_and_select, batch, rollout
+    only: tuple[str, ...] = ()  # sections: sampling, token_cache, verification, sample_and_select, batch, rollout
     repeats: int = 10
     dtype: str | None = None  # backbone compute dtype (default: bfloat16 on GPU, float32 on CPU)
     verify_k: tuple[int, ...] | None = None  # override the preset's candidate counts (verification)
@@ -46,7 +46,7 @@ class BenchConfig:
     render: pathlib.Path | None = None  # only re-write the markdown and plot of an existing bench JSON
 
 
-SECTIONS = ("sampling", "verification", "sample_and_select", "batch", "rollout")
+SECTIONS = ("sampling", "token_cache", "verification", "sample_and_select", "batch", "rollout")
 
 
 def _env_inputs(b: int, config):
@@ -96,6 +96,21 @@ def sampling_latency(cfg, sizes) -> dict:
                                             repeats=cfg.repeats)["median_ms"]
         out["posterior"][k] = timing.time_fn(jax.jit(post), pols["flow"], vae, obs, tok, jax.random.key(2),
                                              repeats=cfg.repeats)["median_ms"]
+    return out
+
+
+def token_cache(cfg, sizes) -> dict:
+    """The token policy's H * A-token draw with its key/value cache (`sample`, what the policy runs)
+    vs a full causal pass per token (`sample_full_passes`, the sampler before the cache), in ms for
+    one environment and k draws; both with the default policy's sizes."""
+    pm = _default_policy("token")
+    obs, ins = _env_inputs(1, pm.config)
+    out = {"cached": {}, "full_passes": {}, "speedup": {}}
+    for k in sizes.sample_k:
+        for name, method in (("cached", "sample"), ("full_passes", "sample_full_passes")):
+            f = jax.jit(lambda p, o, t, key, k=k, method=method: getattr(p.module(), method)(o, t, key, k))
+            out[name][k] = timing.time_fn(f, pm, obs, ins, jax.random.key(1), repeats=cfg.repeats)["median_ms"]
+        out["speedup"][k] = out["full_passes"][k] / out["cached"][k]
     return out
 
 
@@ -256,6 +271,7 @@ def run(cfg: BenchConfig) -> dict:
     t0 = time.perf_counter()
     cfg.out.mkdir(parents=True, exist_ok=True)
     steps = [("sampling", "sampling_ms", lambda: sampling_latency(cfg, sizes)),
+             ("token_cache", "token_cache_ms", lambda: token_cache(cfg, sizes)),
              ("verification", "verify_ms", lambda: verification_latency(cfg, sizes, dtype)),
              ("sample_and_select", "sample_and_select", lambda: sample_and_select_latency(cfg, sizes, dtype)),
              ("batch", "batch_scaling", lambda: batch_scaling(cfg, sizes)),
@@ -292,6 +308,14 @@ def markdown(r: dict) -> str:
         lines += ["", f"Gaussian and posterior include the 4 policy draws ({s['policy_4_draws']:.2f} ms); their "
                   f"overhead at k = {ks[-1]}: gaussian {s['gaussian'][ks[-1]] - s['policy_4_draws']:.2f} ms, posterior "
                   f"{s['posterior'][ks[-1]] - s['policy_4_draws']:.2f} ms (target < 10 ms).", ""]
+    if "token_cache_ms" in r:
+        t = r["token_cache_ms"]
+        ks = list(t["cached"])
+        lines += ["## Token policy: key/value cache vs a full pass per token (ms, one environment) vs draws k", "",
+                  "| sampler | " + " | ".join(map(str, ks)) + " |", "|---|" + "---|" * len(ks),
+                  "| cached (`sample`) | " + _row(t["cached"], ks) + " |",
+                  "| full passes (`sample_full_passes`) | " + _row(t["full_passes"], ks) + " |",
+                  "| full / cached | " + _row(t["speedup"], ks) + " |", ""]
     if "verify_ms" in r:
         v = r["verify_ms"]
         ks = list(v["state"]["shared"])

@@ -171,7 +171,7 @@ class Runner:
         return rec
 
     def tap(self, p: str, chains_idx, knobs, seed: int, vae=None, num_samples=None, strategy="posterior",
-            protocol=None, batch=None, splits=None, reset_ids=None) -> R.Record:
+            protocol=None, batch=None, splits=None, reset_ids=None, env="chain") -> R.Record:
         """TapSampling arms of policy p (base = one active candidate, threshold NEVER)."""
         m = self.models.policies[p]
         sc = self.sampler(num_samples, strategy)
@@ -180,26 +180,47 @@ class Runner:
         tapm = self.models.tap if vae is None else TapModels(self.models.tap.verifier, vae)
         label = None if vae is None else f"{name}-z{vae.config.latent_dim}"
         return self.run(name, R.tap_decider(sc, m.config), (m, tapm), chains_idx, np.full(len(chains_idx), seed),
-                        knobs, protocol=protocol, label=label, batch=batch, splits=splits,
+                        knobs, env=env, protocol=protocol, label=label, batch=batch, splits=splits,
                         reset_ids=np.asarray(chains_idx) if reset_ids is None else reset_ids)
 
     def tap_all(self, chains_idx, knobs, policy_idx, seed: int, protocol=None, splits=None, env="chain",
                 reset_ids=None) -> R.Record:
-        """TapSampling arms of every configured policy in one compiled rollout and one batch:
-        environment i runs policy cfg.policies[policy_idx[i]] (every policy is evaluated)."""
-        ms = tuple(self.models.policies[p] for p in self.cfg.policies)
-        dec = R.tap_decider(self.sampler(), tuple(m.config for m in ms))
-        kn = {**knobs._asdict(), "policy": np.asarray(policy_idx, np.int32)}
-        name = f"tap-{'+'.join(self.cfg.policies)}"
-        return self.run(name, dec, (ms, self.models.tap), chains_idx, np.full(len(chains_idx), seed), kn, env=env,
-                        protocol=protocol, batch=len(chains_idx), splits=splits,
-                        reset_ids=np.asarray(chains_idx) if reset_ids is None else reset_ids)
+        """TapSampling arms of several policies: environment i runs policy cfg.policies[policy_idx[i]].
+
+        Each policy's environments run as one batch of that policy's own compiled rollout (a
+        rollout holding every policy would evaluate all of them in every environment); the records
+        come back in the order of `chains_idx`."""
+        chains_idx, policy_idx = np.asarray(chains_idx), np.asarray(policy_idx)
+        reset_ids = chains_idx if reset_ids is None else np.asarray(reset_ids)
+        order, parts = [], []
+        for i in np.unique(policy_idx):
+            sel = np.flatnonzero(policy_idx == i)
+            kn = jax.tree.map(lambda x: np.asarray(x)[sel], knobs)
+            parts.append(self.tap(self.cfg.policies[i], chains_idx[sel], kn, seed, protocol=protocol, batch=len(sel),
+                                  splits=None if splits is None else np.asarray(splits)[sel],
+                                  reset_ids=reset_ids[sel], env=env))
+            order.append(sel)
+        return merge_records(parts, np.concatenate(order))
 
     def base(self, p: str, chains_idx, seed: int, protocol=None, splits=None) -> R.Record:
         """The base policy alone (its own compiled rollout: no candidates drawn or scored)."""
         m = self.models.policies[p]
         return self.run(f"base-{p}", R.policy_decider(m.config), m, chains_idx, np.full(len(chains_idx), seed),
                         protocol=protocol, splits=splits, reset_ids=np.asarray(chains_idx))
+
+
+def merge_records(parts: list[R.Record], order: np.ndarray) -> R.Record:
+    """Records of disjoint sub-batches as one: environment order[j] of the result is the j-th
+    environment of the concatenated parts (per-environment leaves have B on axis 0; aux and trace,
+    stacked over decisions / steps, on axis 1)."""
+    inv = np.argsort(order)
+
+    def cat(axis):
+        return lambda *xs: np.take(np.concatenate([np.asarray(x) for x in xs], axis=axis), inv, axis=axis)
+
+    first = parts[0]
+    return R.Record(*[jax.tree.map(cat(1 if f in ("aux", "trace") else 0), *[getattr(r, f) for r in parts])
+                      for f in first._fields])
 
 
 def _arms(rec: R.Record, sizes: list[int]) -> list[np.ndarray]:
