@@ -47,6 +47,10 @@ class ExperimentCounts:
     soak_chains: int
     batch: int  # environments per rollout call
     max_steps: int | None  # control steps per subtask (None: the suite's)
+    # Arms of several policies: "separate" runs each policy's environments in its own compiled
+    # rollout (no wasted policy passes: large batches); "shared" puts every policy in one rollout
+    # that evaluates all of them in every environment (one compile: small CPU runs).
+    policy_batches: str = "separate"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,7 +102,8 @@ def _tiny() -> Preset:
         policy=policy, collect=CollectConfig(out=root / "demos", episodes_per_task=3, batch=64), train=train,
         experiments=ExperimentCounts(chains=24, ablation_chains=8, tune_chains=8, task_episodes=1, thresholds=(0.0, 0.04),
                                      sample_counts=(4, 6, 10), latents=(4, 8), latent_steps=100, mmd_states=8,
-                                     mmd_samples=16, diagnosis_states=2, soak_chains=48, batch=24, max_steps=48),
+                                     mmd_samples=16, diagnosis_states=2, soak_chains=48, batch=24, max_steps=48,
+                                     policy_batches="shared"),
         bench=BenchSizes(sample_k=(4, 16, 64), verify_k=(1, 4, 16), robomonkey_k=(), qwen=qwen, e2e_k=(24,),
                          batch=(1, 16, 64), rollout_b=(16,), chains=16),
     )

@@ -2,7 +2,7 @@
 
     python -m eval.env_speed --batches 1 16 64 --episodes-per-task 0 --chains 0 --out results/env_speed_cpu   # CPU
     python -m eval.env_speed --out results/env_speed_gpu                                                     # GPU
-    python -m eval.env_speed --physics mjx ...       # a physics backend (tapjax.envs.physics; default auto)
+    python -m eval.env_speed --physics mjx ...       # a physics backend (tapjax.envs.physics: mjx, mujoco, warp; default auto)
 
 Physics steps/s: the backend's `env.advance` (one control step = `substeps` physics steps) vmapped
 over the batch, 10 control steps per timed call; env steps/s: `vmap(env.step)` with the scripted
@@ -35,7 +35,7 @@ class SpeedConfig:
     chains: int = 1000
     joint_episodes_per_task: int = 16
     repeats: int = 5
-    physics: str = "auto"  # "mjx", "mujoco" or "auto" (tapjax.envs.physics)
+    physics: str = "auto"  # "mjx", "mujoco", "warp" or "auto" (tapjax.envs.physics)
     out: pathlib.Path = pathlib.Path("results/env_speed")
 
 

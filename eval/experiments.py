@@ -81,6 +81,7 @@ class ExperimentConfig:
     soak_chains: int | None = None
     max_steps: int | None = None
     batch: int | None = None  # environments per rollout call (main-table arms run in one batch of their own)
+    policy_batches: str | None = None  # "separate" or "shared" (configs.ExperimentCounts; default: the preset's)
     seed: int = 0
 
 
@@ -97,6 +98,8 @@ def resolved(cfg: ExperimentConfig) -> ExperimentConfig:
             raise ValueError(f"protocol: expected one of {R.PROTOCOLS}, got {p!r}")
     if not cfg.main_splits or set(cfg.main_splits) - set(SPLITS):
         raise ValueError(f"main_splits: expected some of {SPLITS}, got {cfg.main_splits}")
+    if cfg.policy_batches not in (None, "separate", "shared"):
+        raise ValueError(f"policy_batches: expected 'separate' or 'shared', got {cfg.policy_batches!r}")
     counts = dataclasses.asdict(preset.experiments)
     fill = {k: v for k, v in counts.items() if hasattr(cfg, k) and getattr(cfg, k) is None}
     if cfg.num_samples is None:
@@ -187,11 +190,19 @@ class Runner:
                 reset_ids=None) -> R.Record:
         """TapSampling arms of several policies: environment i runs policy cfg.policies[policy_idx[i]].
 
-        Each policy's environments run as one batch of that policy's own compiled rollout (a
-        rollout holding every policy would evaluate all of them in every environment); the records
-        come back in the order of `chains_idx`."""
+        cfg.policy_batches "separate": each policy's environments run as one batch of that policy's
+        own compiled rollout, and the records come back in the order of `chains_idx`. "shared": one
+        compiled rollout holds every policy and evaluates all of them in every environment (a
+        vmapped select runs both branches), each environment keeping its own: one compile."""
         chains_idx, policy_idx = np.asarray(chains_idx), np.asarray(policy_idx)
         reset_ids = chains_idx if reset_ids is None else np.asarray(reset_ids)
+        if self.cfg.policy_batches == "shared":
+            ms = tuple(self.models.policies[p] for p in self.cfg.policies)
+            dec = R.tap_decider(self.sampler(), tuple(m.config for m in ms))
+            kn = {**knobs._asdict(), "policy": policy_idx.astype(np.int32)}
+            return self.run(f"tap-{'+'.join(self.cfg.policies)}", dec, (ms, self.models.tap), chains_idx,
+                            np.full(len(chains_idx), seed), kn, env=env, protocol=protocol, batch=len(chains_idx),
+                            splits=splits, reset_ids=reset_ids)
         order, parts = [], []
         for i in np.unique(policy_idx):
             sel = np.flatnonzero(policy_idx == i)

@@ -1,5 +1,7 @@
 """The MJX tabletop suite. Few compiled functions (each costs tens of seconds on CPU), shared by tests."""
 
+import sys
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -68,6 +70,18 @@ def test_mjx_trajectories_agree_with_cpu_mujoco():
     for a in ix.block_qpos:
         np.testing.assert_allclose(traj[-1, a : a + 3], cpu[-2, a : a + 3], atol=1e-3)
     assert abs(traj[-1, ix.arm_qpos[0]] - qpos[ix.arm_qpos[0]]) > 0.1  # the arm really moved
+
+
+def test_physics_backend_names_are_checked_and_warp_names_its_extra(monkeypatch):
+    from tapjax.envs import physics
+
+    assert physics.resolve("warp") == "warp" and physics.resolve("mujoco") == "mujoco"
+    with pytest.raises(ValueError, match="physics: expected one of"):
+        physics.resolve("bullet")
+    monkeypatch.setitem(sys.modules, "warp", None)  # as on a machine without warp-lang
+    env = envs.make("tabletop")
+    with pytest.raises(ImportError, match=r"tapjax\[warp\]"):
+        physics.make_stepper(env.mj_model, env.mjx_model, 2, "warp")
 
 
 def test_each_task_predicate_on_hand_made_states(env):

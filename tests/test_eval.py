@@ -52,6 +52,19 @@ def test_paired_gain_hand_case():
         stats.paired_gain(np.zeros(3), np.zeros(4))
 
 
+def test_merge_records_restores_the_environment_order():
+    """Two sub-batches: environments (2, 0) ran first, (1,) second. Per-environment leaves have B on
+    axis 0, aux (decisions D = 2) on axis 1; the merged record lists environments 0, 1, 2."""
+    def rec(envs_):
+        e = np.asarray(envs_, float)
+        return tapjax.rollout.Record(completed=e, steps_at=np.stack([e] * 5, 1), success=e > 1, nonfinite=0 * e,
+                                     aux={"score": np.stack([e, 10 + e])}, trace=None)
+    m = X.merge_records([rec([2, 0]), rec([1])], np.array([2, 0, 1]))
+    assert m.completed.tolist() == [0, 1, 2] and m.success.tolist() == [False, False, True]
+    assert m.steps_at[:, 4].tolist() == [0, 1, 2] and m.trace is None
+    assert m.aux["score"].tolist() == [[0, 1, 2], [10, 11, 12]]
+
+
 def _tiny_policy(kind="flow"):
     return policies.init_model(configs.get("tiny").policy[kind], 0)
 

@@ -3,7 +3,10 @@
     step = physics.make_stepper(mj_model, mjx_model, substeps, backend)   # "mjx", "mujoco" or "auto"
     d = step(d)    # d: mjx.Data with ctrl set; returns d after `substeps` physics steps, kinematics current
 
-"mjx" scans `mjx.step` (the vectorised path of GPUs and TPUs). "mujoco" runs the substeps in C
+"mjx" scans `mjx.step` (the vectorised path of GPUs and TPUs). "warp" scans MJX's Warp
+implementation (`mujoco-warp` + `warp-lang`, the optional extra `warp`; a CUDA GPU, or slowly a
+CPU) on a Warp copy of the state: time, qpos, qvel and ctrl go in, time, qpos and qvel come back,
+and the kinematics are recomputed in JAX as for "mujoco". "mujoco" runs the substeps in C
 MuJoCo's threaded `mujoco.rollout` through `jax.pure_callback` (under `vmap` the whole batch goes
 to C in one call), then recomputes the kinematics the suite reads (positions, frames, com, the
 Jacobian's dofs) in JAX. On this project's 2-core CPU the C path ran about 85x the MJX physics
@@ -24,7 +27,9 @@ import numpy as np
 from mujoco import mjx
 from mujoco import rollout as mj_rollout
 
-BACKENDS = ("auto", "mjx", "mujoco")
+BACKENDS = ("auto", "mjx", "mujoco", "warp")
+WARP_CONTACTS_PER_WORLD = 64  # Warp preallocates contacts and constraint rows: generous for the tabletop scene
+WARP_CONSTRAINTS_PER_WORLD = 256
 
 
 def resolve(backend: str) -> str:
@@ -78,6 +83,8 @@ def make_stepper(mj_model: mujoco.MjModel, mjx_model: mjx.Model, substeps: int, 
 
         return step_mjx
 
+    if backend == "warp":
+        return _warp_stepper(mj_model, mjx_model, substeps)
     host = _CRollout(mj_model, substeps)
 
     def step_c(d):
@@ -88,3 +95,24 @@ def make_stepper(mj_model: mujoco.MjModel, mjx_model: mjx.Model, substeps: int, 
         return mjx.com_pos(mjx_model, mjx.kinematics(mjx_model, d))
 
     return step_c
+
+
+def _warp_stepper(mj_model: mujoco.MjModel, mjx_model: mjx.Model, substeps: int) -> Callable:
+    try:
+        import warp  # noqa: F401
+        import mujoco_warp  # noqa: F401
+    except ImportError as e:
+        raise ImportError("physics 'warp': needs mujoco-warp and warp-lang (pip install 'tapjax[warp]', "
+                          "matching the installed mujoco)") from e
+    mw = mjx.put_model(mj_model, impl="warp")
+
+    def step_warp(d):
+        # One world per (vmapped) call; under vmap MJX's Warp calls run the whole batch as Warp worlds.
+        w = mjx.make_data(mj_model, impl="warp", naconmax=WARP_CONTACTS_PER_WORLD,
+                          njmax=WARP_CONSTRAINTS_PER_WORLD)
+        w = w.replace(time=d.time, qpos=d.qpos, qvel=d.qvel, ctrl=d.ctrl)
+        w = jax.lax.scan(lambda x, _: (mjx.step(mw, x), None), w, None, length=substeps)[0]
+        d = d.replace(time=w.time, qpos=w.qpos, qvel=w.qvel)
+        return mjx.com_pos(mjx_model, mjx.kinematics(mjx_model, d))
+
+    return step_warp
