@@ -48,12 +48,10 @@ def drawer(opening: bool) -> TaskSpec:
         effect=_set("drawer_open", opening),
         instructions=((("open the drawer", "pull the drawer open", "pull out the drawer", "open the drawer up",
                         "pull the drawer towards you", "grab the handle and open the drawer", "draw the drawer out",
-                        "pull on the drawer handle", "slide the drawer open", "move the drawer open",
-                        "slide open the drawer", "pull the drawer all the way open"), ("slide the drawer out",)) if opening else
+                        "pull on the drawer handle"), ("slide the drawer out",)) if opening else
                       (("close the drawer", "push the drawer shut", "push the drawer closed", "shut the drawer tight",
                         "push the drawer back", "close the drawer up", "grab the handle and close the drawer",
-                        "push on the drawer handle", "slide the drawer closed", "move the drawer shut",
-                        "slide the drawer shut", "push the drawer in"), ("slide the drawer in",))),
+                        "push on the drawer handle"), ("slide the drawer in",))),
         setup=lambda q, led: (q.at[ix.drawer].set(0.0 if opening else scene.DRAWER_OPEN), led),
     )
 
@@ -70,8 +68,7 @@ def slider(left: bool) -> TaskSpec:
         instructions=((f"move the slider to the {side}", f"slide the door {side}", f"push the slider to the {side}",
                        f"slide the sliding door to the {side}", f"move the door to the {side} side",
                        f"{'open' if left else 'close'} the sliding door to the {side}", f"shift the slider {side}",
-                       f"pull the slider to the {side}", f"move the sliding door to the {side}",
-                       f"slide the slider {side}", f"push the door over to the {side}", f"move the slider over to the {side}"),
+                       f"pull the slider to the {side}"),
                       (f"push the sliding door {side}wards",)),
         setup=lambda q, led: (q.at[ix.slider].set(0.0 if left else scene.SLIDER_LEFT), led),
     )
