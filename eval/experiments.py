@@ -98,13 +98,13 @@ def resolved(cfg: ExperimentConfig) -> ExperimentConfig:
             raise ValueError(f"protocol: expected one of {R.PROTOCOLS}, got {p!r}")
     if not cfg.main_splits or set(cfg.main_splits) - set(SPLITS):
         raise ValueError(f"main_splits: expected some of {SPLITS}, got {cfg.main_splits}")
-    if cfg.policy_batches not in (None, "separate", "shared"):
-        raise ValueError(f"policy_batches: expected 'separate' or 'shared', got {cfg.policy_batches!r}")
     counts = dataclasses.asdict(preset.experiments)
     fill = {k: v for k, v in counts.items() if hasattr(cfg, k) and getattr(cfg, k) is None}
     if cfg.num_samples is None:
         fill["num_samples"] = preset.sampler.num_samples
     cfg = dataclasses.replace(cfg, **fill)
+    if cfg.policy_batches not in ("separate", "shared"):
+        raise ValueError(f"policy_batches: expected 'separate' or 'shared', got {cfg.policy_batches!r}")
     if cfg.models is None:
         cfg = dataclasses.replace(cfg, models=pathlib.Path("runs") / cfg.preset)
     if cfg.data is None:

@@ -1,7 +1,5 @@
 """The MJX tabletop suite. Few compiled functions (each costs tens of seconds on CPU), shared by tests."""
 
-import sys
-
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -78,7 +76,9 @@ def test_physics_backend_names_are_checked_and_warp_names_its_extra(monkeypatch)
     assert physics.resolve("warp") == "warp" and physics.resolve("mujoco") == "mujoco"
     with pytest.raises(ValueError, match="physics: expected one of"):
         physics.resolve("bullet")
-    monkeypatch.setitem(sys.modules, "warp", None)  # as on a machine without warp-lang
+    from mujoco.mjx import warp as mjxw
+
+    monkeypatch.setattr(mjxw, "WARP_INSTALLED", False)  # as on a machine without warp-lang
     env = envs.make("tabletop")
     with pytest.raises(ImportError, match=r"tapjax\[warp\]"):
         physics.make_stepper(env.mj_model, env.mjx_model, 2, "warp")

@@ -65,6 +65,35 @@ def test_merge_records_restores_the_environment_order():
     assert m.aux["score"].tolist() == [[0, 1, 2], [10, 11, 12]]
 
 
+def test_separate_policy_batches_keep_each_environments_inputs():
+    """tap_all with interleaved policies: each policy's call gets exactly its environments' chains,
+    knobs, splits and reset ids, and the merged record is back in the caller's order. (`tap` is
+    replaced by a stub that echoes its inputs: the rollouts themselves are tested elsewhere.)"""
+    rn = X.Runner.__new__(X.Runner)
+    rn.cfg = dataclasses.replace(X.resolved(X.ExperimentConfig("tiny", policy_batches="separate")),
+                                 policies=("flow", "token"))
+    calls = []
+
+    def tap(p, chains_idx, knobs, seed, protocol=None, batch=None, splits=None, reset_ids=None, env="chain"):
+        calls.append((p, batch, env))
+        c = np.asarray(chains_idx, float)
+        return tapjax.rollout.Record(completed=c, steps_at=np.stack([np.asarray(reset_ids, float)] * 5, 1),
+                                     success=np.asarray(knobs.threshold) > 0, nonfinite=np.asarray(splits),
+                                     aux={"p": np.stack([np.full(len(c), float(p == "token"))] * 2)})
+
+    rn.tap = tap
+    chains = np.array([10, 11, 12, 13, 14])
+    which = np.array([1, 0, 1, 1, 0])
+    kn = tapjax.rollout.knobs_for(5, 0.08, 4)._replace(threshold=np.array([0.1, -1.0, 0.2, -1.0, 0.3]))
+    rec = rn.tap_all(chains, kn, which, 0, splits=np.array([0, 1, 1, 0, 1]), env="task", reset_ids=chains + 100)
+    assert calls == [("flow", 2, "task"), ("token", 3, "task")]
+    assert rec.completed.tolist() == chains.tolist() and rec.steps_at[:, 0].tolist() == (chains + 100).tolist()
+    assert rec.success.tolist() == [True, False, True, False, True] and rec.nonfinite.tolist() == [0, 1, 1, 0, 1]
+    assert rec.aux["p"][1].tolist() == which.tolist()
+    with pytest.raises(ValueError, match="policy_batches"):
+        X.resolved(X.ExperimentConfig("tiny", policy_batches="both"))
+
+
 def _tiny_policy(kind="flow"):
     return policies.init_model(configs.get("tiny").policy[kind], 0)
 

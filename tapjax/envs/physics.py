@@ -4,8 +4,8 @@
     d = step(d)    # d: mjx.Data with ctrl set; returns d after `substeps` physics steps, kinematics current
 
 "mjx" scans `mjx.step` (the vectorised path of GPUs and TPUs). "warp" scans MJX's Warp
-implementation (`mujoco-warp` + `warp-lang`, the optional extra `warp`; a CUDA GPU, or slowly a
-CPU) on a Warp copy of the state: time, qpos, qvel and ctrl go in, time, qpos and qvel come back,
+implementation (MJX's bundled MuJoCo Warp on `warp-lang`, the optional extra `warp`; a CUDA GPU,
+or slowly a CPU) on a Warp copy of the state: time, qpos, qvel and ctrl go in, time, qpos and qvel come back,
 and the kinematics are recomputed in JAX as for "mujoco". "mujoco" runs the substeps in C
 MuJoCo's threaded `mujoco.rollout` through `jax.pure_callback` (under `vmap` the whole batch goes
 to C in one call), then recomputes the kinematics the suite reads (positions, frames, com, the
@@ -98,21 +98,38 @@ def make_stepper(mj_model: mujoco.MjModel, mjx_model: mjx.Model, substeps: int, 
 
 
 def _warp_stepper(mj_model: mujoco.MjModel, mjx_model: mjx.Model, substeps: int) -> Callable:
-    try:
-        import warp  # noqa: F401
-        import mujoco_warp  # noqa: F401
-    except ImportError as e:
-        raise ImportError("physics 'warp': needs mujoco-warp and warp-lang (pip install 'tapjax[warp]', "
-                          "matching the installed mujoco)") from e
+    from mujoco.mjx import warp as mjxw  # MJX's bundled MuJoCo Warp; needs warp-lang
+
+    if not mjxw.WARP_INSTALLED:
+        raise ImportError("physics 'warp': needs warp-lang (pip install 'tapjax[warp]', i.e. mujoco-mjx[warp])")
     mw = mjx.put_model(mj_model, impl="warp")
 
+    def run(n, time, qpos, qvel, ctrl):
+        """n worlds (leading axis) -> their (time, qpos, qvel) `substeps` steps later."""
+        def world(t, q, v, c):
+            # naconmax bounds the contacts of all worlds together (MJX's Warp data shares one pool).
+            w = mjx.make_data(mj_model, impl="warp", naconmax=WARP_CONTACTS_PER_WORLD * n,
+                              njmax=WARP_CONSTRAINTS_PER_WORLD)
+            return w.replace(time=t, qpos=q, qvel=v, ctrl=c)
+
+        w = jax.vmap(world)(time, qpos, qvel, ctrl)
+        step = jax.vmap(mjx.step, in_axes=(None, 0))
+        w = jax.lax.scan(lambda x, _: (step(mw, x), None), w, None, length=substeps)[0]
+        return w.time, w.qpos, w.qvel
+
+    @jax.custom_batching.custom_vmap
+    def advance(time, qpos, qvel, ctrl):  # one world
+        return jax.tree.map(lambda x: x[0], run(1, time[None], qpos[None], qvel[None], ctrl[None]))
+
+    @advance.def_vmap
+    def _(axis_size, in_batched, time, qpos, qvel, ctrl):  # the batch size fixes the contact pool
+        args = [x if b else jnp.broadcast_to(x, (axis_size,) + x.shape)
+                for x, b in zip((time, qpos, qvel, ctrl), in_batched)]
+        return run(axis_size, *args), (True, True, True)
+
     def step_warp(d):
-        # One world per (vmapped) call; under vmap MJX's Warp calls run the whole batch as Warp worlds.
-        w = mjx.make_data(mj_model, impl="warp", naconmax=WARP_CONTACTS_PER_WORLD,
-                          njmax=WARP_CONSTRAINTS_PER_WORLD)
-        w = w.replace(time=d.time, qpos=d.qpos, qvel=d.qvel, ctrl=d.ctrl)
-        w = jax.lax.scan(lambda x, _: (mjx.step(mw, x), None), w, None, length=substeps)[0]
-        d = d.replace(time=w.time, qpos=w.qpos, qvel=w.qvel)
+        t, qpos, qvel = advance(d.time, d.qpos, d.qvel, d.ctrl)
+        d = d.replace(time=t, qpos=qpos, qvel=qvel)
         return mjx.com_pos(mjx_model, mjx.kinematics(mjx_model, d))
 
     return step_warp
