@@ -57,8 +57,9 @@ def _load(cfg: DemoConfig) -> tuple[pretrained.Pretrained, float]:
     if cfg.from_scratch:
         from train import all as train_all
 
+        other = "policy-token" if cfg.policy == "flow" else "policy-flow"  # trains only what the job runs
         train_all.run(train_all.AllConfig(preset="tiny", root=cfg.scratch_root, closed_loop=False, overwrite=True,
-                                          episodes_per_task=cfg.scratch_episodes_per_task))
+                                          episodes_per_task=cfg.scratch_episodes_per_task, skip=(other,)))
         models = X.load_models(cfg.scratch_root, (cfg.policy,), envs.make("tabletop"))
     elif cfg.models in pretrained.SETS:
         models = pretrained.load(cfg.models)

@@ -33,14 +33,16 @@ def test_the_main_job_on_the_shipped_models_says_how_to_get_opengl(tmp_path, cap
     assert r["threshold"] == pytest.approx(card.get("flow", 0.08))  # the threshold the shipped set names
 
 
+@pytest.mark.timeout(1200)  # a collection, three trainers and two rollouts compiled on two CPU cores
 def test_the_main_job_from_scratch_trains_the_tiny_models(tmp_path):
     out = tmp_path / "demo"
     r = demo.run(demo.DemoConfig(from_scratch=True, scratch_root=tmp_path / "tiny", scratch_episodes_per_task=1,
                                  chains=2, max_steps=4, out=out, video=False, num_samples=4))
     _check(out, r, 2)
     assert "trained from scratch" in r["models"]
-    for stage in ("policy-flow", "policy-token", "vae", "verifier"):
+    for stage in ("policy-flow", "vae", "verifier"):  # what the flow job runs; the token policy is not trained
         assert (tmp_path / "tiny" / stage / "checkpoints").is_dir()
+    assert not (tmp_path / "tiny" / "policy-token").exists()
     with pytest.raises(ValueError, match="policy: expected 'flow' or 'token'"):
         demo.run(demo.DemoConfig(policy="diffusion", out=out))
     with pytest.raises(ValueError, match="chains: expected >= 1"):
