@@ -200,9 +200,11 @@ class Runner:
             ms = tuple(self.models.policies[p] for p in self.cfg.policies)
             dec = R.tap_decider(self.sampler(), tuple(m.config for m in ms))
             kn = {**knobs._asdict(), "policy": policy_idx.astype(np.int32)}
+            # Batches of cfg.batch environments, whatever the number of arms: every call of this
+            # rollout has one shape, so the tuning, the table and later experiments share one compile.
             return self.run(f"tap-{'+'.join(self.cfg.policies)}", dec, (ms, self.models.tap), chains_idx,
-                            np.full(len(chains_idx), seed), kn, env=env, protocol=protocol, batch=len(chains_idx),
-                            splits=splits, reset_ids=reset_ids)
+                            np.full(len(chains_idx), seed), kn, env=env, protocol=protocol, splits=splits,
+                            reset_ids=reset_ids)
         order, parts = [], []
         for i in np.unique(policy_idx):
             sel = np.flatnonzero(policy_idx == i)

@@ -74,6 +74,14 @@ class _CRollout:
                 last[:, 1 + nq :].reshape(qvel.shape).astype(qvel.dtype))
 
 
+def kinematics(mjx_model: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """The derived quantities the suite reads, from d's qpos: body / geom / site frames, com and the
+    Jacobian's dofs. What a reset and the "mujoco" / "warp" steppers compute, not a full
+    `mjx.forward` (which also builds contacts and solves constraints, and on a CPU took about
+    half of a closed-loop rollout's compile time: `mjx.step` recomputes all of that anyway)."""
+    return mjx.com_pos(mjx_model, mjx.kinematics(mjx_model, d))
+
+
 def make_stepper(mj_model: mujoco.MjModel, mjx_model: mjx.Model, substeps: int, backend: str) -> Callable:
     """`step(d: mjx.Data) -> mjx.Data` after `substeps` physics steps with `d.ctrl` held (pure, vmappable)."""
     backend = resolve(backend)
@@ -91,8 +99,7 @@ def make_stepper(mj_model: mujoco.MjModel, mjx_model: mjx.Model, substeps: int, 
         shapes = (jax.ShapeDtypeStruct(d.time.shape, d.time.dtype), jax.ShapeDtypeStruct(d.qpos.shape, d.qpos.dtype),
                   jax.ShapeDtypeStruct(d.qvel.shape, d.qvel.dtype))
         t, qpos, qvel = jax.pure_callback(host, shapes, d.time, d.qpos, d.qvel, d.ctrl, vmap_method="broadcast_all")
-        d = d.replace(time=t, qpos=qpos, qvel=qvel)
-        return mjx.com_pos(mjx_model, mjx.kinematics(mjx_model, d))
+        return kinematics(mjx_model, d.replace(time=t, qpos=qpos, qvel=qvel))
 
     return step_c
 
@@ -129,7 +136,6 @@ def _warp_stepper(mj_model: mujoco.MjModel, mjx_model: mjx.Model, substeps: int)
 
     def step_warp(d):
         t, qpos, qvel = advance(d.time, d.qpos, d.qvel, d.ctrl)
-        d = d.replace(time=t, qpos=qpos, qvel=qvel)
-        return mjx.com_pos(mjx_model, mjx.kinematics(mjx_model, d))
+        return kinematics(mjx_model, d.replace(time=t, qpos=qpos, qvel=qvel))
 
     return step_warp

@@ -134,7 +134,7 @@ class Tabletop:
         d = mjx.make_data(m)
         ctrl = jnp.concatenate([qpos[ix.arm_qpos], jnp.full((2,), scene.FINGER_OPEN)])
         d = d.replace(qpos=qpos, ctrl=ctrl)
-        d = mjx.forward(m, d)
+        d = physics.kinematics(m, d)  # what the observation, the controller and the predicates read
         light = scene.light_state(d.qpos[ix.switch], jnp.float32(0.0))
         pos, rot = control.grip_pose(m, d)
         info = dict(led=led, light=light, button_down=jnp.bool_(False), nan_action=jnp.bool_(False),
