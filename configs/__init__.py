@@ -49,7 +49,8 @@ class ExperimentCounts:
     max_steps: int | None  # control steps per subtask (None: the suite's)
     # Arms of several policies: "separate" runs each policy's environments in its own compiled
     # rollout (no wasted policy passes: large batches); "shared" puts every policy in one rollout
-    # that evaluates all of them in every environment (one compile: small CPU runs).
+    # that evaluates all of them in every environment, and compiles every sampling strategy into
+    # each single-policy rollout (fewest compiles: small CPU runs, where compiles dominate).
     policy_batches: str = "separate"
 
 

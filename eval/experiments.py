@@ -35,7 +35,7 @@ import configs
 from eval import stats
 from tapjax import checkpoint, envs, metrics, policies as pol_lib, pretrained, progress, timing
 from tapjax import rollout as R
-from tapjax.config import SamplerConfig
+from tapjax.config import STRATEGIES, SamplerConfig
 from tapjax.data.chunks import episode_arrays, split_episodes
 from tapjax.inference import TapModels, make_sample_and_select
 from tapjax.sampling import sample_policy
@@ -178,6 +178,12 @@ class Runner:
         """TapSampling arms of policy p (base = one active candidate, threshold NEVER)."""
         m = self.models.policies[p]
         sc = self.sampler(num_samples, strategy)
+        if self.cfg.policy_batches == "shared" and sc.strategies != STRATEGIES:
+            # Fewest compiles (small CPU runs): every strategy is compiled in, and the knob that
+            # picks one is re-indexed into STRATEGIES, so the arms of every experiment share a rollout.
+            to_all = np.asarray([STRATEGIES.index(x) for x in sc.strategies], np.int32)
+            knobs = knobs._replace(sampler=to_all[np.asarray(knobs.sampler)])
+            sc = dataclasses.replace(sc, strategy=STRATEGIES)
         st = "+".join(sc.strategies)
         name = f"tap-{p}-{st}-k{sc.num_candidates}"
         tapm = self.models.tap if vae is None else TapModels(self.models.tap.verifier, vae)
