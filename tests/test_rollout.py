@@ -50,8 +50,14 @@ def short_env():
     return envs.make("tabletop-chain", max_steps=4)
 
 
+@pytest.fixture(scope="module")
+def short_reset_step(short_env):
+    """One jitted reset and step for the module (each is a compile of tens of seconds on a CPU)."""
+    return jax.jit(short_env.reset), jax.jit(short_env.step)
+
+
 @pytest.mark.parametrize("protocol", ["chunk", "hi3"])
-def test_rollout_matches_a_plain_python_loop(short_env, protocol):
+def test_rollout_matches_a_plain_python_loop(short_env, short_reset_step, protocol):
     """4 environments, fixed chunks per decision: the jitted rollout == env.step in a Python loop
     that executes the protocol's schedule."""
     env = short_env
@@ -65,7 +71,7 @@ def test_rollout_matches_a_plain_python_loop(short_env, protocol):
     run = R.make_rollout(env, decide, rc)
     keys = jax.random.split(jax.random.key(0), b)
     last, rec = run(None, keys, jnp.arange(b), jax.random.key(1), {"actions": acts})
-    reset, step = jax.jit(env.reset), jax.jit(env.step)
+    reset, step = short_reset_step
     for i in range(b):
         s = reset(keys[i], i)
         steps = 0
