@@ -14,7 +14,11 @@ bool, "batch": the batch it was served in, "server_ms": float}.
 
 Batching: requests that arrive within `batch_window_ms` of each other are stacked and answered by
 one compiled `sample_and_select` call, padded to the next of `batch_sizes` (all compiled at start,
-so nothing recompiles while serving); `batch_window_ms = 0` serves each request alone.
+so nothing recompiles while serving); `batch_window_ms = 0` serves each request alone. A batch is
+split over the server's devices (`devices`, default every local one; on a CPU host `--cpu-devices`
+makes one XLA device per core, since XLA keeps one device's work mostly on one thread): a batch of
+b runs on the largest number of devices that divides b, each holding a copy of the models. A
+request served alone runs on one device, which is what batching buys on a CPU.
 
 Failures: every malformed request (not a map, a missing or extra-typed field, a wrong shape or
 dtype, an empty or non-finite array, a dict where an array belongs) is answered with a text frame
@@ -27,16 +31,19 @@ away mid-request costs only its own reply. SIGTERM / SIGINT stop the server clea
 from __future__ import annotations
 
 import dataclasses
+import os
 import pathlib
 import queue
 import signal
 import threading
 import time
 from concurrent.futures import Future
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from tapjax import checkpoint, config as config_lib, language, pretrained, wire
 from tapjax.config import SamplerConfig
@@ -98,7 +105,8 @@ def _array(name: str, value, shape: tuple, dtype=np.float32) -> np.ndarray:
 class TapServer:
     def __init__(self, models: TapModels, sampler: SamplerConfig, *, max_bytes: int = MAX_BYTES, seed: int = 0,
                  keys: RequestKeys = RequestKeys(), batch_window_ms: float = 1.0,
-                 batch_sizes: tuple[int, ...] = (1, 2, 4, 8, 16, 32), warmup: bool = True):
+                 batch_sizes: tuple[int, ...] = (1, 2, 4, 8, 16, 32), warmup: bool = True,
+                 devices: Sequence[jax.Device] | None = None):
         if not isinstance(models, TapModels) or not isinstance(getattr(models.verifier, "config", None),
                                                                  config_lib.VerifierConfig):
             raise ValueError("models: expected TapModels(verifier=<a verifier Model>, vae=<an Action-VAE Model>); "
@@ -108,7 +116,11 @@ class TapServer:
         if batch_window_ms < 0 or not batch_sizes or sorted(batch_sizes) != list(batch_sizes) or batch_sizes[0] != 1:
             raise ValueError(f"batching: expected batch_window_ms >= 0 and increasing batch_sizes from 1, got "
                              f"{batch_window_ms}, {batch_sizes}")
+        self.devices = list(jax.local_devices() if devices is None else devices)
+        if not self.devices or not all(isinstance(d, jax.Device) for d in self.devices):
+            raise ValueError(f"devices: expected a non-empty list of jax devices, got {devices!r}")
         self.models, self.sampler, self.max_bytes, self.keys = models, sampler, max_bytes, keys
+        self._placed: dict = {}  # devices used -> (models replicated there, batch sharding)
         self.window_s, self.batch_sizes = batch_window_ms / 1e3, tuple(batch_sizes)
         self._key = jax.random.key(seed)
         self._count = 0
@@ -119,7 +131,7 @@ class TapServer:
                          "num_policy": sampler.num_policy, "num_samples": sampler.num_samples,
                          "encoder": self.encoder, "instruction_dim": c.instruction_dim, "max_bytes": max_bytes,
                          "keys": dataclasses.asdict(keys), "batch_window_ms": batch_window_ms,
-                         "batch_sizes": list(self.batch_sizes)}
+                         "batch_sizes": list(self.batch_sizes), "devices": len(self.devices)}
         self._fn = make_sample_and_select(sampler)
         self._queue: queue.Queue = queue.Queue()
         self._stop = threading.Event()
@@ -175,11 +187,24 @@ class TapServer:
         chunks = np.stack([x[2] for x in items] + [items[0][2]] * (size - len(items)))
         return obs, emb, chunks
 
+    def placement(self, size: int) -> tuple[int, NamedSharding, NamedSharding]:
+        """(devices, batch sharding, replicated sharding) of a batch of `size`: the largest device
+        count that divides it."""
+        n = max(k for k in range(1, len(self.devices) + 1) if size % k == 0)
+        if n not in self._placed:
+            mesh = Mesh(np.asarray(self.devices[:n]), ("batch",))
+            rep = NamedSharding(mesh, PartitionSpec())
+            self._placed[n] = (jax.device_put(self.models, rep), NamedSharding(mesh, PartitionSpec("batch")), rep)
+        return n, *self._placed[n][1:]
+
     def _run(self, obs, emb, chunks):
         self._count += 1
-        out = self._fn(self.models, jnp.asarray(obs), jnp.asarray(emb), jax.random.fold_in(self._key, self._count),
-                       jnp.asarray(chunks), None, jax.tree.map(jnp.asarray, default_knobs(self.sampler, len(obs))))
-        return jax.tree.map(np.asarray, out)
+        n, split, rep = self.placement(len(obs))
+        models = self._placed[n][0]
+        knobs = default_knobs(self.sampler, len(obs))
+        obs, emb, chunks, knobs = jax.device_put((obs, emb, chunks, knobs), split)
+        key = jax.device_put(jax.random.fold_in(self._key, self._count), rep)
+        return jax.tree.map(np.asarray, self._fn(models, obs, emb, key, chunks, None, knobs))
 
     def _serve_batch(self, batch: list) -> None:
         size = next(b for b in self.batch_sizes if b >= len(batch))
@@ -290,9 +315,15 @@ class ServeConfig:
     batch_window_ms: float = 1.0
     batch_sizes: tuple[int, ...] = (1, 2, 4, 8, 16, 32)
     max_bytes: int = MAX_BYTES
+    # XLA devices on a CPU host (0: one per core). A batch is split over the devices; it changes
+    # nothing on a GPU host, whose devices are its GPUs.
+    cpu_devices: int = 0
 
 
 def main(cfg: ServeConfig) -> None:
+    if cfg.cpu_devices < 0:
+        raise ValueError(f"--cpu-devices: expected >= 0 (0: one per core), got {cfg.cpu_devices}")
+    jax.config.update("jax_num_cpu_devices", cfg.cpu_devices or os.cpu_count() or 1)  # before JAX starts
     models = pretrained.load(cfg.models).tap if cfg.models else load(cfg.vae, cfg.verifier)
     server = TapServer(models, cfg.sampler, max_bytes=cfg.max_bytes, keys=cfg.keys,
                        batch_window_ms=cfg.batch_window_ms, batch_sizes=cfg.batch_sizes)

@@ -238,3 +238,47 @@ def test_the_worked_example_wraps_a_framework_policy():
     spec.loader.exec_module(mod)
     out = mod.main(mod.Args(num_policy=3, num_samples=5))
     assert out.candidates.shape == (1, 8, 10, 7) and out.action.shape == (1, 10, 7)
+
+
+def test_a_batch_split_over_two_devices_answers_as_one_device_does():
+    """With two CPU devices a batch of 4 runs as 2 + 2 on both (each holding the models) and a
+    single request on one; the replies equal those of a one-device server with the same seed."""
+    import os
+    import subprocess
+    import sys
+
+    root = __import__("pathlib").Path(__file__).resolve().parents[1]
+    code = """
+import jax
+jax.config.update("jax_num_cpu_devices", 2)
+import numpy as np
+import configs, tapjax
+from tapjax import serve
+t = configs.get("tiny")
+models = tapjax.TapModels(tapjax.verifier.init_model(t.verifier, 0), tapjax.vae.init_model(t.vae, 0))
+c = models.verifier.config
+rng = np.random.default_rng(0)
+obs = rng.normal(size=(4, c.obs_dim)).astype(np.float32)
+emb = rng.normal(size=(4, c.instruction_dim)).astype(np.float32)
+chunks = np.tanh(rng.normal(size=(4, t.sampler.num_policy, c.horizon, c.action_dim))).astype(np.float32)
+one = serve.TapServer(models, t.sampler, batch_sizes=(1, 4), warmup=False, devices=jax.devices()[:1])
+two = serve.TapServer(models, t.sampler, batch_sizes=(1, 4), warmup=False)
+assert two.metadata["devices"] == 2 and [two.placement(b)[0] for b in (1, 2, 3, 4)] == [1, 2, 1, 2]
+a, b = one._run(obs, emb, chunks), two._run(obs, emb, chunks)
+assert len(jax.tree.leaves(two._placed[2][0])[0].devices()) == 2  # a copy of the models on each
+for x, y in zip(a, b):  # float32 sums in another order (2 rows per device, not 4): a few ulps apart
+    np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)
+np.testing.assert_array_equal(a.kept, b.kept)
+s1, s2 = one._run(obs[:1], emb[:1], chunks[:1]), two._run(obs[:1], emb[:1], chunks[:1])
+np.testing.assert_allclose(s1.scores, s2.scores, rtol=1e-4, atol=1e-5)
+try:
+    serve.TapServer(models, t.sampler, warmup=False, devices=[])
+except ValueError as e:
+    assert "devices" in str(e)
+else:
+    raise AssertionError("an empty device list was accepted")
+print("SAME")
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, timeout=600,
+                       env=dict(os.environ, PYTHONPATH=str(root), JAX_PLATFORMS="cpu"))
+    assert r.returncode == 0 and "SAME" in r.stdout, r.stderr[-3000:]
