@@ -31,7 +31,6 @@ away mid-request costs only its own reply. SIGTERM / SIGINT stop the server clea
 from __future__ import annotations
 
 import dataclasses
-import os
 import pathlib
 import queue
 import signal
@@ -321,9 +320,9 @@ class ServeConfig:
 
 
 def main(cfg: ServeConfig) -> None:
-    if cfg.cpu_devices < 0:
-        raise ValueError(f"--cpu-devices: expected >= 0 (0: one per core), got {cfg.cpu_devices}")
-    jax.config.update("jax_num_cpu_devices", cfg.cpu_devices or os.cpu_count() or 1)  # before JAX starts
+    from tapjax.rollout import use_cpu_cores
+
+    use_cpu_cores(cfg.cpu_devices)  # before JAX starts
     models = pretrained.load(cfg.models).tap if cfg.models else load(cfg.vae, cfg.verifier)
     server = TapServer(models, cfg.sampler, max_bytes=cfg.max_bytes, keys=cfg.keys,
                        batch_window_ms=cfg.batch_window_ms, batch_sizes=cfg.batch_sizes)
