@@ -178,12 +178,12 @@ class Runner:
         """TapSampling arms of policy p (base = one active candidate, threshold NEVER)."""
         m = self.models.policies[p]
         sc = self.sampler(num_samples, strategy)
-        if self.cfg.policy_batches == "shared" and sc.strategies != STRATEGIES:
-            # Fewest compiles (small CPU runs): every strategy is compiled in, and the knob that
-            # picks one is re-indexed into STRATEGIES, so the arms of every experiment share a rollout.
-            to_all = np.asarray([STRATEGIES.index(x) for x in sc.strategies], np.int32)
-            knobs = knobs._replace(sampler=to_all[np.asarray(knobs.sampler)])
-            sc = dataclasses.replace(sc, strategy=STRATEGIES)
+        if self.cfg.policy_batches == "shared" and sc.num_candidates == self.sampler().num_candidates:
+            # Fewest compiles (small CPU runs): the arms of every experiment with the main K run in
+            # the one rollout per environment and protocol that holds every policy and strategy.
+            return self.shared(chains_idx, knobs, np.full(len(chains_idx), self.cfg.policies.index(p)), seed,
+                               strategies=sc.strategies, vae=vae, protocol=protocol, splits=splits,
+                               reset_ids=reset_ids, env=env)
         st = "+".join(sc.strategies)
         name = f"tap-{p}-{st}-k{sc.num_candidates}"
         tapm = self.models.tap if vae is None else TapModels(self.models.tap.verifier, vae)
@@ -191,6 +191,28 @@ class Runner:
         return self.run(name, R.tap_decider(sc, m.config), (m, tapm), chains_idx, np.full(len(chains_idx), seed),
                         knobs, env=env, protocol=protocol, label=label, batch=batch, splits=splits,
                         reset_ids=np.asarray(chains_idx) if reset_ids is None else reset_ids)
+
+    def shared(self, chains_idx, knobs, policy_idx, seed: int, strategies=None, vae=None, protocol=None, splits=None,
+               env="chain", reset_ids=None) -> R.Record:
+        """cfg.policy_batches "shared": environment i runs policy cfg.policies[policy_idx[i]] with
+        strategy strategies[knobs.sampler[i]] (default: self.sampler()'s) in the one compiled
+        rollout that holds every policy and every strategy (a vmapped select runs all branches,
+        each environment keeps its own), in batches of cfg.batch: one compile per env and protocol."""
+        chains_idx = np.asarray(chains_idx)
+        if splits is None:  # the environment's default split, spelled out: one input structure, one compile
+            splits = np.full(len(chains_idx), (self.chain_env if env == "chain" else self.task_env).default_split)
+        strategies = self.sampler().strategies if strategies is None else strategies
+        ms = tuple(self.models.policies[q] for q in self.cfg.policies)
+        to_all = np.asarray([STRATEGIES.index(x) for x in strategies], np.int32)
+        kn = {**knobs._replace(sampler=to_all[np.asarray(knobs.sampler)])._asdict(),
+              "policy": np.asarray(policy_idx).astype(np.int32)}
+        dec = R.tap_decider(dataclasses.replace(self.sampler(), strategy=STRATEGIES), tuple(m.config for m in ms))
+        tapm = self.models.tap if vae is None else TapModels(self.models.tap.verifier, vae)
+        name = f"tap-{'+'.join(self.cfg.policies)}"
+        label = None if vae is None else f"{name}-{protocol or self.cfg.protocol}-z{vae.config.latent_dim}"
+        return self.run(name, dec, (ms, tapm), chains_idx, np.full(len(chains_idx), seed), kn, env=env,
+                        protocol=protocol, label=label, splits=splits,
+                        reset_ids=chains_idx if reset_ids is None else np.asarray(reset_ids))
 
     def tap_all(self, chains_idx, knobs, policy_idx, seed: int, protocol=None, splits=None, env="chain",
                 reset_ids=None) -> R.Record:
@@ -203,14 +225,8 @@ class Runner:
         chains_idx, policy_idx = np.asarray(chains_idx), np.asarray(policy_idx)
         reset_ids = chains_idx if reset_ids is None else np.asarray(reset_ids)
         if self.cfg.policy_batches == "shared":
-            ms = tuple(self.models.policies[p] for p in self.cfg.policies)
-            dec = R.tap_decider(self.sampler(), tuple(m.config for m in ms))
-            kn = {**knobs._asdict(), "policy": policy_idx.astype(np.int32)}
-            # Batches of cfg.batch environments, whatever the number of arms: every call of this
-            # rollout has one shape, so the tuning, the table and later experiments share one compile.
-            return self.run(f"tap-{'+'.join(self.cfg.policies)}", dec, (ms, self.models.tap), chains_idx,
-                            np.full(len(chains_idx), seed), kn, env=env, protocol=protocol, splits=splits,
-                            reset_ids=reset_ids)
+            return self.shared(chains_idx, knobs, policy_idx, seed, protocol=protocol, splits=splits, env=env,
+                               reset_ids=reset_ids)
         order, parts = [], []
         for i in np.unique(policy_idx):
             sel = np.flatnonzero(policy_idx == i)

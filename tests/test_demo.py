@@ -33,17 +33,36 @@ def test_the_main_job_on_the_shipped_models_says_how_to_get_opengl(tmp_path, cap
     assert r["threshold"] == pytest.approx(card.get("flow", 0.08))  # the threshold the shipped set names
 
 
-@pytest.mark.timeout(1200)  # a collection, three trainers and two rollouts compiled on two CPU cores
-def test_the_main_job_from_scratch_trains_the_tiny_models(tmp_path):
-    out = tmp_path / "demo"
-    r = demo.run(demo.DemoConfig(from_scratch=True, scratch_root=tmp_path / "tiny", scratch_episodes_per_task=1,
-                                 chains=2, max_steps=4, out=out, video=False, num_samples=4))
-    _check(out, r, 2)
-    assert "trained from scratch" in r["models"]
-    for stage in ("policy-flow", "vae", "verifier"):  # what the flow job runs; the token policy is not trained
-        assert (tmp_path / "tiny" / stage / "checkpoints").is_dir()
-    assert not (tmp_path / "tiny" / "policy-token").exists()
+def test_from_scratch_trains_the_tiny_preset_then_loads_what_it_trained(tmp_path, monkeypatch):
+    """--from-scratch runs train.all on the tiny preset (only the stages the job needs), then loads
+    the models from that root. The training itself, and the main job on what it trained, run for
+    real in tests/test_training.py::test_the_tiny_chain_trains_and_runs_the_main_job."""
+    import configs
+    from tapjax import checkpoint, policies, vae as vae_lib, verifier as verifier_lib
+    from train import all as train_all
+
+    calls = []
+    t = configs.get("tiny")
+
+    def fake_train(cfg):  # what train.all leaves behind, as exported files
+        calls.append(cfg)
+        cfg.root.mkdir(parents=True)
+        meta = lambda m: {"model_config": checkpoint.config_to_dict(m.config), "extra": {}}  # noqa: E731
+        for name, m in (("policy-flow", policies.init_model(t.policy["flow"], 0)),
+                        ("vae", vae_lib.init_model(t.vae, 1)), ("verifier", verifier_lib.init_model(t.verifier, 2))):
+            pretrained.export(cfg.root / f"{name}.npz", m, meta(m))
+        return {}
+
+    monkeypatch.setattr(train_all, "run", fake_train)
+    cfg = demo.DemoConfig(from_scratch=True, scratch_root=tmp_path / "tiny", scratch_episodes_per_task=1)
+    models, thr = demo._load(cfg)
+    (c,) = calls
+    assert (c.preset, c.root, c.episodes_per_task, c.closed_loop, c.overwrite) == ("tiny", tmp_path / "tiny", 1,
+                                                                                   False, True)
+    assert set(c.skip) == {"policy-token"}  # the flow job trains no token policy
+    assert set(models.policies) == {"flow"} and models.policies["flow"].config == t.policy["flow"]
+    assert thr == 0.08  # no tuned threshold recorded with these models: the paper's
     with pytest.raises(ValueError, match="policy: expected 'flow' or 'token'"):
-        demo.run(demo.DemoConfig(policy="diffusion", out=out))
+        demo.run(demo.DemoConfig(policy="diffusion", out=tmp_path))
     with pytest.raises(ValueError, match="chains: expected >= 1"):
-        demo.run(demo.DemoConfig(chains=0, out=out))
+        demo.run(demo.DemoConfig(chains=0, out=tmp_path))

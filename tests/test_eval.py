@@ -128,8 +128,9 @@ def tiny_models(tmp_path_factory):
     return root
 
 
-# The experiments in three groups of about equal cost (each compiles its own rollouts), so that the
-# test workers share them; together they are every experiment.
+# Every experiment runs once, in one process: one Runner, whose compiled rollouts the experiments
+# share (on a CPU the compiles are most of the time, and three groups in three processes compiled
+# several of the same rollouts). The checks come in three themes that together name every experiment.
 GROUPS = {"tables": ("main_table", "single_task", "mmd", "ood_verification"),
           "ablations": ("sampling_ablation", "step_count", "candidate_count"),
           "studies": ("latent_dim", "retry_bound", "diagnosis", "soak")}
@@ -183,21 +184,23 @@ def _check_studies(d):
     assert soak["chains"] == 4 and soak["nonfinite_steps"] == 0
 
 
-@pytest.mark.timeout(1800)  # a handful of rollout compilations on two CPU cores
-@pytest.mark.parametrize("group", list(GROUPS))
-def test_every_experiment_writes_well_formed_output(group, tiny_models, tmp_path):
+@pytest.mark.timeout(2400)  # a handful of rollout compilations on two CPU cores
+def test_every_experiment_writes_well_formed_output(tiny_models, tmp_path):
+    names = tuple(n for g in GROUPS.values() for n in g)
     cfg = X.ExperimentConfig("tiny", models=tiny_models, out=tmp_path, max_steps=3, chains=4, ablation_chains=2,
                              tune_chains=2, soak_chains=4, batch=4, mmd_states=2, mmd_samples=8, diagnosis_states=2,
                              latents=(8,), latent_steps=4, retries=2, sample_counts=(4, 10, 12), step_count_k=2,
-                             only=GROUPS[group])
+                             only=names)
     out = X.run(cfg)
-    assert set(out) == set(GROUPS[group])
-    for name in GROUPS[group]:
+    assert set(out) == set(names)
+    for name in names:
         for ext in ("json", "md", "png"):
             assert (tmp_path / f"{name}.{ext}").stat().st_size > 0
-    {"tables": _check_tables, "ablations": _check_ablations, "studies": _check_studies}[group](tmp_path)
+    _check_tables(tmp_path)
+    _check_ablations(tmp_path)
+    _check_studies(tmp_path)
     text = report.gather(report.ReportConfig(results=tmp_path))
-    assert all(f"![{n}]({n}.png)" in text for n in GROUPS[group])
+    assert all(f"![{n}]({n}.png)" in text for n in names)
 
 
 def test_the_ood_chunks_are_the_progress_variants(tiny_models):

@@ -126,7 +126,7 @@ def test_tap_decider_knobs_select_the_base_draw_and_the_lowest():
     assert not np.allclose(act2[1], act1[1])
 
 
-@pytest.mark.timeout(1500)  # two child processes, each compiling the rollout
+@pytest.mark.timeout(1500)  # a child process with eight CPU devices compiling the rollout for two meshes
 def test_one_and_eight_devices_give_the_same_rollout():
     code = """
         import json, jax, jax.numpy as jnp, numpy as np, configs
@@ -134,16 +134,16 @@ def test_one_and_eight_devices_give_the_same_rollout():
         env = envs.make("tabletop-chain", max_steps=3)
         pol = policies.init_model(configs.get("tiny").policy["flow"], 0)
         run = R.make_rollout(env, R.policy_decider(pol.config), R.RolloutConfig("chunk", execute=2, num_cycles=2))
-        rec = R.run_batched(run, pol, np.arange(8), np.zeros(8, int), None, batch=8)
-        print("RESULT", json.dumps([len(jax.devices()), rec.steps_at.tolist(), rec.completed.tolist()]))
+        out = {}
+        for n in (1, 8):
+            rec = R.run_batched(run, pol, np.arange(8), np.zeros(8, int), None, batch=8,
+                                mesh=R.env_mesh(jax.devices()[:n]))
+            out[n] = [rec.steps_at.tolist(), rec.completed.tolist()]
+        print("RESULT", json.dumps([len(jax.devices()), out]))
     """
-    out = {}
-    for n in (1, 8):
-        env = dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
-        r = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env=env, capture_output=True, text=True,
-                           timeout=900, cwd=ROOT)
-        assert r.returncode == 0, r.stderr[-3000:]
-        ndev, steps, comp = json.loads(r.stdout.split("RESULT", 1)[1])
-        assert ndev == n
-        out[n] = (steps, comp)
-    assert out[1] == out[8]
+    env = dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS="--xla_force_host_platform_device_count=8")
+    r = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env=env, capture_output=True, text=True,
+                       timeout=1200, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    ndev, out = json.loads(r.stdout.split("RESULT", 1)[1])
+    assert ndev == 8 and out["1"] == out["8"]

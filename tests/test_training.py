@@ -247,9 +247,11 @@ def test_chunks_spanning_a_perturbed_step_are_not_open_loop_targets():
         check_episodes([e._replace(perturbed=np.ones(19, bool))], 4)
 
 
-def test_the_tiny_chain_runs_end_to_end(tmp_path):
+@pytest.mark.timeout(1200)  # a collection, four trainers and one closed-loop rollout compiled on a CPU
+def test_the_tiny_chain_trains_and_runs_the_main_job(tmp_path):
     """python -m train.all tiny: collect demonstrations in the suite, train both policies, the VAE
-    and the verifier; every stage leaves a loadable checkpoint and the report names them all."""
+    and the verifier; every stage leaves a loadable checkpoint and the report names them all; the
+    main job (`eval.demo`, what `--from-scratch` runs after training) runs on the export."""
     from train import all as train_all
 
     from tapjax import pretrained
@@ -270,3 +272,12 @@ def test_the_tiny_chain_runs_end_to_end(tmp_path):
             np.testing.assert_array_equal(a, b)  # the EMA weights, when the run kept them
     md = (tmp_path / "training.md").read_text()
     assert all(s in md for s in ("policy-flow", "policy-token", "vae", "verifier"))
+    from eval import demo
+
+    out = tmp_path / "demo"
+    j = demo.run(demo.DemoConfig(models=str(tmp_path / "export"), chains=2, max_steps=4, out=out, video=False,
+                                 num_samples=4))
+    assert j["chains"] == 2 and j["base"]["episodes"] == j["tapsampling"]["episodes"] == 2
+    assert j["gain"]["gain"] == pytest.approx(j["tapsampling"]["avg_len"] - j["base"]["avg_len"])
+    assert "Gain (paired: same chains, same reset keys)" in (out / "demo.md").read_text()
+    assert (out / "demo.png").stat().st_size > 0 and (out / "demo.json").exists()
