@@ -49,7 +49,6 @@ class DemoConfig:
     scratch_root: pathlib.Path = pathlib.Path("runs/tiny")  # --from-scratch trains here
     scratch_episodes_per_task: int | None = None  # --from-scratch: demonstrations per task (tiny preset's when None)
     max_steps: int | None = None  # control steps per subtask (None: the suite's)
-    cpu_devices: int = 0  # on the command line: XLA CPU devices (0: one per core; the batch is split over them)
 
 
 def _load(cfg: DemoConfig) -> tuple[pretrained.Pretrained, float]:
@@ -188,6 +187,4 @@ def video(cfg: DemoConfig, env, rec: R.Record, threshold: float) -> str | None:
 
 
 if __name__ == "__main__":
-    _cfg = tyro.cli(DemoConfig)
-    R.use_cpu_cores(_cfg.cpu_devices)  # before JAX starts
-    run(_cfg)
+    run(tyro.cli(DemoConfig))

@@ -206,19 +206,6 @@ def make_rollout(env, decide: Callable, config: RolloutConfig = RolloutConfig())
 
 # ---- sharding over devices ----
 
-def use_cpu_cores(n: int = 0) -> int:
-    """Makes JAX's CPU backend n devices (0: one per core) and returns n; call before JAX starts
-    (a program's entry point). XLA keeps one CPU device's work mostly on one thread, so the batch
-    split over one device per core uses every core. A GPU host's devices stay its GPUs."""
-    import os
-
-    if n < 0:
-        raise ValueError(f"cpu devices: expected >= 0 (0: one per core), got {n}")
-    n = n or os.cpu_count() or 1
-    jax.config.update("jax_num_cpu_devices", n)
-    return n
-
-
 def env_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
     return Mesh(np.asarray(devices if devices is not None else jax.devices()), ("env",))
 

@@ -320,9 +320,9 @@ class ServeConfig:
 
 
 def main(cfg: ServeConfig) -> None:
-    from tapjax.rollout import use_cpu_cores
+    from tapjax.cpu import use_cpu_cores
 
-    use_cpu_cores(cfg.cpu_devices)  # before JAX starts
+    use_cpu_cores(cfg.cpu_devices)  # before JAX starts (nothing above has touched it)
     models = pretrained.load(cfg.models).tap if cfg.models else load(cfg.vae, cfg.verifier)
     server = TapServer(models, cfg.sampler, max_bytes=cfg.max_bytes, keys=cfg.keys,
                        batch_window_ms=cfg.batch_window_ms, batch_sizes=cfg.batch_sizes)
