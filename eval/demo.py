@@ -86,21 +86,20 @@ def run(cfg: DemoConfig) -> dict:
     seeds = np.full(cfg.chains, cfg.seed)
     print(f"{cfg.chains} chains, policy {cfg.policy}, protocol {cfg.protocol}, {cfg.instructions} instructions, "
           f"physics {env.physics}; N = {cfg.num_policy}, M = {cfg.num_samples}, threshold {thr}", flush=True)
-    # Both arms in one batch of one compiled rollout: the base policy is the TapSampling decider
-    # with one active candidate (the first policy draw) and no threshold, as in the main table.
+    t0 = time.perf_counter()
+    base = R.run_batched(R.make_rollout(env, R.policy_decider(pol.config), rc), pol, idx, seeds, None, cfg.chains,
+                         reset_ids=idx)
+    t_base = time.perf_counter() - t0
     sampler = SamplerConfig(num_policy=cfg.num_policy, num_samples=cfg.num_samples, gripper_dims=(-1,))
     dec = R.tap_decider(sampler, pol.config, record_candidates=cfg.video)
-    knobs = R.cat_knobs([R.knobs_for(cfg.chains, R.NEVER, 1), R.knobs_for(cfg.chains, thr, sampler.num_candidates)])
     t0 = time.perf_counter()
-    both = R.run_batched(R.make_rollout(env, dec, dataclasses.replace(rc, trace=cfg.video)), (pol, models.tap),
-                         np.concatenate([idx, idx]), np.concatenate([seeds, seeds]), knobs, 2 * cfg.chains,
-                         reset_ids=np.concatenate([idx, idx]))
-    t_both = time.perf_counter() - t0
-    base, tap = (R.take(both, np.arange(cfg.chains) + a * cfg.chains) for a in (0, 1))
+    tap = R.run_batched(R.make_rollout(env, dec, dataclasses.replace(rc, trace=cfg.video)), (pol, models.tap), idx,
+                        seeds, R.knobs_for(cfg.chains, thr, sampler.num_candidates), cfg.chains, reset_ids=idx)
+    t_tap = time.perf_counter() - t0
     result = {"policy": cfg.policy, "chains": cfg.chains, "instructions": cfg.instructions, "protocol": cfg.protocol,
               "threshold": thr, "num_policy": cfg.num_policy, "num_samples": cfg.num_samples, "physics": env.physics,
               "base": stats.chain_stats(base.completed), "tapsampling": stats.chain_stats(tap.completed),
-              "gain": stats.paired_gain(base.completed, tap.completed), "wall_s": {"rollouts": t_both},
+              "gain": stats.paired_gain(base.completed, tap.completed), "wall_s": {"base": t_base, "tapsampling": t_tap},
               "models": cfg.models if not cfg.from_scratch else f"{cfg.scratch_root} (trained from scratch)"}
     cfg.out.mkdir(parents=True, exist_ok=True)
     md = markdown(result)

@@ -260,15 +260,6 @@ def run_batched(run: Callable, params, task_arg: np.ndarray, seeds: np.ndarray, 
     return _cat(out)
 
 
-def take(rec: Record, idx) -> Record:
-    """The environments `idx` of a host Record (per-environment leaves on axis 0, aux and trace on axis 1)."""
-    idx = np.asarray(idx)
-    env = lambda x: np.asarray(x)[idx]  # noqa: E731
-    step = lambda x: np.asarray(x)[:, idx]  # noqa: E731
-    return Record(env(rec.completed), env(rec.steps_at), env(rec.success), env(rec.nonfinite),
-                  jax.tree.map(step, rec.aux), None if rec.trace is None else jax.tree.map(step, rec.trace))
-
-
 def _cat(recs: list[Record]) -> Record:
     per_env = lambda xs: np.concatenate(xs, 0)  # noqa: E731
     per_step = lambda *xs: np.concatenate(xs, 1)  # noqa: E731
