@@ -10,6 +10,10 @@ each sending `requests` requests back to back (obs, an instruction string, N pol
 waiting for each reply. Latency is measured per request at the client (send to reply). An error
 is a text reply or a broken connection. The server's resident memory (VmRSS) is read after
 warm-up and after the last client; at the end it gets SIGTERM and must exit cleanly.
+
+The compute bound comes with it: the floating-point work of one request (XLA's cost analysis of
+the served `sample_and_select`) and the rate this machine's XLA reaches on a dense 1024 x 1024
+matmul; their quotient bounds the requests/s of any batching, and so the batched / unbatched ratio.
 """
 
 from __future__ import annotations
@@ -132,6 +136,40 @@ def drive(port: int, clients: int, n: int, request: bytes) -> dict:
             "errors": len(errors), "first_error": errors[0] if errors else None}
 
 
+def compute_bound(cfg: LoadConfig, sizes=(1, 16)) -> dict:
+    """GFLOP per request of the served computation (batches of `sizes`) and this machine's dense
+    matmul rate (GFLOP/s, one 1024 x 1024 float32 matmul, median of 5 after a warm-up)."""
+    import jax
+    import jax.numpy as jnp
+
+    from tapjax import pretrained, serve
+    from tapjax.inference import default_knobs, make_sample_and_select
+
+    models = pretrained.load(cfg.models).tap if cfg.models else serve.load(cfg.vae, cfg.verifier)
+    sampler = serve.ServeConfig().sampler
+    c = models.verifier.config
+    fn = make_sample_and_select(sampler)
+    out = {"gflop_per_request": {}}
+    for b in sizes:
+        args = (models, jnp.zeros((b, c.obs_dim)), jnp.zeros((b, c.instruction_dim)), jax.random.key(0),
+                jnp.zeros((b, sampler.num_policy, c.horizon, c.action_dim)), None,
+                jax.tree.map(jnp.asarray, default_knobs(sampler, b)))
+        ca = fn.lower(*args).compile().cost_analysis()
+        ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+        out["gflop_per_request"][str(b)] = float(ca["flops"]) / b / 1e9
+    a = jnp.ones((1024, 1024), jnp.float32)
+    mm = jax.jit(lambda x: x @ x)
+    mm(a).block_until_ready()
+    ts = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        mm(a).block_until_ready()
+        ts.append(time.perf_counter() - t0)
+    out["matmul_gflop_per_s"] = 2 * 1024**3 / float(np.median(ts)) / 1e9
+    out["max_requests_per_s"] = out["matmul_gflop_per_s"] / max(out["gflop_per_request"].values())
+    return out
+
+
 def run(cfg: LoadConfig) -> dict:
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
     modes = {"batched": (cfg.batch_window_ms, cfg.clients), "unbatched": (0.0, cfg.unbatched_clients)}
@@ -166,6 +204,10 @@ def run(cfg: LoadConfig) -> dict:
     b = {r["clients"]: r for r in out["modes"].get("batched", {}).get("runs", [])}
     u = {r["clients"]: r for r in out["modes"].get("unbatched", {}).get("runs", [])}
     out["batched_over_unbatched"] = {str(c): b[c]["requests_per_s"] / u[c]["requests_per_s"] for c in b if c in u}
+    out["compute_bound"] = compute_bound(cfg)  # after the servers: nothing else runs on the cores
+    if u:
+        out["compute_bound"]["max_over_unbatched"] = {
+            str(c): out["compute_bound"]["max_requests_per_s"] / u[c]["requests_per_s"] for c in u}
     cfg.out.with_suffix(".json").write_text(json.dumps(out, indent=2, default=float))
     cfg.out.write_text(markdown(out))
     print(markdown(out))
@@ -193,6 +235,15 @@ def markdown(r: dict) -> str:
     if r["batched_over_unbatched"]:
         lines += ["", "Batched / unbatched throughput: " + ", ".join(
             f"{v:.2f}x at {k} clients" for k, v in r["batched_over_unbatched"].items())]
+    cb = r.get("compute_bound")
+    if cb:
+        g = cb["gflop_per_request"]
+        lines += ["", f"Compute bound: a request is {max(g.values()):.2f} GFLOP (XLA's cost analysis of the served "
+                  f"`sample_and_select`, batches of {', '.join(g)}); this machine's XLA does "
+                  f"{cb['matmul_gflop_per_s']:.0f} GFLOP/s on a dense 1024 x 1024 matmul, so no batching serves more "
+                  f"than {cb['max_requests_per_s']:.0f} requests/s here"
+                  + ("".join(f", {v:.2f}x the unbatched server at {k} clients"
+                             for k, v in cb.get("max_over_unbatched", {}).items())) + "."]
     return "\n".join(lines) + "\n"
 
 

@@ -282,3 +282,24 @@ print("SAME")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, timeout=600,
                        env=dict(os.environ, PYTHONPATH=str(root), JAX_PLATFORMS="cpu"))
     assert r.returncode == 0 and "SAME" in r.stdout, r.stderr[-3000:]
+
+
+def test_the_load_tests_compute_bound_counts_the_served_work(tmp_path, models):
+    """eval.serve_load's bound: GFLOP per request of the served computation (the same per request
+    at every batch size: batching adds no work and removes none) and a positive matmul rate."""
+    from eval import serve_load
+
+    pretrained.export(tmp_path / "vae.npz", models.vae, {})
+    pretrained.export(tmp_path / "verifier.npz", models.verifier, {})
+    cfg = serve_load.LoadConfig(models=None, vae=tmp_path / "vae.npz", verifier=tmp_path / "verifier.npz")
+    cb = serve_load.compute_bound(cfg, sizes=(1, 4))
+    g = cb["gflop_per_request"]
+    assert set(g) == {"1", "4"} and g["1"] > 0 and g["4"] == pytest.approx(g["1"], rel=0.05)
+    assert cb["matmul_gflop_per_s"] > 0 and cb["max_requests_per_s"] == pytest.approx(cb["matmul_gflop_per_s"] / max(g.values()))
+    run = {"clients": 16, "requests": 10, "requests_per_s": 5.0, "p50_ms": 1.0, "p99_ms": 2.0, "errors": 0}
+    mode = {"batch_window_ms": 1.0, "runs": [run], "rss_mib_after_warmup": 1.0, "rss_mib_after_load": 1.0,
+            "startup_s": 1.0, "sigterm_exit_code": 0, "metadata": {"num_policy": 4, "horizon": 10, "action_dim": 7}}
+    md = serve_load.markdown({"config": {"models": "x", "requests": 10}, "cpu": 2, "modes": {"batched": mode},
+                              "batched_over_unbatched": {},
+                              "compute_bound": {**cb, "max_over_unbatched": {"16": cb["max_requests_per_s"] / 5.0}}})
+    assert "Compute bound: a request is" in md and "the unbatched server at 16 clients" in md
