@@ -2,9 +2,10 @@
 
 JAX's CPU backend keeps one device's work mostly on one thread, so on a CPU host a batch split
 over one device per core (`tapjax.rollout` and the server split batches over every local device)
-uses every core. JAX reads the device count once, when its backend starts, and importing MJX
-starts it: set `JAX_NUM_CPU_DEVICES` in the environment (`scripts/demo.sh` does), or call
-`use_cpu_cores()` before anything touches JAX. A GPU host's devices stay its GPUs.
+can use every core (`python -m tapjax.serve` does this by default). JAX reads the device count
+once, when its backend starts, and importing MJX starts it: call `use_cpu_cores()` before anything
+touches JAX, or set JAX's own `JAX_NUM_CPU_DEVICES` in the environment. A GPU host's devices stay
+its GPUs.
 """
 
 from __future__ import annotations
