@@ -1,6 +1,7 @@
 """One XLA device per CPU core.
 
-JAX's CPU backend keeps one device's work mostly on one thread, so on a CPU host a batch split
+JAX's CPU backend runs much of one device's work on one thread (large matmuls use every
+core: measured in results/REPORT.md), so on a CPU host a batch split
 over one device per core (`tapjax.rollout` and the server split batches over every local device)
 can use every core (`python -m tapjax.serve` does this by default). JAX reads the device count
 once, when its backend starts, and importing MJX starts it: call `use_cpu_cores()` before anything

@@ -16,7 +16,7 @@ Batching: requests that arrive within `batch_window_ms` of each other are stacke
 one compiled `sample_and_select` call, padded to the next of `batch_sizes` (all compiled at start,
 so nothing recompiles while serving); `batch_window_ms = 0` serves each request alone. A batch is
 split over the server's devices (`devices`, default every local one; on a CPU host `--cpu-devices`
-makes one XLA device per core, since XLA keeps one device's work mostly on one thread): a batch of
+makes one XLA device per core, since XLA runs much of one device's work on one thread): a batch of
 b runs on the largest number of devices that divides b, each holding a copy of the models. A
 request served alone runs on one device, which is what batching buys on a CPU.
 
