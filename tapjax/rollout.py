@@ -1,5 +1,7 @@
-"""Closed-loop rollouts in the tabletop suite: one jitted function for a batch of environments, a
-`lax.while_loop` over execution cycles and a `lax.scan` over the steps of each cycle.
+"""Closed-loop rollouts in the tabletop suite for a batch of environments: on a GPU one jitted
+program (a `lax.while_loop` over execution cycles, a `lax.scan` over the steps of each cycle); on a
+CPU the same steps as a Python loop over jitted pieces, so the env's reset and step compile once
+per process and every decider only adds its own compile (`RolloutConfig.loop`).
 
     decide = policy_decider(policy.config)                 # or tap_decider(sampler_config, policy.config)
     run = make_rollout(env, decide, RolloutConfig("hi3", num_cycles=...))
@@ -43,6 +45,7 @@ from tapjax.inference import Knobs, make_sample_and_select
 from tapjax.selection import binarize
 
 PROTOCOLS = ("hi3", "chunk")
+LOOPS = ("auto", "device", "host")
 NEVER = 1e9  # a threshold no score passes: selection falls back to the best valid candidate
 
 
@@ -53,12 +56,15 @@ class RolloutConfig:
     num_cycles: int = 100  # the most cycles an episode gets (the loop ends earlier once all are done)
     gripper_dims: tuple[int, ...] = (-1,)  # set to their sign in every executed action
     trace: bool = False  # also record every step's qpos / LED / light / done (for rendering; memory T x B)
+    loop: str = "auto"  # "device" (one program), "host" (jitted env pieces shared by rollouts), "auto" (host on CPU)
 
     def __post_init__(self):
         if self.protocol not in PROTOCOLS:
             raise ValueError(f"RolloutConfig.protocol: expected one of {PROTOCOLS}, got {self.protocol!r}")
         if self.execute < 1:
             raise ValueError(f"RolloutConfig.execute: expected >= 1 steps per decision, got {self.execute}")
+        if self.loop not in LOOPS:
+            raise ValueError(f"RolloutConfig.loop: expected one of {LOOPS}, got {self.loop!r}")
         if self.num_cycles < 1:
             raise ValueError(f"RolloutConfig.num_cycles: expected >= 1, got {self.num_cycles}")
 
@@ -118,22 +124,77 @@ def _at(knobs, i):
     return dict(knobs, decision=jnp.asarray(i, jnp.int32)) if isinstance(knobs, dict) else knobs
 
 
+def _decide_now(decide, q: int, params, s, chunks, made, j, key, knobs):
+    """Decision j of a cycle: the decider's chunk goes into slot j; aux gets "_ok" (chunk and aux finite)."""
+    chunk, aux = decide(params, s.obs["state"], s.obs["instruction"], key, knobs)
+    chunks = jax.lax.dynamic_update_index_in_dim(chunks, chunk.astype(chunks.dtype), j, 0)
+    made = made | (jnp.arange(q) == j)
+    return chunks, made, dict(aux, _ok=_finite(chunk) & (_finite(aux) if jax.tree.leaves(aux) else True))
+
+
+def _act(step, config: RolloutConfig, s, chunks, made, t, steps_at, bad, last_ok):
+    """Step t of a cycle: the planned action, one batched env step, the bookkeeping.
+    Returns (state, steps_at, bad, trace row or None)."""
+    b = s.done.shape[0]
+    a = planned_action(chunks, made, t, config.decide_at, config.gripper_dims)
+    sub = s.info.get("subtask", jnp.zeros((b,), jnp.int32))
+    live = ~s.done
+    steps_at = steps_at + (live[:, None] & (jnp.arange(steps_at.shape[1]) == sub[:, None]))
+    s2 = step(s, a)
+    ok = _finite(a) & last_ok & ~s2.info["nonfinite"]
+    return s2, steps_at, bad + (live & ~ok), _row(s2) if config.trace else None
+
+
+def _row(s) -> dict:
+    b = s.done.shape[0]
+    return {"qpos": s.data.qpos, "led": s.info["led"], "light": s.info["light"], "done": s.done,
+            "subtask": s.info.get("subtask", jnp.zeros((b,), jnp.int32))}
+
+
+def _check_fits(config: RolloutConfig, h: int):
+    if config.decide_at[-1] + h < config.cycle:
+        raise ValueError(f"protocol {config.protocol!r}: a cycle of {config.cycle} steps outruns chunks of {h} "
+                         f"decided at {config.decide_at}")
+
+
+def _empty_trace(config: RolloutConfig, s0):
+    """The trace buffer: every step's row, steps never run filled with the first state, done."""
+    t_max = config.num_cycles * config.cycle
+    tr = jax.tree.map(lambda x: jnp.broadcast_to(x, (t_max,) + x.shape), _row(s0))
+    tr["done"] = jnp.ones_like(tr["done"])
+    return tr
+
+
+def default_loop() -> str:
+    """"host" on a CPU backend (the env's reset and step compile once per process, whatever the
+    decider), "device" elsewhere (one program: no host round trip per step)."""
+    return "host" if jax.default_backend() == "cpu" else "device"
+
+
 def make_rollout(env, decide: Callable, config: RolloutConfig = RolloutConfig()) -> Callable:
-    """A jitted `run(params, keys (B,), task_arg (B,), key, knobs=None, split=None) -> (last State, Record)`;
-    split (B,) int picks each environment's instruction paraphrases (0 train, 1 eval; None: the env's)."""
+    """`run(params, keys (B,), task_arg (B,), key, knobs=None, split=None) -> (last State, Record)`;
+    split (B,) int picks each environment's instruction paraphrases (0 train, 1 eval; None: the env's).
+
+    config.loop "device": one jitted program (a while loop over cycles, a scan over their steps);
+    "host": a Python loop over jitted pieces, the env's reset and step shared by every rollout of
+    an env config in the process (`_env_pieces`) and the decider compiled on its own. Both give
+    the same rollout (tests/test_rollout.py); "auto" picks `default_loop()`.
+    """
+    loop = default_loop() if config.loop == "auto" else config.loop
+    return (_device_rollout if loop == "device" else _host_rollout)(env, decide, config)
+
+
+def _device_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
     decide_at, cycle, q = config.decide_at, config.cycle, len(config.decide_at)
     step = wrappers.batch_step(env)
+    decision_of = [dict((t, j) for j, t in enumerate(decide_at)).get(u, 0) for u in range(cycle)]
 
     def from_state(params, s0, key, knobs):
         b = s0.done.shape[0]
         chunk0, aux0 = jax.eval_shape(lambda: decide(params, s0.obs["state"], s0.obs["instruction"], key,
                                                      _at(knobs, 0)))
-        h = chunk0.shape[1]
-        if decide_at[-1] + h < cycle:
-            raise ValueError(f"protocol {config.protocol!r}: a cycle of {cycle} steps outruns chunks of {h} "
-                             f"decided at {decide_at}")
+        _check_fits(config, chunk0.shape[1])
         keys = jax.random.split(key, config.num_decisions)
-        decision_of = {t: j for j, t in enumerate(decide_at)}
 
         def cycle_body(c):
             n, s, steps_at, bad, aux_buf, tr = c
@@ -141,33 +202,22 @@ def make_rollout(env, decide: Callable, config: RolloutConfig = RolloutConfig())
             def one_step(carry, t):
                 s, chunks, made, steps_at, bad, aux_buf, tr = carry
 
-                def decide_now(args):
+                def now(args):
                     s, chunks, made, aux_buf = args
-                    j = jnp.asarray([decision_of.get(u, 0) for u in range(cycle)])[t]
+                    j = jnp.asarray(decision_of)[t]
                     i = n * q + j
-                    chunk, aux = decide(params, s.obs["state"], s.obs["instruction"], keys[i], _at(knobs, i))
-                    chunks = jax.lax.dynamic_update_index_in_dim(chunks, chunk.astype(chunks.dtype), j, 0)
-                    made = made | (jnp.arange(q) == j)
-                    aux = dict(aux, _ok=_finite(chunk) & (_finite(aux) if jax.tree.leaves(aux) else True))
+                    chunks, made, aux = _decide_now(decide, q, params, s, chunks, made, j, keys[i], _at(knobs, i))
                     aux_buf = jax.tree.map(lambda buf, x: jax.lax.dynamic_update_index_in_dim(buf, x, i, 0), aux_buf, aux)
                     return s, chunks, made, aux_buf
 
-                is_decision = jnp.isin(t, jnp.asarray(decide_at))
-                s, chunks, made, aux_buf = jax.lax.cond(is_decision, decide_now, lambda a: a,
+                s, chunks, made, aux_buf = jax.lax.cond(jnp.isin(t, jnp.asarray(decide_at)), now, lambda a: a,
                                                         (s, chunks, made, aux_buf))
-                a = planned_action(chunks, made, t, decide_at, config.gripper_dims)
-                sub = s.info.get("subtask", jnp.zeros((b,), jnp.int32))
-                live = ~s.done
-                steps_at = steps_at + (live[:, None] & (jnp.arange(steps_at.shape[1]) == sub[:, None]))
-                s2 = step(s, a)
                 last_ok = aux_buf["_ok"][n * q + jnp.sum(made) - 1]
-                ok = _finite(a) & last_ok & ~s2.info["nonfinite"]
+                s2, steps_at, bad, row = _act(step, config, s, chunks, made, t, steps_at, bad, last_ok)
                 if config.trace:
-                    row = {"qpos": s2.data.qpos, "led": s2.info["led"], "light": s2.info["light"], "done": s2.done,
-                           "subtask": s2.info.get("subtask", jnp.zeros((b,), jnp.int32))}
                     tr = jax.tree.map(lambda buf, x: jax.lax.dynamic_update_index_in_dim(buf, x, n * cycle + t, 0),
                                       tr, row)
-                return (s2, chunks, made, steps_at, bad + (live & ~ok), aux_buf, tr), None
+                return (s2, chunks, made, steps_at, bad, aux_buf, tr), None
 
             chunks = jnp.zeros((q,) + chunk0.shape, chunk0.dtype)
             made = jnp.zeros((q,), bool)
@@ -182,13 +232,7 @@ def make_rollout(env, decide: Callable, config: RolloutConfig = RolloutConfig())
         aux_shapes = dict(aux0, _ok=jax.ShapeDtypeStruct((b,), jnp.bool_))
         aux_buf = jax.tree.map(lambda x: jnp.zeros((config.num_decisions,) + x.shape, x.dtype), aux_shapes)
         steps_at = jnp.zeros((b, chains.CHAIN_LENGTH), jnp.int32)
-        tr = None
-        if config.trace:
-            t_max = config.num_cycles * cycle
-            first = {"qpos": s0.data.qpos, "led": s0.info["led"], "light": s0.info["light"], "done": s0.done,
-                     "subtask": s0.info.get("subtask", jnp.zeros((b,), jnp.int32))}
-            tr = jax.tree.map(lambda x: jnp.broadcast_to(x, (t_max,) + x.shape), first)  # steps never run: done
-            tr["done"] = jnp.ones_like(tr["done"])
+        tr = _empty_trace(config, s0) if config.trace else None
         init = (jnp.int32(0), s0, steps_at, jnp.zeros((b,), jnp.int32), aux_buf, tr)
         # A while loop, not a scan: it stops once every environment is done (a batch of failed
         # chains costs one subtask, not five). Decisions never taken keep zeros in `aux`.
@@ -200,6 +244,68 @@ def make_rollout(env, decide: Callable, config: RolloutConfig = RolloutConfig())
     def run(params, keys, task_arg, key, knobs=None, split=None):
         s0 = jax.vmap(env.reset, in_axes=(0, 0, None if split is None else 0))(keys, task_arg, split)
         return from_state(params, s0, key, knobs)
+
+    return run
+
+
+_RESETS: dict = {}
+_ACTS: dict = {}
+
+
+def _env_pieces(env, config: RolloutConfig):
+    """The jitted reset(keys, task_arg, split) and act(s, chunks, made, t, steps_at, bad, last_ok) of
+    an env config: one reset per (env class, env config) and one act per that and the protocol's
+    schedule, so every host-loop rollout in a process shares one compile of the physics (an env is
+    a pure function of its config)."""
+    k = (type(env), env.config)
+    if k not in _RESETS:
+        _RESETS[k] = jax.jit(lambda keys, task_arg, split: jax.vmap(
+            env.reset, in_axes=(0, 0, None if split is None else 0))(keys, task_arg, split))
+    ka = k + (config.decide_at, config.cycle, config.gripper_dims, config.trace)
+    if ka not in _ACTS:
+        step = wrappers.batch_step(env)
+        _ACTS[ka] = jax.jit(lambda *a: _act(step, config, *a))
+    return _RESETS[k], _ACTS[ka]
+
+
+def _host_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
+    decide_at, cycle, q = config.decide_at, config.cycle, len(config.decide_at)
+    reset, act = _env_pieces(env, config)
+
+    @jax.jit
+    def decide_jit(params, s, chunks, made, j, i, keys, knobs):
+        return _decide_now(decide, q, params, s, chunks, made, j, keys[i], _at(knobs, i))
+
+    def run(params, keys, task_arg, key, knobs=None, split=None):
+        s = reset(keys, task_arg, split)
+        b = s.done.shape[0]
+        chunk0, aux0 = jax.eval_shape(lambda: decide(params, s.obs["state"], s.obs["instruction"], key,
+                                                     _at(knobs, 0)))
+        _check_fits(config, chunk0.shape[1])
+        dkeys = jax.random.split(key, config.num_decisions)
+        aux_buf = jax.tree.map(lambda x: np.zeros((config.num_decisions,) + x.shape, x.dtype), aux0)
+        tr = jax.tree.map(np.array, _empty_trace(config, s)) if config.trace else None
+        steps_at = jnp.zeros((b, chains.CHAIN_LENGTH), jnp.int32)
+        bad = jnp.zeros((b,), jnp.int32)
+        taken = []
+        for n in range(config.num_cycles):
+            if bool(jnp.all(s.done)):  # as the device loop: stop once every environment is done
+                break
+            chunks = jnp.zeros((q,) + chunk0.shape, chunk0.dtype)
+            made = jnp.zeros((q,), bool)
+            for t in range(cycle):
+                if t in decide_at:
+                    j = decide_at.index(t)
+                    chunks, made, aux = decide_jit(params, s, chunks, made, jnp.int32(j), jnp.int32(n * q + j),
+                                                   dkeys, knobs)
+                    last_ok = aux.pop("_ok")
+                    taken.append((n * q + j, aux))
+                s, steps_at, bad, row = act(s, chunks, made, jnp.int32(t), steps_at, bad, last_ok)
+                if config.trace:
+                    jax.tree.map(lambda buf, x: buf.__setitem__(n * cycle + t, np.asarray(x)), tr, row)
+        for i, aux in taken:  # decisions never taken keep zeros, as in the device loop
+            jax.tree.map(lambda buf, x: buf.__setitem__(i, np.asarray(x)), aux_buf, aux)
+        return s, Record(s.metrics["completed"], steps_at, s.success > 0, bad, aux_buf, tr)
 
     return run
 

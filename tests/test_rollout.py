@@ -1,6 +1,8 @@
 """The closed-loop rollout: the authors' execution protocol against its hand-written schedule, the
-jitted loop against a plain Python loop, the TapSampling decider's knobs, one vs eight devices."""
+host and device loops against a plain Python loop, the TapSampling decider's knobs, one vs eight
+devices."""
 
+import dataclasses
 import json
 import os
 import pathlib
@@ -58,15 +60,17 @@ def short_reset_step(short_env):
 
 @pytest.mark.parametrize("protocol", ["chunk", "hi3"])
 def test_rollout_matches_a_plain_python_loop(short_env, short_reset_step, protocol):
-    """4 environments, fixed chunks per decision: the jitted rollout == env.step in a Python loop
-    that executes the protocol's schedule."""
+    """4 environments, fixed chunks per decision: the host-loop rollout == env.step in a Python loop
+    that executes the protocol's schedule; with "hi3" the one-program device loop gives the same
+    record (state, steps, faults, every decision's aux, the trace)."""
     env = short_env
     b = 4
-    rc = R.RolloutConfig(protocol, execute=2, num_cycles=2 if protocol == "hi3" else 3)
+    rc = R.RolloutConfig(protocol, execute=2, num_cycles=2 if protocol == "hi3" else 3, trace=True, loop="host")
     acts = jax.random.uniform(jax.random.key(3), (b, rc.num_decisions, 10, 7), minval=-1, maxval=1)
 
     def decide(params, obs, instruction, key, knobs):
-        return jax.lax.dynamic_index_in_dim(knobs["actions"], knobs["decision"], 1, keepdims=False), {}
+        chunk = jax.lax.dynamic_index_in_dim(knobs["actions"], knobs["decision"], 1, keepdims=False)
+        return chunk, {"first": chunk[:, 0, 0], "decision": jnp.full((obs.shape[0],), knobs["decision"])}
 
     run = R.make_rollout(env, decide, rc)
     keys = jax.random.split(jax.random.key(0), b)
@@ -84,9 +88,27 @@ def test_rollout_matches_a_plain_python_loop(short_env, short_reset_step, protoc
                 if not bool(s.done):
                     s = step(s, jnp.asarray(a))
                     steps += 1
+                    np.testing.assert_allclose(rec.trace["qpos"][n * rc.cycle + t, i], s.data.qpos, atol=1e-5)
         np.testing.assert_allclose(last.data.qpos[i], s.data.qpos, atol=1e-5)
         assert int(rec.completed[i]) == int(s.metrics["completed"])
         assert int(rec.steps_at[i].sum()) == steps
+    dec = np.asarray(rec.aux["decision"])  # (D, B): decision i's index where it was taken, else 0
+    ran = np.all(dec == np.arange(len(dec))[:, None], axis=1)
+    assert ran[0] and not ran.all() and np.all(dec[~ran] == 0) and np.all(np.diff(ran.astype(int)) <= 0)
+    np.testing.assert_allclose(np.asarray(rec.aux["first"])[ran], np.asarray(acts[:, ran, 0, 0]).T)
+    if protocol == "hi3":
+        dev_last, dev = R.make_rollout(env, decide, dataclasses.replace(rc, loop="device"))(
+            None, keys, jnp.arange(b), jax.random.key(1), {"actions": acts})
+        np.testing.assert_allclose(dev_last.data.qpos, last.data.qpos, atol=1e-5)
+        for name, a, d in zip(R.Record._fields, rec, dev):
+            for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(d)):
+                np.testing.assert_allclose(np.asarray(x, float), np.asarray(y, float), atol=1e-5, err_msg=name)
+
+
+def test_the_loop_is_a_checked_choice():
+    assert R.RolloutConfig().loop == "auto" and R.default_loop() in ("host", "device")
+    with pytest.raises(ValueError, match="loop"):
+        R.RolloutConfig(loop="python")
 
 
 def _tiny_policy(kind="flow"):
@@ -128,14 +150,16 @@ def test_tap_decider_knobs_select_the_base_draw_and_the_lowest():
 
 @pytest.mark.timeout(1500)  # a child process with eight CPU devices compiling the rollout for two meshes
 def test_one_and_eight_devices_give_the_same_rollout():
+    """The host loop on one device and the one-program device loop split over eight give one rollout."""
     code = """
         import json, jax, jax.numpy as jnp, numpy as np, configs
         from tapjax import envs, policies, rollout as R
         env = envs.make("tabletop-chain", max_steps=3)
         pol = policies.init_model(configs.get("tiny").policy["flow"], 0)
-        run = R.make_rollout(env, R.policy_decider(pol.config), R.RolloutConfig("chunk", execute=2, num_cycles=2))
         out = {}
-        for n in (1, 8):
+        for n, loop in ((1, "host"), (8, "device")):
+            rc = R.RolloutConfig("chunk", execute=2, num_cycles=2, loop=loop)
+            run = R.make_rollout(env, R.policy_decider(pol.config), rc)
             rec = R.run_batched(run, pol, np.arange(8), np.zeros(8, int), None, batch=8,
                                 mesh=R.env_mesh(jax.devices()[:n]))
             out[n] = [rec.steps_at.tolist(), rec.completed.tolist()]
