@@ -255,16 +255,16 @@ _ACTS: dict = {}
 def _env_pieces(env, config: RolloutConfig):
     """The jitted reset(keys, task_arg, split) and act(s, chunks, made, t, steps_at, bad, last_ok) of
     an env config: one reset per (env class, env config) and one act per that and the protocol's
-    schedule, so every host-loop rollout in a process shares one compile of the physics (an env is
+    schedule (with or without a trace), so every host-loop rollout in a process shares one compile of the physics (an env is
     a pure function of its config)."""
     k = (type(env), env.config)
     if k not in _RESETS:
         _RESETS[k] = jax.jit(lambda keys, task_arg, split: jax.vmap(
             env.reset, in_axes=(0, 0, None if split is None else 0))(keys, task_arg, split))
-    ka = k + (config.decide_at, config.cycle, config.gripper_dims, config.trace)
-    if ka not in _ACTS:
-        step = wrappers.batch_step(env)
-        _ACTS[ka] = jax.jit(lambda *a: _act(step, config, *a))
+    ka = k + (config.decide_at, config.cycle, config.gripper_dims)
+    if ka not in _ACTS:  # always returns the trace row (a few arrays), so traced and plain rollouts share it
+        step, traced = wrappers.batch_step(env), dataclasses.replace(config, trace=True)
+        _ACTS[ka] = jax.jit(lambda *a: _act(step, traced, *a))
     return _RESETS[k], _ACTS[ka]
 
 
