@@ -255,8 +255,8 @@ _ACTS: dict = {}
 def _env_pieces(env, config: RolloutConfig):
     """The jitted reset(keys, task_arg, split) and act(s, chunks, made, t, steps_at, bad, last_ok) of
     an env config: one reset per (env class, env config) and one act per that and the protocol's
-    schedule (with or without a trace), so every host-loop rollout in a process shares one compile of the physics (an env is
-    a pure function of its config)."""
+    schedule (with or without a trace), so every host-loop rollout in a process shares one compile
+    of the physics (an env is a pure function of its config)."""
     k = (type(env), env.config)
     if k not in _RESETS:
         _RESETS[k] = jax.jit(lambda keys, task_arg, split: jax.vmap(
@@ -287,7 +287,7 @@ def _host_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
         tr = jax.tree.map(np.array, _empty_trace(config, s)) if config.trace else None
         steps_at = jnp.zeros((b, chains.CHAIN_LENGTH), jnp.int32)
         bad = jnp.zeros((b,), jnp.int32)
-        taken = []
+        taken, rows = [], []  # device arrays, fetched once at the end (no host sync per step)
         for n in range(config.num_cycles):
             if bool(jnp.all(s.done)):  # as the device loop: stop once every environment is done
                 break
@@ -302,7 +302,9 @@ def _host_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
                     taken.append((n * q + j, aux))
                 s, steps_at, bad, row = act(s, chunks, made, jnp.int32(t), steps_at, bad, last_ok)
                 if config.trace:
-                    jax.tree.map(lambda buf, x: buf.__setitem__(n * cycle + t, np.asarray(x)), tr, row)
+                    rows.append((n * cycle + t, row))
+        for i, row in rows:
+            jax.tree.map(lambda buf, x: buf.__setitem__(i, np.asarray(x)), tr, row)
         for i, aux in taken:  # decisions never taken keep zeros, as in the device loop
             jax.tree.map(lambda buf, x: buf.__setitem__(i, np.asarray(x)), aux_buf, aux)
         return s, Record(s.metrics["completed"], steps_at, s.success > 0, bad, aux_buf, tr)
