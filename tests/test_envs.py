@@ -70,6 +70,29 @@ def test_mjx_trajectories_agree_with_cpu_mujoco():
     assert abs(traj[-1, ix.arm_qpos[0]] - qpos[ix.arm_qpos[0]]) > 0.1  # the arm really moved
 
 
+def test_c_kinematics_agree_with_mjx_kinematics():
+    """The C path that a CPU reset and step use (`physics.make_kinematics(..., "mujoco")`) gives
+    every field that `physics.kinematics` (MJX) sets, within float32 rounding (1e-5), batched and
+    not; a free joint's quaternion given unnormalised comes back normalised by both."""
+    from tapjax.envs import physics
+
+    m = scene.mj_model()
+    mx = mjx.put_model(m, impl="jax")
+    qpos = jnp.stack([scene.random_qpos(k) for k in jax.random.split(jax.random.key(3), 3)])
+    a = scene.ids().block_qpos[0]
+    qpos = qpos.at[0, a + 3 : a + 7].multiply(1.7)  # an unnormalised quaternion
+    d = jax.vmap(lambda q: mjx.make_data(mx).replace(qpos=q))(qpos)
+    c_kin = physics.make_kinematics(m, mx, "mujoco")
+    ours = jax.jit(jax.vmap(c_kin))(d)
+    ref = jax.jit(jax.vmap(lambda x: physics.kinematics(mx, x)))(d)
+    for f in ("qpos", *physics.KINEMATIC_FIELDS):
+        np.testing.assert_allclose(getattr(ours, f), getattr(ref, f), atol=1e-5, err_msg=f)
+    np.testing.assert_allclose(ours._impl.cinert, ref._impl.cinert, atol=1e-5)
+    np.testing.assert_allclose(jnp.linalg.norm(ours.qpos[0, a + 3 : a + 7]), 1.0, atol=1e-6)
+    one = jax.jit(c_kin)(jax.tree.map(lambda x: x[1], d))  # no batch axis
+    np.testing.assert_allclose(one.site_xpos, ref.site_xpos[1], atol=1e-5)
+
+
 def test_physics_backend_names_are_checked_and_warp_names_its_extra(monkeypatch):
     from tapjax.envs import physics
 

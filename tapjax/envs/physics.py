@@ -2,14 +2,18 @@
 
     step = physics.make_stepper(mj_model, mjx_model, substeps, backend)   # "mjx", "mujoco" or "auto"
     d = step(d)    # d: mjx.Data with ctrl set; returns d after `substeps` physics steps, kinematics current
+    kin = physics.make_kinematics(mj_model, mjx_model, backend)
+    d = kin(d)     # d with the kinematics of its qpos current (`kinematics` below, in JAX or in C)
 
 "mjx" scans `mjx.step` (the vectorised path of GPUs and TPUs). "warp" scans MJX's Warp
 implementation (MJX's bundled MuJoCo Warp on `warp-lang`, the optional extra `warp`; a CUDA GPU,
 or slowly a CPU) on a Warp copy of the state: time, qpos, qvel and ctrl go in, time, qpos and qvel come back,
 and the kinematics are recomputed in JAX as for "mujoco". "mujoco" runs the substeps in C
 MuJoCo's threaded `mujoco.rollout` through `jax.pure_callback` (under `vmap` the whole batch goes
-to C in one call), then recomputes the kinematics the suite reads (positions, frames, com, the
-Jacobian's dofs) in JAX. On this project's 2-core CPU the C path ran about 85x the MJX physics
+to C in one call) and computes the kinematics the suite reads (positions, frames, com, the
+Jacobian's dofs) in C in the same call: `mjx.kinematics` is cheap to run but took about 18 s of XLA
+CPU compile time in every program that held it (a reset, a step), so on a CPU `make_kinematics`
+gives the reset the same C path. On this project's 2-core CPU the C path ran about 85x the MJX physics
 rate at 64 environments, so everything that runs on a CPU (tests, CI, the main job) uses it;
 `"auto"` picks it when JAX's default backend is the CPU. Both integrate the same model with the same
 solver settings; they agree within the MJX-vs-MuJoCo tolerance of the suite's tests.
@@ -17,6 +21,7 @@ solver settings; they agree within the MJX-vs-MuJoCo tolerance of the suite's te
 
 from __future__ import annotations
 
+import concurrent.futures
 import os
 from typing import Callable
 
@@ -76,10 +81,78 @@ class _CRollout:
 
 def kinematics(mjx_model: mjx.Model, d: mjx.Data) -> mjx.Data:
     """The derived quantities the suite reads, from d's qpos: body / geom / site frames, com and the
-    Jacobian's dofs. What a reset and the "mujoco" / "warp" steppers compute, not a full
+    Jacobian's dofs (`KINEMATIC_FIELDS`, and `cinert`). What a reset and the "warp" stepper compute, not a full
     `mjx.forward` (which also builds contacts and solves constraints, and on a CPU took about
     half of a closed-loop rollout's compile time: `mjx.step` recomputes all of that anyway)."""
     return mjx.com_pos(mjx_model, mjx.kinematics(mjx_model, d))
+
+
+# What `kinematics` sets (besides the normalised qpos and `_impl.cinert`), by mjx.Data name.
+KINEMATIC_FIELDS = ("xanchor", "xaxis", "xpos", "xquat", "xmat", "xipos", "ximat", "geom_xpos", "geom_xmat",
+                    "site_xpos", "site_xmat", "subtree_com", "cdof")
+
+
+class _CKinematics:
+    """Host side of the C kinematics: qpos (B, nq) -> the normalised qpos and, per state,
+    `KINEMATIC_FIELDS` + cinert as C MuJoCo's mj_kinematics + mj_comPos compute them (float64).
+
+    The work runs on a thread of its own: XLA calls a CPU callback on one of its worker threads, and
+    MuJoCo's kinematics called there crashed the process (a segfault after the call returned; the
+    same call on a thread of Python's made no trouble). One thread also serialises the devices'
+    calls to the one MjData."""
+
+    def __init__(self, model: mujoco.MjModel):
+        self.model, self.data = model, mujoco.MjData(model)
+        self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="tapjax-kinematics")
+        d = self.data
+        self._shapes = {f: (getattr(d, f).shape[0], 3, 3) if f.endswith("mat") else getattr(d, f).shape
+                        for f in ("qpos", *KINEMATIC_FIELDS, "cinert")}
+
+    def shapes(self) -> dict[str, tuple[int, ...]]:
+        """Each field's shape for one state: the mjx.Data shapes (frames as 3 x 3 matrices)."""
+        return self._shapes
+
+    def __call__(self, qpos: np.ndarray) -> dict[str, np.ndarray]:
+        return self._pool.submit(self._compute, np.array(qpos, np.float64)).result()
+
+    def _compute(self, qpos: np.ndarray) -> dict[str, np.ndarray]:
+        m, d = self.model, self.data
+        flat = np.reshape(qpos, (-1, m.nq))
+        out = {f: np.empty((flat.shape[0], *s)) for f, s in self._shapes.items()}
+        for i, q in enumerate(flat):
+            d.qpos[:] = q
+            mujoco.mj_normalizeQuat(m, d.qpos)
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            for f, s in self._shapes.items():
+                out[f][i] = np.reshape(getattr(d, f), s)
+        return out
+
+
+def _c_kinematics_call(host: _CKinematics, d: mjx.Data, qpos: jax.Array) -> mjx.Data:
+    """d with qpos (...lead, nq) and its C kinematics, through one `pure_callback` (vmappable)."""
+    lead = qpos.shape[:-1]
+    shapes = host.shapes()
+    struct = {f: jax.ShapeDtypeStruct(lead + s, qpos.dtype) for f, s in shapes.items()}
+    # Under vmap the callback sees the batch axes in front: read the lead from what arrives.
+    host_fn = lambda q: {f: v.reshape(q.shape[:-1] + shapes[f]).astype(q.dtype)  # noqa: E731
+                         for f, v in host(q).items()}
+    out = jax.pure_callback(host_fn, struct, qpos, vmap_method="broadcast_all")
+    return _with_kinematics(d, out)
+
+
+def _with_kinematics(d: mjx.Data, fields: dict) -> mjx.Data:
+    d = d.replace(qpos=fields["qpos"], **{f: fields[f] for f in KINEMATIC_FIELDS})
+    return d.tree_replace({"_impl.cinert": fields["cinert"]}) if hasattr(d._impl, "cinert") else d
+
+
+def make_kinematics(mj_model: mujoco.MjModel, mjx_model: mjx.Model, backend: str) -> Callable:
+    """`kin(d: mjx.Data) -> mjx.Data` with the kinematics of d.qpos current (pure, vmappable): C
+    MuJoCo's through a callback for "mujoco" (no XLA compile of `mjx.kinematics`), else `kinematics`."""
+    if resolve(backend) != "mujoco":
+        return lambda d: kinematics(mjx_model, d)
+    host = _CKinematics(mj_model)
+    return lambda d: _c_kinematics_call(host, d, d.qpos)
 
 
 def make_stepper(mj_model: mujoco.MjModel, mjx_model: mjx.Model, substeps: int, backend: str) -> Callable:
@@ -93,13 +166,22 @@ def make_stepper(mj_model: mujoco.MjModel, mjx_model: mjx.Model, substeps: int, 
 
     if backend == "warp":
         return _warp_stepper(mj_model, mjx_model, substeps)
-    host = _CRollout(mj_model, substeps)
+    host, kin = _CRollout(mj_model, substeps), _CKinematics(mj_model)
+    kin_shapes = kin.shapes()
 
     def step_c(d):
-        shapes = (jax.ShapeDtypeStruct(d.time.shape, d.time.dtype), jax.ShapeDtypeStruct(d.qpos.shape, d.qpos.dtype),
-                  jax.ShapeDtypeStruct(d.qvel.shape, d.qvel.dtype))
-        t, qpos, qvel = jax.pure_callback(host, shapes, d.time, d.qpos, d.qvel, d.ctrl, vmap_method="broadcast_all")
-        return kinematics(mjx_model, d.replace(time=t, qpos=qpos, qvel=qvel))
+        lead = d.qpos.shape[:-1]
+
+        def host_fn(time, qpos, qvel, ctrl):  # the substeps, then the kinematics of the last state
+            t, q, v = host(time, qpos, qvel, ctrl)
+            fields = {f: x.reshape(q.shape[:-1] + kin_shapes[f]).astype(q.dtype) for f, x in kin(q).items()}
+            return t, v, fields
+
+        struct = (jax.ShapeDtypeStruct(d.time.shape, d.time.dtype), jax.ShapeDtypeStruct(d.qvel.shape, d.qvel.dtype),
+                  {f: jax.ShapeDtypeStruct(lead + s, d.qpos.dtype) for f, s in kin_shapes.items()})
+        t, qvel, fields = jax.pure_callback(host_fn, struct, d.time, d.qpos, d.qvel, d.ctrl,
+                                            vmap_method="broadcast_all")
+        return _with_kinematics(d.replace(time=t, qvel=qvel), fields)
 
     return step_c
 

@@ -78,6 +78,7 @@ class Tabletop:
         self.dt = self.mj_model.opt.timestep * config.substeps
         self.physics = physics.resolve(config.physics)
         self.advance = physics.make_stepper(self.mj_model, self.mjx_model, config.substeps, self.physics)
+        self.kinematics = physics.make_kinematics(self.mj_model, self.mjx_model, self.physics)
         self._programs = jax.tree.map(jnp.asarray, tasks.programs())
         tables = [language.embedding_table(split, config.encoder) for split in language.SPLITS]
         p = max(v.shape[1] for v, _ in tables)
@@ -134,7 +135,7 @@ class Tabletop:
         d = mjx.make_data(m)
         ctrl = jnp.concatenate([qpos[ix.arm_qpos], jnp.full((2,), scene.FINGER_OPEN)])
         d = d.replace(qpos=qpos, ctrl=ctrl)
-        d = physics.kinematics(m, d)  # what the observation, the controller and the predicates read
+        d = self.kinematics(d)  # what the observation, the controller and the predicates read
         light = scene.light_state(d.qpos[ix.switch], jnp.float32(0.0))
         pos, rot = control.grip_pose(m, d)
         info = dict(led=led, light=light, button_down=jnp.bool_(False), nan_action=jnp.bool_(False),
