@@ -30,6 +30,7 @@ mesh "env"); with one device nothing changes.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any, Callable, NamedTuple, Sequence
 
@@ -124,9 +125,10 @@ def _at(knobs, i):
     return dict(knobs, decision=jnp.asarray(i, jnp.int32)) if isinstance(knobs, dict) else knobs
 
 
-def _decide_now(decide, q: int, params, s, chunks, made, j, key, knobs):
-    """Decision j of a cycle: the decider's chunk goes into slot j; aux gets "_ok" (chunk and aux finite)."""
-    chunk, aux = decide(params, s.obs["state"], s.obs["instruction"], key, knobs)
+def _decide_now(decide, q: int, params, obs, chunks, made, j, key, knobs):
+    """Decision j of a cycle from obs (the env's {"state", "instruction"}): the decider's chunk goes
+    into slot j; aux gets "_ok" (chunk and aux finite)."""
+    chunk, aux = decide(params, obs["state"], obs["instruction"], key, knobs)
     chunks = jax.lax.dynamic_update_index_in_dim(chunks, chunk.astype(chunks.dtype), j, 0)
     made = made | (jnp.arange(q) == j)
     return chunks, made, dict(aux, _ok=_finite(chunk) & (_finite(aux) if jax.tree.leaves(aux) else True))
@@ -206,7 +208,7 @@ def _device_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
                     s, chunks, made, aux_buf = args
                     j = jnp.asarray(decision_of)[t]
                     i = n * q + j
-                    chunks, made, aux = _decide_now(decide, q, params, s, chunks, made, j, keys[i], _at(knobs, i))
+                    chunks, made, aux = _decide_now(decide, q, params, s.obs, chunks, made, j, keys[i], _at(knobs, i))
                     aux_buf = jax.tree.map(lambda buf, x: jax.lax.dynamic_update_index_in_dim(buf, x, i, 0), aux_buf, aux)
                     return s, chunks, made, aux_buf
 
@@ -250,6 +252,7 @@ def _device_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
 
 _RESETS: dict = {}
 _ACTS: dict = {}
+_DECIDES: dict = {}
 
 
 def _env_pieces(env, config: RolloutConfig):
@@ -268,13 +271,25 @@ def _env_pieces(env, config: RolloutConfig):
     return _RESETS[k], _ACTS[ka]
 
 
+def _decide_piece(decide: Callable, q: int) -> Callable:
+    """The jitted decision of a decider with q decisions a cycle, shared by every host-loop rollout
+    of that decider in the process (whatever the env or protocol: it reads the observation alone).
+    `tap_decider` and `policy_decider` return one function per config, so rebuilding a rollout
+    does not recompile its decider."""
+    k = (decide, q)
+    if k not in _DECIDES:
+        def piece(params, state, instruction, chunks, made, j, i, keys, knobs):
+            return _decide_now(decide, q, params, {"state": state, "instruction": instruction}, chunks, made, j,
+                               keys[i], _at(knobs, i))
+
+        _DECIDES[k] = jax.jit(piece)
+    return _DECIDES[k]
+
+
 def _host_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
     decide_at, cycle, q = config.decide_at, config.cycle, len(config.decide_at)
     reset, act = _env_pieces(env, config)
-
-    @jax.jit
-    def decide_jit(params, s, chunks, made, j, i, keys, knobs):
-        return _decide_now(decide, q, params, s, chunks, made, j, keys[i], _at(knobs, i))
+    decide_jit = _decide_piece(decide, q)
 
     def run(params, keys, task_arg, key, knobs=None, split=None):
         s = reset(keys, task_arg, split)
@@ -296,8 +311,8 @@ def _host_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
             for t in range(cycle):
                 if t in decide_at:
                     j = decide_at.index(t)
-                    chunks, made, aux = decide_jit(params, s, chunks, made, jnp.int32(j), jnp.int32(n * q + j),
-                                                   dkeys, knobs)
+                    chunks, made, aux = decide_jit(params, s.obs["state"], s.obs["instruction"], chunks, made,
+                                                   jnp.int32(j), jnp.int32(n * q + j), dkeys, knobs)
                     last_ok = aux.pop("_ok")
                     taken.append((n * q + j, aux))
                 s, steps_at, bad, row = act(s, chunks, made, jnp.int32(t), steps_at, bad, last_ok)
@@ -379,8 +394,10 @@ def _cat(recs: list[Record]) -> Record:
 
 # ---- deciders ----
 
+@functools.lru_cache(maxsize=None)
 def policy_decider(config) -> Callable:
-    """The base policy alone: one sampled chunk per environment. params = the policy Model."""
+    """The base policy alone: one sampled chunk per environment. params = the policy Model.
+    One function per config (cached), so rollouts of one config share the compiled decision."""
     fn = policies.policy_fn(config)
 
     def decide(model, obs, instruction, key, knobs=None):
@@ -389,6 +406,7 @@ def policy_decider(config) -> Callable:
     return decide
 
 
+@functools.lru_cache(maxsize=None)
 def tap_decider(sampler: SamplerConfig, policy_config, record_candidates: bool = False) -> Callable:
     """TapSampling through `tapjax.make_sample_and_select`: params = (policy Model, TapModels),
     knobs = `tapjax.Knobs` (per-environment threshold, active candidates, sampler, sign). aux per
@@ -396,6 +414,7 @@ def tap_decider(sampler: SamplerConfig, policy_config, record_candidates: bool =
     the best and the first (policy) candidate's score, and the candidates' spread.
 
     `record_candidates` adds each decision's scores (B, K) and kept (B, K) to aux (for videos).
+    One function per (sampler, policy config(s), record_candidates) (cached, as `policy_decider`).
 
     With a tuple of policy configs, params = (tuple of policy Models, TapModels) and knobs is a dict
     with the `Knobs` fields and "policy" (B,) int: each environment's base policy (arms of several
