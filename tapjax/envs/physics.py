@@ -8,7 +8,7 @@
 "mjx" scans `mjx.step` (the vectorised path of GPUs and TPUs). "warp" scans MJX's Warp
 implementation (MJX's bundled MuJoCo Warp on `warp-lang`, the optional extra `warp`; a CUDA GPU,
 or slowly a CPU) on a Warp copy of the state: time, qpos, qvel and ctrl go in, time, qpos and qvel come back,
-and the kinematics are recomputed in JAX as for "mujoco". "mujoco" runs the substeps in C
+and the kinematics are recomputed in JAX (`kinematics`). "mujoco" runs the substeps in C
 MuJoCo's threaded `mujoco.rollout` through `jax.pure_callback` (under `vmap` the whole batch goes
 to C in one call) and computes the kinematics the suite reads (positions, frames, com, the
 Jacobian's dofs) in C in the same call: `mjx.kinematics` is cheap to run but took about 18 s of XLA
