@@ -112,8 +112,15 @@ class _CKinematics:
         """Each field's shape for one state: the mjx.Data shapes (frames as 3 x 3 matrices)."""
         return self._shapes
 
-    def __call__(self, qpos: np.ndarray) -> dict[str, np.ndarray]:
-        return self._pool.submit(self._compute, np.array(qpos, np.float64)).result()
+    def struct(self, lead: tuple[int, ...], dtype) -> dict[str, jax.ShapeDtypeStruct]:
+        """What a call returns for states of batch shape `lead`: a callback's result shapes."""
+        return {f: jax.ShapeDtypeStruct(lead + s, dtype) for f, s in self._shapes.items()}
+
+    def __call__(self, qpos) -> dict[str, np.ndarray]:
+        """qpos (...lead, nq) -> each field (...lead, *shape) in qpos's dtype."""
+        out = self._pool.submit(self._compute, np.array(qpos, np.float64)).result()
+        lead, dtype = tuple(qpos.shape[:-1]), np.dtype(qpos.dtype)
+        return {f: v.reshape(lead + self._shapes[f]).astype(dtype) for f, v in out.items()}
 
     def _compute(self, qpos: np.ndarray) -> dict[str, np.ndarray]:
         m, d = self.model, self.data
@@ -129,18 +136,6 @@ class _CKinematics:
         return out
 
 
-def _c_kinematics_call(host: _CKinematics, d: mjx.Data, qpos: jax.Array) -> mjx.Data:
-    """d with qpos (...lead, nq) and its C kinematics, through one `pure_callback` (vmappable)."""
-    lead = qpos.shape[:-1]
-    shapes = host.shapes()
-    struct = {f: jax.ShapeDtypeStruct(lead + s, qpos.dtype) for f, s in shapes.items()}
-    # Under vmap the callback sees the batch axes in front: read the lead from what arrives.
-    host_fn = lambda q: {f: v.reshape(q.shape[:-1] + shapes[f]).astype(q.dtype)  # noqa: E731
-                         for f, v in host(q).items()}
-    out = jax.pure_callback(host_fn, struct, qpos, vmap_method="broadcast_all")
-    return _with_kinematics(d, out)
-
-
 def _with_kinematics(d: mjx.Data, fields: dict) -> mjx.Data:
     d = d.replace(qpos=fields["qpos"], **{f: fields[f] for f in KINEMATIC_FIELDS})
     return d.tree_replace({"_impl.cinert": fields["cinert"]}) if hasattr(d._impl, "cinert") else d
@@ -152,7 +147,9 @@ def make_kinematics(mj_model: mujoco.MjModel, mjx_model: mjx.Model, backend: str
     if resolve(backend) != "mujoco":
         return lambda d: kinematics(mjx_model, d)
     host = _CKinematics(mj_model)
-    return lambda d: _c_kinematics_call(host, d, d.qpos)
+    # Under vmap the callback sees the batch axes in front; `host` reads the lead from what arrives.
+    return lambda d: _with_kinematics(d, jax.pure_callback(host, host.struct(d.qpos.shape[:-1], d.qpos.dtype), d.qpos,
+                                                           vmap_method="broadcast_all"))
 
 
 def make_stepper(mj_model: mujoco.MjModel, mjx_model: mjx.Model, substeps: int, backend: str) -> Callable:
@@ -167,18 +164,14 @@ def make_stepper(mj_model: mujoco.MjModel, mjx_model: mjx.Model, substeps: int, 
     if backend == "warp":
         return _warp_stepper(mj_model, mjx_model, substeps)
     host, kin = _CRollout(mj_model, substeps), _CKinematics(mj_model)
-    kin_shapes = kin.shapes()
+
+    def host_fn(time, qpos, qvel, ctrl):  # the substeps, then the kinematics of the last state
+        t, q, v = host(time, qpos, qvel, ctrl)
+        return t, v, kin(q)
 
     def step_c(d):
-        lead = d.qpos.shape[:-1]
-
-        def host_fn(time, qpos, qvel, ctrl):  # the substeps, then the kinematics of the last state
-            t, q, v = host(time, qpos, qvel, ctrl)
-            fields = {f: x.reshape(q.shape[:-1] + kin_shapes[f]).astype(q.dtype) for f, x in kin(q).items()}
-            return t, v, fields
-
         struct = (jax.ShapeDtypeStruct(d.time.shape, d.time.dtype), jax.ShapeDtypeStruct(d.qvel.shape, d.qvel.dtype),
-                  {f: jax.ShapeDtypeStruct(lead + s, d.qpos.dtype) for f, s in kin_shapes.items()})
+                  kin.struct(d.qpos.shape[:-1], d.qpos.dtype))
         t, qvel, fields = jax.pure_callback(host_fn, struct, d.time, d.qpos, d.qvel, d.ctrl,
                                             vmap_method="broadcast_all")
         return _with_kinematics(d.replace(time=t, qvel=qvel), fields)
