@@ -212,7 +212,9 @@ def fit(spec: FitSpec, optim: OptimConfig, out: str | os.PathLike, resume: bool 
         if existing:
             shutil.rmtree(ckpt_dir)
         metrics_file.write_text("")
-    state = jax.device_put(state, replicated)
+    # The key is placed like the state: a restored key is committed to one device, a fresh one is
+    # not, and the two would compile the step program twice (a resumed run would miss the cache).
+    state, base_key = jax.device_put((state, base_key), replicated)
     data = jax.device_put(spec.data, replicated)
 
     def one(data, base_key, state, _):
