@@ -255,43 +255,60 @@ _ACTS: dict = {}
 _DECIDES: dict = {}
 
 
-def _env_pieces(env, config: RolloutConfig):
+# The host loop's pieces fix the shardings of what they return (per environment: split over the
+# mesh's "env" axis; the decision's chunks and aux: replicated), and the loop puts its zero-filled
+# buffers the same way. Left to XLA, the first call's inputs (fresh zeros, reset's state) and the
+# later calls' inputs (the pieces' own outputs) differ in sharding, and every piece compiled twice.
+
+def _mesh_of(keys: jax.Array) -> Mesh:
+    """The 1-D "env" mesh of the batch: the one `keys` are split over (`run_batched`), else one
+    over the devices they lie on."""
+    sh = keys.sharding
+    if isinstance(sh, NamedSharding) and sh.mesh.axis_names == ("env",):
+        return sh.mesh
+    return env_mesh(sorted(keys.devices(), key=lambda d: d.id))
+
+
+def _env_pieces(env, config: RolloutConfig, mesh: Mesh):
     """The jitted reset(keys, task_arg, split) and act(s, chunks, made, t, steps_at, bad, last_ok) of
-    an env config: one reset per (env class, env config) and one act per that and the protocol's
-    schedule (with or without a trace), so every host-loop rollout in a process shares one compile
-    of the physics (an env is a pure function of its config)."""
-    k = (type(env), env.config)
+    an env config: one reset per (env class, env config, mesh) and one act per that and the
+    protocol's schedule (with or without a trace), so every host-loop rollout in a process shares
+    one compile of the physics (an env is a pure function of its config)."""
+    per_env = NamedSharding(mesh, PartitionSpec("env"))
+    k = (type(env), env.config, mesh)
     if k not in _RESETS:
         _RESETS[k] = jax.jit(lambda keys, task_arg, split: jax.vmap(
-            env.reset, in_axes=(0, 0, None if split is None else 0))(keys, task_arg, split))
+            env.reset, in_axes=(0, 0, None if split is None else 0))(keys, task_arg, split), out_shardings=per_env)
     ka = k + (config.decide_at, config.cycle, config.gripper_dims)
     if ka not in _ACTS:  # always returns the trace row (a few arrays), so traced and plain rollouts share it
         step, traced = wrappers.batch_step(env), dataclasses.replace(config, trace=True)
-        _ACTS[ka] = jax.jit(lambda *a: _act(step, traced, *a))
+        _ACTS[ka] = jax.jit(lambda *a: _act(step, traced, *a), out_shardings=per_env)
     return _RESETS[k], _ACTS[ka]
 
 
-def _decide_piece(decide: Callable, q: int) -> Callable:
+def _decide_piece(decide: Callable, q: int, mesh: Mesh) -> Callable:
     """The jitted decision of a decider with q decisions a cycle, shared by every host-loop rollout
-    of that decider in the process (whatever the env or protocol: it reads the observation alone).
-    `tap_decider` and `policy_decider` return one function per config, so rebuilding a rollout
-    does not recompile its decider."""
-    k = (decide, q)
+    of that decider on `mesh` in the process (whatever the env or protocol: it reads the
+    observation alone). `tap_decider` and `policy_decider` return one function per config, so
+    rebuilding a rollout does not recompile its decider."""
+    k = (decide, q, mesh)
     if k not in _DECIDES:
         def piece(params, state, instruction, chunks, made, j, i, keys, knobs):
             return _decide_now(decide, q, params, {"state": state, "instruction": instruction}, chunks, made, j,
                                keys[i], _at(knobs, i))
 
-        _DECIDES[k] = jax.jit(piece)
+        _DECIDES[k] = jax.jit(piece, out_shardings=NamedSharding(mesh, PartitionSpec()))
     return _DECIDES[k]
 
 
 def _host_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
     decide_at, cycle, q = config.decide_at, config.cycle, len(config.decide_at)
-    reset, act = _env_pieces(env, config)
-    decide_jit = _decide_piece(decide, q)
 
     def run(params, keys, task_arg, key, knobs=None, split=None):
+        mesh = _mesh_of(keys)
+        reset, act = _env_pieces(env, config, mesh)
+        decide_jit = _decide_piece(decide, q, mesh)
+        per_env, rep = NamedSharding(mesh, PartitionSpec("env")), NamedSharding(mesh, PartitionSpec())
         s = reset(keys, task_arg, split)
         b = s.done.shape[0]
         chunk0, aux0 = jax.eval_shape(lambda: decide(params, s.obs["state"], s.obs["instruction"], key,
@@ -300,14 +317,14 @@ def _host_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
         dkeys = jax.random.split(key, config.num_decisions)
         aux_buf = jax.tree.map(lambda x: np.zeros((config.num_decisions,) + x.shape, x.dtype), aux0)
         tr = jax.tree.map(np.array, _empty_trace(config, s)) if config.trace else None
-        steps_at = jnp.zeros((b, chains.CHAIN_LENGTH), jnp.int32)
-        bad = jnp.zeros((b,), jnp.int32)
+        steps_at = jax.device_put(jnp.zeros((b, chains.CHAIN_LENGTH), jnp.int32), per_env)
+        bad = jax.device_put(jnp.zeros((b,), jnp.int32), per_env)
         taken, rows = [], []  # device arrays, fetched once at the end (no host sync per step)
         for n in range(config.num_cycles):
             if bool(jnp.all(s.done)):  # as the device loop: stop once every environment is done
                 break
-            chunks = jnp.zeros((q,) + chunk0.shape, chunk0.dtype)
-            made = jnp.zeros((q,), bool)
+            chunks = jax.device_put(jnp.zeros((q,) + chunk0.shape, chunk0.dtype), rep)
+            made = jax.device_put(jnp.zeros((q,), bool), rep)
             for t in range(cycle):
                 if t in decide_at:
                     j = decide_at.index(t)
