@@ -35,6 +35,7 @@ import orbax.checkpoint as ocp
 from flax import nnx
 
 from tapjax import config as config_lib
+from tapjax.model import abstract_model
 
 CONFIG_TYPES = {c.__name__: c for c in (config_lib.VAEConfig, config_lib.StateBackboneConfig,
                                         config_lib.QwenBackboneConfig, config_lib.VerifierConfig,
@@ -272,7 +273,7 @@ def load_model(directory, step: int | None = None, use_ema: bool = True) -> tupl
             config_lib.PolicyConfig: policies.init_model}.get(type(cfg))
     if init is None:
         raise ValueError(f"checkpoint: {directory} holds a {type(cfg).__name__}, not a model config")
-    model = jax.eval_shape(lambda: init(cfg, 0))
+    model = abstract_model(init, cfg)
     has_ema = meta.get("extra", {}).get("has_ema", False)
     # Restore the raw tree (no optimizer template needed): only params or the EMA are kept.
     try:

@@ -33,6 +33,19 @@ class Model:
         return self.replace(params=params)
 
 
+def abstract_model(init_model: Callable, config) -> Model:
+    """`init_model(config, 0)` as shapes and dtypes only (no arrays computed), for filling with
+    loaded weights. Traced once per (init_model, config) in a process: tracing an initialisation
+    takes seconds. Returns a fresh params tree each call (loaders write into it)."""
+    model = _abstract_model(init_model, config)
+    return model.replace(params=jax.tree.map(lambda x: x, model.params))
+
+
+@functools.lru_cache(maxsize=32)
+def _abstract_model(init_model: Callable, config) -> Model:
+    return jax.eval_shape(lambda: init_model(config, 0))
+
+
 @functools.lru_cache(maxsize=32)
 def _expected_shapes(init: Callable, config) -> Any:
     abstract = jax.eval_shape(lambda: nnx.split(init(config, nnx.Rngs(0)))[1])

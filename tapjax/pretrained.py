@@ -30,7 +30,7 @@ from flax import nnx
 
 from tapjax import checkpoint, config as config_lib
 from tapjax.inference import TapModels
-from tapjax.model import Model
+from tapjax.model import Model, abstract_model
 
 SETS = {"tabletop": pathlib.Path(__file__).parent / "assets" / "pretrained" / "tabletop"}
 FILES = {"policy-flow": "policy-flow.npz", "policy-token": "policy-token.npz", "vae": "vae.npz",
@@ -111,13 +111,13 @@ def load_file(path: str | os.PathLike) -> tuple[Model, dict]:
     bad = [k for k, v in flat.items() if not np.all(np.isfinite(v))]
     if bad:
         raise ValueError(f"{path}: non-finite weights in {bad[0]} (and {len(bad) - 1} more); the file is damaged")
-    model = jax.eval_shape(lambda: init(cfg, 0))
+    model = abstract_model(init, cfg)
     params = model.params
     try:
         nnx.replace_by_pure_dict(params, _unflatten(flat))
     except (KeyError, ValueError, TypeError) as e:
         raise ValueError(f"{path}: its weights do not match its config: {e}") from e
-    like = jax.eval_shape(lambda: init(cfg, 0)).params  # the dtypes the model computes in
+    like = abstract_model(init, cfg).params  # the dtypes the model computes in
     params = jax.tree.map(lambda v, ref: jax.numpy.asarray(v, ref.dtype), params, like)
     model = model.replace(params=params)
     check(f"model file {path}", model)

@@ -301,6 +301,14 @@ def _decide_piece(decide: Callable, q: int, mesh: Mesh) -> Callable:
     return _DECIDES[k]
 
 
+@functools.lru_cache(maxsize=None)
+def _decision_shapes(decide: Callable) -> Callable:
+    """decide as one jitted function of its inputs: its `eval_shape` traces once per input shapes
+    (a fresh lambda per batch retraced the whole decider, seconds for TapSampling on a CPU)."""
+    return jax.jit(lambda params, state, instruction, key, knobs: decide(params, state, instruction, key,
+                                                                         _at(knobs, 0)))
+
+
 def _host_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
     decide_at, cycle, q = config.decide_at, config.cycle, len(config.decide_at)
 
@@ -311,8 +319,7 @@ def _host_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
         per_env, rep = NamedSharding(mesh, PartitionSpec("env")), NamedSharding(mesh, PartitionSpec())
         s = reset(keys, task_arg, split)
         b = s.done.shape[0]
-        chunk0, aux0 = jax.eval_shape(lambda: decide(params, s.obs["state"], s.obs["instruction"], key,
-                                                     _at(knobs, 0)))
+        chunk0, aux0 = _decision_shapes(decide).eval_shape(params, s.obs["state"], s.obs["instruction"], key, knobs)
         _check_fits(config, chunk0.shape[1])
         dkeys = jax.random.split(key, config.num_decisions)
         aux_buf = jax.tree.map(lambda x: np.zeros((config.num_decisions,) + x.shape, x.dtype), aux0)
