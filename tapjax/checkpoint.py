@@ -163,14 +163,22 @@ def _prune(directory, keep: int) -> None:
             intact += 1
 
 
+@jax.jit
+def _each_finite(leaves: list) -> jax.Array:
+    """(len(leaves),) bool: each leaf finite. One compiled program per tree (an eager check per
+    leaf compiled a reduction for every parameter shape)."""
+    return jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]) if leaves else jnp.ones((0,), bool)
+
+
 def save(directory, step: int, state, key: jax.Array, meta: dict, keep: int = 2) -> None:
     """Writes step `step` (blocking until it is on disk, each file's digest recorded), then keeps the
     `keep` newest intact steps. Non-finite parameters are refused before anything is written."""
-    leaves = jax.tree_util.tree_flatten_with_path(getattr(state, "params", state))[0]
-    for path, leaf in leaves:
-        if jnp.issubdtype(getattr(leaf, "dtype", np.int32), jnp.floating) and not bool(jnp.all(jnp.isfinite(leaf))):
-            raise FloatingPointError(f"checkpoint: refusing to save step {step} to {directory}: parameter "
-                                     f"{jax.tree_util.keystr(path)} is not finite")
+    leaves = [(path, leaf) for path, leaf in jax.tree_util.tree_flatten_with_path(getattr(state, "params", state))[0]
+              if jnp.issubdtype(getattr(leaf, "dtype", np.int32), jnp.floating)]
+    finite = np.asarray(_each_finite([leaf for _, leaf in leaves]))
+    if not finite.all():
+        raise FloatingPointError(f"checkpoint: refusing to save step {step} to {directory}: parameter "
+                                 f"{jax.tree_util.keystr(leaves[int(np.argmin(finite))][0])} is not finite")
     if step_dir(directory, step).exists():  # a damaged step a fallback resume is now re-writing
         shutil.rmtree(step_dir(directory, step))
     with _manager(directory) as mngr:
