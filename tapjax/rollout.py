@@ -125,13 +125,23 @@ def _at(knobs, i):
     return dict(knobs, decision=jnp.asarray(i, jnp.int32)) if isinstance(knobs, dict) else knobs
 
 
-def _decide_now(decide, q: int, params, obs, chunks, made, j, key, knobs):
-    """Decision j of a cycle from obs (the env's {"state", "instruction"}): the decider's chunk goes
-    into slot j; aux gets "_ok" (chunk and aux finite)."""
-    chunk, aux = decide(params, obs["state"], obs["instruction"], key, knobs)
+def _decision(decide, params, state, instruction, key, knobs):
+    """The decider's chunk (B, H, A) and aux, aux with "_ok" (chunk and aux finite)."""
+    chunk, aux = decide(params, state, instruction, key, knobs)
+    return chunk, dict(aux, _ok=_finite(chunk) & (_finite(aux) if jax.tree.leaves(aux) else True))
+
+
+def _place(chunks, made, chunk, j):
+    """Chunk into slot j of the cycle's (q, B, H, A) chunks; made (q,) marks it."""
     chunks = jax.lax.dynamic_update_index_in_dim(chunks, chunk.astype(chunks.dtype), j, 0)
-    made = made | (jnp.arange(q) == j)
-    return chunks, made, dict(aux, _ok=_finite(chunk) & (_finite(aux) if jax.tree.leaves(aux) else True))
+    return chunks, made | (jnp.arange(made.shape[0]) == j)
+
+
+def _decide_now(decide, params, obs, chunks, made, j, key, knobs):
+    """Decision j of a cycle from obs (the env's {"state", "instruction"}): the decider's chunk goes
+    into slot j; aux gets "_ok"."""
+    chunk, aux = _decision(decide, params, obs["state"], obs["instruction"], key, knobs)
+    return *_place(chunks, made, chunk, j), aux
 
 
 def _act(step, config: RolloutConfig, s, chunks, made, t, steps_at, bad, last_ok):
@@ -208,7 +218,7 @@ def _device_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
                     s, chunks, made, aux_buf = args
                     j = jnp.asarray(decision_of)[t]
                     i = n * q + j
-                    chunks, made, aux = _decide_now(decide, q, params, s.obs, chunks, made, j, keys[i], _at(knobs, i))
+                    chunks, made, aux = _decide_now(decide, params, s.obs, chunks, made, j, keys[i], _at(knobs, i))
                     aux_buf = jax.tree.map(lambda buf, x: jax.lax.dynamic_update_index_in_dim(buf, x, i, 0), aux_buf, aux)
                     return s, chunks, made, aux_buf
 
@@ -286,27 +296,20 @@ def _env_pieces(env, config: RolloutConfig, mesh: Mesh):
     return _RESETS[k], _ACTS[ka]
 
 
-def _decide_piece(decide: Callable, q: int, mesh: Mesh) -> Callable:
-    """The jitted decision of a decider with q decisions a cycle, shared by every host-loop rollout
-    of that decider on `mesh` in the process (whatever the env or protocol: it reads the
-    observation alone). `tap_decider` and `policy_decider` return one function per config, so
-    rebuilding a rollout does not recompile its decider."""
-    k = (decide, q, mesh)
+def _decide_piece(decide: Callable, mesh: Mesh) -> tuple[Callable, Callable]:
+    """The jitted decision `(params, state, instruction, key, i, knobs) -> (chunk, aux)` of a
+    decider (decision i of the episode), shared by every host-loop rollout of that decider on
+    `mesh` in the process, whatever the env, protocol or episode length (it reads the observation
+    alone; its `eval_shape` gives the loop its buffers), and the jitted `_place` of its chunk.
+    `tap_decider` and `policy_decider` return one function per config, so rebuilding a rollout
+    does not recompile its decider."""
+    k = (decide, mesh)
     if k not in _DECIDES:
-        def piece(params, state, instruction, chunks, made, j, i, keys, knobs):
-            return _decide_now(decide, q, params, {"state": state, "instruction": instruction}, chunks, made, j,
-                               keys[i], _at(knobs, i))
-
-        _DECIDES[k] = jax.jit(piece, out_shardings=NamedSharding(mesh, PartitionSpec()))
+        rep = NamedSharding(mesh, PartitionSpec())
+        _DECIDES[k] = (jax.jit(lambda params, state, instruction, key, i, knobs: _decision(
+                           decide, params, state, instruction, key, _at(knobs, i)), out_shardings=rep),
+                       jax.jit(_place, out_shardings=rep))
     return _DECIDES[k]
-
-
-@functools.lru_cache(maxsize=None)
-def _decision_shapes(decide: Callable) -> Callable:
-    """decide as one jitted function of its inputs: its `eval_shape` traces once per input shapes
-    (a fresh lambda per batch retraced the whole decider, seconds for TapSampling on a CPU)."""
-    return jax.jit(lambda params, state, instruction, key, knobs: decide(params, state, instruction, key,
-                                                                         _at(knobs, 0)))
 
 
 def _host_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
@@ -315,11 +318,12 @@ def _host_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
     def run(params, keys, task_arg, key, knobs=None, split=None):
         mesh = _mesh_of(keys)
         reset, act = _env_pieces(env, config, mesh)
-        decide_jit = _decide_piece(decide, q, mesh)
+        decide_jit, place = _decide_piece(decide, mesh)
         per_env, rep = NamedSharding(mesh, PartitionSpec("env")), NamedSharding(mesh, PartitionSpec())
         s = reset(keys, task_arg, split)
         b = s.done.shape[0]
-        chunk0, aux0 = _decision_shapes(decide).eval_shape(params, s.obs["state"], s.obs["instruction"], key, knobs)
+        chunk0, aux0 = decide_jit.eval_shape(params, s.obs["state"], s.obs["instruction"], key, jnp.int32(0), knobs)
+        aux0.pop("_ok")
         _check_fits(config, chunk0.shape[1])
         dkeys = jax.random.split(key, config.num_decisions)
         aux_buf = jax.tree.map(lambda x: np.zeros((config.num_decisions,) + x.shape, x.dtype), aux0)
@@ -335,8 +339,9 @@ def _host_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
             for t in range(cycle):
                 if t in decide_at:
                     j = decide_at.index(t)
-                    chunks, made, aux = decide_jit(params, s.obs["state"], s.obs["instruction"], chunks, made,
-                                                   jnp.int32(j), jnp.int32(n * q + j), dkeys, knobs)
+                    chunk, aux = decide_jit(params, s.obs["state"], s.obs["instruction"], dkeys[n * q + j],
+                                            jnp.int32(n * q + j), knobs)
+                    chunks, made = place(chunks, made, chunk, jnp.int32(j))
                     last_ok = aux.pop("_ok")
                     taken.append((n * q + j, aux))
                 s, steps_at, bad, row = act(s, chunks, made, jnp.int32(t), steps_at, bad, last_ok)
