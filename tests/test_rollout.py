@@ -58,6 +58,35 @@ def short_reset_step(short_env):
     return jax.jit(short_env.reset), jax.jit(short_env.step)
 
 
+def test_the_host_loop_compiles_each_piece_once(short_env):
+    """Two protocols, two episode lengths, two batches each: one compiled reset, one act per
+    protocol and one decision, whatever the episode length (the pieces' inputs keep one sharding
+    from the first call on, and the decision sees one key, not the episode's key array)."""
+    env, b = short_env, 4
+    keys = jax.random.split(jax.random.key(0), b)
+    mesh = R._mesh_of(keys)
+
+    def decide(params, obs, instruction, key, knobs):
+        return jnp.zeros((obs.shape[0], 10, 7)) + jax.random.uniform(key, ()), {"u": obs[:, 0]}
+
+    def sizes():
+        env_key = (type(env), env.config, mesh)
+        acts = {k: f._cache_size() for k, f in R._ACTS.items() if k[:3] == env_key}
+        return R._RESETS[env_key]._cache_size() if env_key in R._RESETS else 0, acts
+
+    resets0, acts0 = sizes()
+    for protocol, cycles in (("hi3", 1), ("hi3", 2), ("chunk", 2)):
+        run = R.make_rollout(env, decide, R.RolloutConfig(protocol, execute=2, num_cycles=cycles, loop="host"))
+        for seed in (1, 2):
+            _, rec = run(None, keys, jnp.arange(b), jax.random.key(seed))
+            assert np.asarray(rec.aux["u"]).shape[1] == b
+    decision, place = R._DECIDES[(decide, mesh)]
+    assert decision._cache_size() == 1 and place._cache_size() == 2  # place: one per cycle length q (3, 1)
+    resets, acts = sizes()
+    assert resets - resets0 <= 1 and len(acts) - len(acts0) <= 2
+    assert all(n - acts0.get(k, 0) <= 1 for k, n in acts.items())
+
+
 @pytest.mark.parametrize("protocol", ["chunk", "hi3"])
 def test_rollout_matches_a_plain_python_loop(short_env, short_reset_step, protocol):
     """4 environments, fixed chunks per decision: the host-loop rollout == env.step in a Python loop
