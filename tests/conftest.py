@@ -12,6 +12,31 @@ import pytest  # noqa: E402
 import configs  # noqa: E402
 import tapjax  # noqa: E402
 
+# TAPJAX_COMPILE_LOG=<dir>: every XLA compile of this process (tests, not their child processes)
+# goes to <dir>/<pid>.tsv as "test id, function, seconds": where a suite's compile time goes
+# (a persistent-cache hit compiles nothing and is not listed).
+_current_test = ["(collection)"]
+if os.environ.get("TAPJAX_COMPILE_LOG"):
+    import pathlib
+
+    from jax import monitoring
+
+    _log = pathlib.Path(os.environ["TAPJAX_COMPILE_LOG"])
+    _log.mkdir(parents=True, exist_ok=True)
+    _log = _log / f"{os.getpid()}.tsv"
+
+    def _record(event, seconds, fun_name="?", **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            with open(_log, "a") as f:
+                f.write(f"{_current_test[0]}\t{fun_name}\t{seconds:.3f}\n")
+
+    monitoring.register_event_duration_secs_listener(_record)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item):
+    _current_test[0] = item.nodeid
+
 H, A = 10, 7
 _TINY = configs.get("tiny")
 TINY_VAE = _TINY.vae

@@ -194,7 +194,8 @@ def test_one_and_eight_devices_give_the_same_rollout():
             out[n] = [rec.steps_at.tolist(), rec.completed.tolist()]
         print("RESULT", json.dumps([len(jax.devices()), out]))
     """
-    env = dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS="--xla_force_host_platform_device_count=8")
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=8".strip()
+    env = dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS=flags)
     r = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env=env, capture_output=True, text=True,
                        timeout=1200, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]

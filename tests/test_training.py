@@ -142,7 +142,8 @@ def test_one_and_eight_devices_give_the_same_losses(dataset, tmp_path):
     """
     results = {}
     for n in (1, 8):
-        r = _run_child(code, {"XLA_FLAGS": f"--xla_force_host_platform_device_count={n}"})
+        flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={n}".strip()
+        r = _run_child(code, {"XLA_FLAGS": flags})
         assert r.returncode == 0, r.stderr[-3000:]
         ndev, val = json.loads(r.stdout.split("RESULT", 1)[1])
         assert ndev == n
