@@ -14,7 +14,7 @@ import tapjax  # noqa: E402
 
 # TAPJAX_COMPILE_LOG=<dir>: every XLA compile of this process (tests, not their child processes)
 # goes to <dir>/<pid>.tsv as "test id, function, seconds": where a suite's compile time goes
-# (a persistent-cache hit compiles nothing and is not listed).
+# (a persistent-cache hit is listed too, with the few milliseconds its load took).
 _current_test = ["(collection)"]
 if os.environ.get("TAPJAX_COMPILE_LOG"):
     import pathlib
