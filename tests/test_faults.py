@@ -5,6 +5,7 @@ asserts that nothing is lost and that the message names what is wrong."""
 import dataclasses
 import os
 import pathlib
+import shutil
 import signal
 import subprocess
 import sys
@@ -43,12 +44,22 @@ def _cfg(dataset, out, **kw):
     return dataclasses.replace(configs.training("vae", "tiny"), data=str(dataset), out=out, **kw)
 
 
+@pytest.fixture(scope="module")
+def finished_run(dataset, tmp_path_factory):
+    """A finished tiny VAE run with steps 50 and 100 (both intact), trained once per module."""
+    out = tmp_path_factory.mktemp("finished") / "run"
+    vae.train(_cfg(dataset, out))
+    assert checkpoint.steps(out / "checkpoints") == [100, 50]
+    return out
+
+
 @pytest.fixture()
-def run(dataset, tmp_path):
-    """A finished tiny VAE run with steps 50 and 100 (both intact)."""
-    vae.train(_cfg(dataset, tmp_path / "run"))
+def run(finished_run, tmp_path):
+    """A fresh copy of the finished run for each test to damage (a run's folder is relocatable:
+    the resume check leaves its path out)."""
+    shutil.copytree(finished_run, tmp_path / "run")
     ck = tmp_path / "run" / "checkpoints"
-    assert checkpoint.steps(ck) == [100, 50]
+    assert checkpoint.steps(ck) == [100, 50] and checkpoint.verify_step(ck, 100) is None
     return ck
 
 
