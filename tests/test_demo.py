@@ -4,6 +4,7 @@ is impossible; `--from-scratch` trains the tiny preset first and runs on it."""
 
 import json
 
+import numpy as np
 import pytest
 
 from eval import demo
@@ -29,6 +30,9 @@ def test_the_main_job_on_the_shipped_models_says_how_to_get_opengl(tmp_path, cap
     said = capsys.readouterr().out
     assert "apt-get install libosmesa6" in said and "MUJOCO_GL=osmesa" in said
     assert r.get("video") is None and (out / "demo_trace.npz").exists()  # kept for rendering later
+    tr = np.load(out / "demo_trace.npz")  # one chain of the TapSampling arm, every decision's scores
+    assert 0 <= int(tr["completed"]) <= 5 and tr["scores"].shape[1] == 4 + 4  # (decisions, N + M)
+    assert np.all(np.isfinite(tr["scores"][0]))  # the shipped models scored the first decision
     card = pretrained.load("tabletop").meta["verifier"].get("extra", {}).get("tuned_threshold", {})
     assert r["threshold"] == pytest.approx(card.get("flow", 0.08))  # the threshold the shipped set names
 

@@ -1,5 +1,5 @@
 """The shipped model set: it loads by name, its files match the manifest, its configs are the ones the
-suite and the code expect, a short CPU rollout with it runs; damage is refused with the file's name
+suite and the code expect (the main job's test in test_demo.py runs them closed loop); damage is refused with the file's name
 and the command that regenerates it; `train.ship` writes a set atomically."""
 
 import json
@@ -8,13 +8,11 @@ import shutil
 import subprocess
 import sys
 
-import numpy as np
 import pytest
 
 import configs
 import tapjax
 from tapjax import checkpoint, envs, policies, pretrained
-from tapjax import rollout as R
 from tapjax.envs.scene import OBS_TOKEN_SIZES
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -52,18 +50,6 @@ def test_shipped_configs_are_the_ones_the_code_expects(shipped):
     for stage, meta in shipped.meta.items():  # what trained each model travels with it
         assert meta.get("optim", {}).get("steps", 0) > 0, stage
         assert meta.get("data", {}).get("sha256"), stage
-
-
-def test_shipped_models_run_a_short_cpu_rollout(shipped):
-    """Two chains of a few control steps through the TapSampling decider (the main job's path)."""
-    env = envs.TabletopChain(envs.TabletopConfig(instructions="eval", max_steps=6))
-    pol = shipped.policies["flow"]
-    sampler = tapjax.SamplerConfig(num_policy=2, num_samples=4, gripper_dims=(-1,))
-    run = R.make_rollout(env, R.tap_decider(sampler, pol.config), R.rollout_config(env, "hi3", chain=True))
-    rec = R.run_batched(run, (pol, shipped.tap), np.arange(2), np.zeros(2, int),
-                        R.knobs_for(2, 0.08, sampler.num_candidates), 2)
-    assert rec.completed.shape == (2,) and np.all((rec.completed >= 0) & (rec.completed <= 5))
-    assert np.all(np.isfinite(rec.aux["first_score"][0]))  # (decisions, B): the first decision scored
 
 
 def _copy(tmp_path) -> pathlib.Path:
