@@ -5,9 +5,9 @@
     python -m eval.demo --chains 64 --policy token
 
 Runs `chains` five-task chains of the evaluation set (held-out instruction paraphrases, the authors'
-execution protocol) twice: the base policy alone, and the same policy + TapSampling (N policy
-draws, M posterior samples, the verifier, the threshold the model card names); both on the same
-chains with the same reset keys. Prints the table (average length with 95% bootstrap CIs, success
+execution protocol) twice: the same policy + TapSampling (N policy draws, M posterior samples, the
+verifier, the threshold the model card names), and the base policy alone; both on the same chains
+with the same reset keys (the GIF renders in a subprocess while the base arm runs). Prints the table (average length with 95% bootstrap CIs, success
 at each subtask, the paired gain), writes <out>/demo.{json,md,png}, and a GIF of one chain that
 shows the instruction, every decision's candidate scores and which candidates were kept. Rendering
 needs an offscreen OpenGL (OSMesa or EGL); without one the job says how to get it and still prints
@@ -22,7 +22,9 @@ import os
 import pathlib
 import subprocess
 import sys
+import tempfile
 import time
+from typing import Any
 
 import numpy as np
 import tyro
@@ -86,16 +88,23 @@ def run(cfg: DemoConfig) -> dict:
     seeds = np.full(cfg.chains, cfg.seed)
     print(f"{cfg.chains} chains, policy {cfg.policy}, protocol {cfg.protocol}, {cfg.instructions} instructions, "
           f"physics {env.physics}; N = {cfg.num_policy}, M = {cfg.num_samples}, threshold {thr}", flush=True)
-    t0 = time.perf_counter()
-    base = R.run_batched(R.make_rollout(env, R.policy_decider(pol.config), rc), pol, idx, seeds, None, cfg.chains,
-                         reset_ids=idx)
-    t_base = time.perf_counter() - t0
+    # The TapSampling arm first: its GIF then renders in a subprocess while the base arm runs.
     sampler = SamplerConfig(num_policy=cfg.num_policy, num_samples=cfg.num_samples, gripper_dims=(-1,))
     dec = R.tap_decider(sampler, pol.config, record_candidates=cfg.video)
     t0 = time.perf_counter()
     tap = R.run_batched(R.make_rollout(env, dec, dataclasses.replace(rc, trace=cfg.video)), (pol, models.tap), idx,
                         seeds, R.knobs_for(cfg.chains, thr, sampler.num_candidates), cfg.chains, reset_ids=idx)
     t_tap = time.perf_counter() - t0
+    render = start_video(cfg, env, tap, thr) if cfg.video else None
+    t0 = time.perf_counter()
+    try:
+        base = R.run_batched(R.make_rollout(env, R.policy_decider(pol.config), rc), pol, idx, seeds, None, cfg.chains,
+                             reset_ids=idx)
+    except BaseException:
+        if render is not None:  # no orphaned renderer
+            render.proc.kill()
+        raise
+    t_base = time.perf_counter() - t0
     result = {"policy": cfg.policy, "chains": cfg.chains, "instructions": cfg.instructions, "protocol": cfg.protocol,
               "threshold": thr, "num_policy": cfg.num_policy, "num_samples": cfg.num_samples, "physics": env.physics,
               "base": stats.chain_stats(base.completed), "tapsampling": stats.chain_stats(tap.completed),
@@ -106,8 +115,8 @@ def run(cfg: DemoConfig) -> dict:
     print(md, flush=True)
     (cfg.out / "demo.md").write_text(md)
     plot(result, cfg.out / "demo.png")
-    if cfg.video:
-        result["video"] = video(cfg, env, tap, thr)
+    if render is not None:
+        result["video"] = finish_video(render)
     result["wall_s"]["total"] = time.perf_counter() - t_start
     (cfg.out / "demo.json").write_text(json.dumps(result, indent=2, default=float))
     print(f"wrote {cfg.out}/demo.md, demo.png, demo.json" + (f", {result['video']}" if result.get("video") else "")
@@ -152,10 +161,29 @@ def plot(r: dict, path: pathlib.Path) -> None:
     plt.close(fig)
 
 
-def video(cfg: DemoConfig, env, rec: R.Record, threshold: float) -> str | None:
-    """A GIF of the TapSampling chain that went furthest: frames rendered in a subprocess (the GL
-    backend must be chosen before MuJoCo is imported), with the instruction and each decision's
-    candidate scores drawn beside them. Returns the path, or None (with how to get a GL backend)."""
+@dataclasses.dataclass
+class Render:
+    """A GIF being rendered by `python -m tapjax.envs.render` in a subprocess, one GL backend at a time."""
+
+    trace: pathlib.Path
+    out: pathlib.Path
+    backends: list[str]  # the ones not tried yet
+    gl: str = ""  # the running one
+    proc: subprocess.Popen | None = None
+    log: Any = None  # the running child's stdout + stderr (a temporary file: no pipe to fill)
+
+
+def _launch(r: Render) -> None:
+    r.gl = r.backends.pop(0)
+    r.log = tempfile.TemporaryFile(mode="w+")
+    r.proc = subprocess.Popen([sys.executable, "-m", "tapjax.envs.render", "--trace", str(r.trace), "--out", str(r.out)],
+                              env=dict(os.environ, MUJOCO_GL=r.gl), stdout=r.log, stderr=subprocess.STDOUT, text=True)
+
+
+def start_video(cfg: DemoConfig, env, rec: R.Record, threshold: float) -> Render:
+    """Starts a GIF of the TapSampling chain that went furthest: frames rendered in a subprocess (the
+    GL backend must be chosen before MuJoCo is imported; the job goes on meanwhile), with the
+    instruction and each decision's candidate scores drawn beside them. `finish_video` waits."""
     i = int(np.argmax(rec.completed))
     tr = rec.trace
     steps = int(np.argmax(tr["done"][:, i])) + 1 if tr["done"][:, i].any() else len(tr["done"])
@@ -164,24 +192,43 @@ def video(cfg: DemoConfig, env, rec: R.Record, threshold: float) -> str | None:
     rc = R.rollout_config(env, cfg.protocol, chain=True)
     decision_steps = np.array([n * rc.cycle + d for n in range(rc.num_cycles) for d in rc.decide_at])
     texts = [env.instruction_text(t, 0) for t in chain]
+    cfg.out.mkdir(parents=True, exist_ok=True)
     data = cfg.out / "demo_trace.npz"
     np.savez_compressed(data, qpos=tr["qpos"][:steps, i], led=tr["led"][:steps, i], light=tr["light"][:steps, i],
                         subtask=tr["subtask"][:steps, i], scores=rec.aux["scores"][:, i], kept=rec.aux["kept"][:, i],
                         decision_steps=decision_steps, texts=np.array(texts), threshold=np.float32(threshold),
                         completed=np.int32(rec.completed[i]), chain_index=np.int32(i))
-    out = cfg.out / "demo.gif"
+    r = Render(data, cfg.out / "demo.gif", [os.environ["MUJOCO_GL"]] if os.environ.get("MUJOCO_GL") else ["egl", "osmesa"])
+    _launch(r)
+    return r
+
+
+def finish_video(r: Render, timeout: float = 900.0) -> str | None:
+    """Waits for the render; a backend that fails gives way to the next. Returns the GIF's path, or
+    None (after saying how to get a GL backend)."""
     errors = []
-    for gl in ([os.environ["MUJOCO_GL"]] if os.environ.get("MUJOCO_GL") else ["egl", "osmesa"]):
-        r = subprocess.run([sys.executable, "-m", "tapjax.envs.render", "--trace", str(data), "--out", str(out)],
-                           env=dict(os.environ, MUJOCO_GL=gl), capture_output=True, text=True, timeout=900)
-        if r.returncode == 0:
-            print(r.stdout.strip().splitlines()[-1] if r.stdout.strip() else f"wrote {out}")
-            return str(out)
-        errors.append(f"MUJOCO_GL={gl}: {(r.stderr.strip().splitlines() or ['?'])[-1]}")
+    while True:
+        try:
+            code = r.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            r.proc.kill()
+            r.proc.wait()
+            code = None
+        r.log.seek(0)
+        said = r.log.read().strip().splitlines()
+        r.log.close()
+        if code == 0:
+            print(said[-1] if said else f"wrote {r.out}")
+            return str(r.out)
+        errors.append(f"MUJOCO_GL={r.gl}: " + (f"timed out after {timeout:.0f} s" if code is None else
+                                               (said[-1] if said else f"exit code {code}")))
+        if not r.backends:
+            break
+        _launch(r)
     print("No video: rendering needs an offscreen OpenGL and none worked here (" + "; ".join(errors) + "). "
           "On Debian/Ubuntu: `apt-get install libosmesa6`, then `MUJOCO_GL=osmesa bash scripts/demo.sh`; on a GPU "
-          f"machine `MUJOCO_GL=egl`. The chain's trace is kept in {data} (render it later with "
-          f"`MUJOCO_GL=osmesa python -m tapjax.envs.render --trace {data} --out {out}`).")
+          f"machine `MUJOCO_GL=egl`. The chain's trace is kept in {r.trace} (render it later with "
+          f"`MUJOCO_GL=osmesa python -m tapjax.envs.render --trace {r.trace} --out {r.out}`).")
     return None
 
 

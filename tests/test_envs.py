@@ -331,6 +331,26 @@ def test_episodes_render_to_gif_and_mp4(tmp_path):
         assert back.shape[0] == 6 and back.shape[1:3] == (48, 64)
 
 
+
+def test_annotated_frames_put_the_latest_decisions_panel_beside_each_scene(monkeypatch):
+    """A trace of 8 steps, decisions at steps 0 and 4, rendered every 2 steps: 4 frames (H, 2W, 3),
+    the scene on the left, and on the right a panel that changes at the second decision only."""
+    from tapjax.envs import render
+
+    scene = lambda q, led, light, **kw: [np.full((60, 80, 3), 10 * t, np.uint8) for t in range(0, len(q), kw["every"])]  # noqa: E731
+    monkeypatch.setattr(render, "render_frames", scene)  # no OpenGL needed: the scene is a stand-in
+    trace = {"qpos": np.zeros((8, 3)), "led": np.zeros(8), "light": np.zeros(8), "subtask": np.zeros(8, int),
+             "decision_steps": np.array([0, 4]), "scores": np.array([[0.1, -0.2, 0.3], [-0.3, 0.2, 0.0]]),
+             "kept": np.array([[1, 0, 1], [0, 1, 0]], bool), "texts": np.array(["open the drawer"] * 5),
+             "threshold": np.float32(0.0)}
+    frames = render.annotated_frames(trace, every=2)
+    assert len(frames) == 4 and all(f.shape == (60, 160, 3) and f.dtype == np.uint8 for f in frames)
+    for f, t in zip(frames, range(0, 8, 2)):
+        assert np.all(f[:, :80] == 10 * t)  # the scene, unchanged
+    panels = [f[:, 80:] for f in frames]
+    assert np.array_equal(panels[0], panels[1]) and np.array_equal(panels[2], panels[3])  # steps 0, 2 | 4, 6
+    assert not np.array_equal(panels[1], panels[2])
+
 def test_every_task_is_one_registered_spec():
     """Each task is one TaskSpec in the registry (program, success, precondition, effect, setup,
     instructions); the names, the instruction table and the task index all come from it."""

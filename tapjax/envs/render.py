@@ -77,8 +77,11 @@ def save_video(frames: list[np.ndarray], path: str | pathlib.Path, fps: float = 
 
 
 def annotated_frames(trace: dict, every: int = 2, camera: str = "front") -> list[np.ndarray]:
-    """Frames of a trace with a side panel: the subtask's instruction and the latest decision's K
-    candidate scores (bars; kept ones in blue, the threshold dashed)."""
+    """Frames (H, 2W, 3) of a trace: the scene, and beside it a panel with the subtask's instruction
+    and the latest decision's K candidate scores (bars; kept ones in blue, the threshold dashed).
+
+    The panel changes only at a decision or a new subtask, so it is drawn once per (decision,
+    subtask) and reused for the frames between (matplotlib's draw is most of a frame's cost)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -90,31 +93,33 @@ def annotated_frames(trace: dict, every: int = 2, camera: str = "front") -> list
     scores, kept = np.asarray(trace["scores"]), np.asarray(trace["kept"])
     texts = [str(t) for t in trace["texts"]]
     k = scores.shape[1]
-    fig = plt.figure(figsize=(8.0, 3.0), dpi=80)
-    ax_img = fig.add_axes([0.0, 0.0, 0.5, 0.86])
-    ax_bar = fig.add_axes([0.58, 0.14, 0.4, 0.66])
-    title = fig.text(0.01, 0.93, "", fontsize=10)
-    img = ax_img.imshow(scenes[0])
-    ax_img.axis("off")
+    h, w = scenes[0].shape[:2]
+    fig = plt.figure(figsize=(w / 80.0, h / 80.0), dpi=80)  # the panel: the scene's size
+    ax_bar = fig.add_axes([0.2, 0.17, 0.76, 0.6])
+    title = fig.text(0.02, 0.93, "", fontsize=8, wrap=True)
     bars = ax_bar.bar(np.arange(k), np.zeros(k), color="#bbbbbb")
     ax_bar.axhline(float(trace["threshold"]), ls="--", color="k", lw=0.8)
     lo, hi = np.percentile(scores[scores > -1e8], [1, 99]) if np.any(scores > -1e8) else (-0.1, 0.1)
-    ax_bar.set(ylim=(min(lo, -0.02), max(hi, float(trace["threshold"]) + 0.02)), xlabel="candidate (N policy, then M sampled)",
-               ylabel="predicted progress")
-    sub = ax_bar.set_title("", fontsize=8)
+    ax_bar.set_ylim(min(lo, -0.02), max(hi, float(trace["threshold"]) + 0.02))
+    ax_bar.set_xlabel("candidate (N policy, then M sampled)", fontsize=7)
+    ax_bar.set_ylabel("predicted progress", fontsize=7)
+    ax_bar.tick_params(labelsize=6)
+    sub = ax_bar.set_title("", fontsize=7)
+    panels: dict[tuple[int, int], np.ndarray] = {}
     out = []
     for frame, t in zip(scenes, steps):
-        j = int(np.searchsorted(dsteps, t, side="right")) - 1  # the latest decision at or before step t
+        j = max(int(np.searchsorted(dsteps, t, side="right")) - 1, 0)  # the latest decision at or before step t
         st = int(trace["subtask"][t])
-        title.set_text(f"subtask {st + 1}/5: \"{texts[st]}\"")
-        img.set_data(frame)
-        s, kp = scores[max(j, 0)], kept[max(j, 0)]
-        for b, v, kk in zip(bars, s, kp):
-            b.set_height(max(v, -1.0))
-            b.set_color("#3b6fb6" if kk else "#bbbbbb")
-        sub.set_text(f"decision {j + 1}: {int(kp.sum())} of {k} kept (score > threshold); step {t}")
-        fig.canvas.draw()
-        out.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
+        if (j, st) not in panels:
+            title.set_text(f"subtask {st + 1}/5: \"{texts[st]}\"")
+            s, kp = scores[j], kept[j]
+            for b, v, kk in zip(bars, s, kp):
+                b.set_height(max(v, -1.0))
+                b.set_color("#3b6fb6" if kk else "#bbbbbb")
+            sub.set_text(f"decision {j + 1}: {int(kp.sum())} of {k} kept (score > threshold)")
+            fig.canvas.draw()
+            panels[(j, st)] = np.asarray(fig.canvas.buffer_rgba())[:h, :w, :3].copy()
+        out.append(np.concatenate([frame, panels[(j, st)]], axis=1))
     plt.close(fig)
     return out
 
