@@ -7,11 +7,11 @@
 Runs `chains` five-task chains of the evaluation set (held-out instruction paraphrases, the authors'
 execution protocol) twice: the same policy + TapSampling (N policy draws, M posterior samples, the
 verifier, the threshold the model card names), and the base policy alone; both on the same chains
-with the same reset keys (the GIF renders in a subprocess while the base arm runs). Prints the table (average length with 95% bootstrap CIs, success
-at each subtask, the paired gain), writes <out>/demo.{json,md,png}, and a GIF of one chain that
-shows the instruction, every decision's candidate scores and which candidates were kept. Rendering
-needs an offscreen OpenGL (OSMesa or EGL); without one the job says how to get it and still prints
-the table.
+with the same reset keys (the GIF renders in a subprocess while the base arm runs). Prints the
+table (average length with 95% bootstrap CIs, success at each subtask, the paired gain), writes
+<out>/demo.{json,md,png}, and a GIF of one chain that shows the instruction, every decision's
+candidate scores and which candidates were kept. Rendering needs an offscreen OpenGL (OSMesa or
+EGL); without one the job says how to get it and still prints the table.
 """
 
 from __future__ import annotations

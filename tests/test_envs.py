@@ -331,7 +331,6 @@ def test_episodes_render_to_gif_and_mp4(tmp_path):
         assert back.shape[0] == 6 and back.shape[1:3] == (48, 64)
 
 
-
 def test_annotated_frames_put_the_latest_decisions_panel_beside_each_scene(monkeypatch):
     """A trace of 8 steps, decisions at steps 0 and 4, rendered every 2 steps: 4 frames (H, 2W, 3),
     the scene on the left, and on the right a panel that changes at the second decision only."""
@@ -350,6 +349,7 @@ def test_annotated_frames_put_the_latest_decisions_panel_beside_each_scene(monke
     panels = [f[:, 80:] for f in frames]
     assert np.array_equal(panels[0], panels[1]) and np.array_equal(panels[2], panels[3])  # steps 0, 2 | 4, 6
     assert not np.array_equal(panels[1], panels[2])
+
 
 def test_every_task_is_one_registered_spec():
     """Each task is one TaskSpec in the registry (program, success, precondition, effect, setup,

@@ -1,7 +1,7 @@
 # The TapSampling decision of the main job, piece by piece, on the shipped models (B = 32, N = 4, M = 20).
 # Run from the repository root: JAX_PLATFORMS=cpu .venv/bin/python results/main_job_cpu_07de808/decision_probe.py
 import time, jax, jax.numpy as jnp, numpy as np
-from tapjax import pretrained, vae, verifier, policies
+from tapjax import pretrained, vae, policies
 import tapjax
 m = pretrained.load("tabletop")
 pol = m.policies["flow"]; V = m.tap.vae; W = m.tap.verifier
@@ -20,7 +20,6 @@ def bench(name, f, *a):
     print(f"{name:28s} {dt*1000:8.1f} ms  {fl.get('flops', 0)/1e9:6.2f} GFLOP", flush=True)
 chunks = jnp.tanh(jnp.asarray(rng.normal(size=(B, N, 10, 7)).astype(np.float32)))
 z = jnp.asarray(rng.normal(size=(B * K, V.config.latent_dim)).astype(np.float32))
-cands = jnp.tanh(jnp.asarray(rng.normal(size=(B, K, 10, 7)).astype(np.float32)))
 bench("policy sample N=4", lambda o, i, k: policies.sample(pol, o, i, k, N), obs, ins, jax.random.key(0))
 bench("vae encode B*N", lambda c: vae.encode(V, c.reshape(B * N, 10, 7)), chunks)
 bench("vae decode B*M", lambda zz: vae.decode(V, zz[: B * M]), z)

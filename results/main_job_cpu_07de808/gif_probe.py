@@ -1,7 +1,8 @@
 # The GIF path on a synthetic 1200-step trace: scene rendering, the side panel, GIF encoding.
 # Run from the repository root: MUJOCO_GL=egl JAX_PLATFORMS=cpu .venv/bin/python results/main_job_cpu_07de808/gif_probe.py
-import time, numpy as np, os
-from tapjax.envs import render, scene
+import os, tempfile, time
+import numpy as np
+from tapjax.envs import render
 import mujoco
 m = mujoco.MjModel.from_xml_path(str(__import__("pathlib").Path(render.__file__).parent / "tabletop.xml"))
 T = 1200
@@ -13,4 +14,5 @@ t = time.perf_counter(); fr = render.render_frames(q, tr["led"], tr["light"]); t
 print("render", len(fr), t1 - t)
 t = time.perf_counter(); out = render.annotated_frames(tr); t2 = time.perf_counter()
 print("render+annotate", t2 - t)
-t = time.perf_counter(); render.save_video(out, "/tmp/prof/x.gif"); print("gif", time.perf_counter() - t, os.path.getsize("/tmp/prof/x.gif") / 1e6, "MB")
+t = time.perf_counter(); gif = os.path.join(tempfile.mkdtemp(), "x.gif"); render.save_video(out, gif)
+print("gif", time.perf_counter() - t, os.path.getsize(gif) / 1e6, "MB")
