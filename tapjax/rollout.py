@@ -286,13 +286,20 @@ def _env_pieces(env, config: RolloutConfig, mesh: Mesh):
     one compile of the physics (an env is a pure function of its config)."""
     per_env = NamedSharding(mesh, PartitionSpec("env"))
     k = (type(env), env.config, mesh)
+    # Named functions, not lambdas: compile logs and profiles say jit(host_reset), jit(host_act).
     if k not in _RESETS:
-        _RESETS[k] = jax.jit(lambda keys, task_arg, split: jax.vmap(
-            env.reset, in_axes=(0, 0, None if split is None else 0))(keys, task_arg, split), out_shardings=per_env)
+        def host_reset(keys, task_arg, split):
+            return jax.vmap(env.reset, in_axes=(0, 0, None if split is None else 0))(keys, task_arg, split)
+
+        _RESETS[k] = jax.jit(host_reset, out_shardings=per_env)
     ka = k + (config.decide_at, config.cycle, config.gripper_dims)
     if ka not in _ACTS:  # always returns the trace row (a few arrays), so traced and plain rollouts share it
         step, traced = wrappers.batch_step(env), dataclasses.replace(config, trace=True)
-        _ACTS[ka] = jax.jit(lambda *a: _act(step, traced, *a), out_shardings=per_env)
+
+        def host_act(*a):
+            return _act(step, traced, *a)
+
+        _ACTS[ka] = jax.jit(host_act, out_shardings=per_env)
     return _RESETS[k], _ACTS[ka]
 
 
@@ -306,9 +313,11 @@ def _decide_piece(decide: Callable, mesh: Mesh) -> tuple[Callable, Callable]:
     k = (decide, mesh)
     if k not in _DECIDES:
         rep = NamedSharding(mesh, PartitionSpec())
-        _DECIDES[k] = (jax.jit(lambda params, state, instruction, key, i, knobs: _decision(
-                           decide, params, state, instruction, key, _at(knobs, i)), out_shardings=rep),
-                       jax.jit(_place, out_shardings=rep))
+
+        def host_decision(params, state, instruction, key, i, knobs):
+            return _decision(decide, params, state, instruction, key, _at(knobs, i))
+
+        _DECIDES[k] = (jax.jit(host_decision, out_shardings=rep), jax.jit(_place, out_shardings=rep))
     return _DECIDES[k]
 
 

@@ -226,8 +226,10 @@ def fit(spec: FitSpec, optim: OptimConfig, out: str | os.PathLike, resume: bool 
         return state, loss
 
     # Data and key are arguments (not closed-over constants baked into the executable); the state is donated.
-    run = jax.jit(lambda s, d, k: jax.lax.scan(functools.partial(one, d, k), s, None, length=optim.steps_per_call),
-                  donate_argnums=0)
+    def train_steps(s, d, k):  # named: compile logs say jit(train_steps)
+        return jax.lax.scan(functools.partial(one, d, k), s, None, length=optim.steps_per_call)
+
+    run = jax.jit(train_steps, donate_argnums=0)
     start = int(state.step)
     history = {"train_loss": [], "eval": []}
     if resume:  # the resumed run's history so far, so the summary covers the whole run
