@@ -162,9 +162,11 @@ class Runner:
         that differ in knobs, splits or same-shaped params reuse it)."""
         protocol = protocol or self.cfg.protocol
         key = (name, env, protocol)
+        e = self.chain_env if env == "chain" else self.task_env
         if key not in self._runs:
-            e = self.chain_env if env == "chain" else self.task_env
             self._runs[key] = R.make_rollout(e, decide, R.rollout_config(e, protocol, self.cfg.execute, env == "chain"))
+        if splits is None:  # the env's default split, spelled out: every arm has one input structure (one reset compile)
+            splits = np.full(len(task_arg), e.default_split)
         t0 = time.perf_counter()
         rec = R.run_batched(self._runs[key], params, np.asarray(task_arg), np.asarray(seeds), knobs,
                             batch or self.cfg.batch, self.mesh, reset_ids=reset_ids, splits=splits)
@@ -199,8 +201,6 @@ class Runner:
         rollout that holds every policy and every strategy (a vmapped select runs all branches,
         each environment keeps its own), in batches of cfg.batch: one compile per env and protocol."""
         chains_idx = np.asarray(chains_idx)
-        if splits is None:  # the environment's default split, spelled out: one input structure, one compile
-            splits = np.full(len(chains_idx), (self.chain_env if env == "chain" else self.task_env).default_split)
         strategies = self.sampler().strategies if strategies is None else strategies
         ms = tuple(self.models.policies[q] for q in self.cfg.policies)
         to_all = np.asarray([STRATEGIES.index(x) for x in strategies], np.int32)

@@ -65,6 +65,7 @@ def dataset(tmp_path_factory):
 
 QUICK = OptimConfig(steps=200, batch_size=32, lr=2e-3, schedule="cosine", warmup_steps=10, steps_per_call=50,
                     eval_every=100, checkpoint_every=100, ema_decay=None)
+VERIFIER_QUICK = dataclasses.replace(QUICK, steps=400, eval_every=200, checkpoint_every=200)
 
 
 def _cfg(kind, dataset, out, **kw):
@@ -79,24 +80,21 @@ def _losses(out):
 @pytest.mark.parametrize("kind", ["policy-flow", "policy-token", "vae", "verifier"])
 def test_each_trainer_lowers_its_loss(kind, dataset, tmp_path):
     """From the first 50 steps to the last 50, the mean training loss drops by a third or more;
-    the run writes its metrics, a loss plot and a loadable checkpoint."""
+    the run writes its metrics, a loss plot and a loadable checkpoint. The verifier (400 steps)
+    also ranks held-out forward chunks above their reversals and signs their mean scores."""
     trainer = {"policy-flow": policy.train, "policy-token": policy.train, "vae": vae.train, "verifier": verifier.train}
     extra = {"eval_episodes_per_task": 0} if kind.startswith("policy") else {}
-    summary = trainer[kind](_cfg(kind, dataset, tmp_path, optim=QUICK, **extra))
+    optim = QUICK if kind != "verifier" else VERIFIER_QUICK
+    summary = trainer[kind](_cfg(kind, dataset, tmp_path, optim=optim, **extra))
     losses = _losses(tmp_path)
-    assert len(losses) == 4 and losses[-1] < 0.67 * losses[0], losses
+    assert len(losses) == optim.steps // optim.steps_per_call and losses[-1] < 0.67 * losses[0], losses
     assert (tmp_path / "loss.png").stat().st_size > 1000
     model, meta = checkpoint.load_model(tmp_path / "checkpoints")
     assert meta["model_config"]["__type__"] == type(model.config).__name__
     assert summary["steps_per_s"] > 0
-
-
-def test_verifier_ranks_forward_above_reversed_on_held_out(dataset, tmp_path):
-    cfg = _cfg("verifier", dataset, tmp_path, optim=dataclasses.replace(QUICK, steps=400, eval_every=200,
-                                                                         checkpoint_every=200))
-    s = verifier.train(cfg)
-    assert s["val_forward_above_reversed"] > 0.9
-    assert s["val_forward_mean"] > 0 > s["val_reversed_mean"]
+    if kind == "verifier":
+        assert summary["val_forward_above_reversed"] > 0.9
+        assert summary["val_forward_mean"] > 0 > summary["val_reversed_mean"]
 
 
 def test_resume_equals_uninterrupted_training(dataset, tmp_path):
@@ -130,26 +128,29 @@ def _run_child(code, env_extra=None):
 
 
 def test_one_and_eight_devices_give_the_same_losses(dataset, tmp_path):
+    """100 verifier steps on this process's one device and, in a child, on eight host devices (the
+    batch split over them): the same losses and validation L1 (longer runs drift apart as float
+    sums of another order do)."""
+    o = OptimConfig(steps=100, batch_size=32, lr=2e-3, steps_per_call=50, eval_every=50, checkpoint_every=50,
+                    ema_decay=None)
+    one = verifier.train(_cfg("verifier", dataset, tmp_path / "1", optim=o))
+    assert len(jax.devices()) == 1
     code = f"""
         import dataclasses, json, jax, configs
         from tapjax.training import verifier
         from tapjax.training.loop import OptimConfig
-        o = OptimConfig(steps=100, batch_size=32, lr=2e-3, steps_per_call=50, eval_every=50, checkpoint_every=50,
-                        ema_decay=None)
-        c = dataclasses.replace(configs.training("verifier", "tiny"), data="{dataset}", out="{tmp_path}/" + str(len(jax.devices())), optim=o)
+        c = dataclasses.replace(configs.training("verifier", "tiny"), data="{dataset}", out="{tmp_path}/8",
+                                optim=OptimConfig(**{dataclasses.asdict(o)!r}))
         s = verifier.train(c)
         print("RESULT", json.dumps([len(jax.devices()), s["val_l1"]]))
     """
-    results = {}
-    for n in (1, 8):
-        flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={n}".strip()
-        r = _run_child(code, {"XLA_FLAGS": flags})
-        assert r.returncode == 0, r.stderr[-3000:]
-        ndev, val = json.loads(r.stdout.split("RESULT", 1)[1])
-        assert ndev == n
-        results[n] = (_losses(tmp_path / str(n)), val)
-    np.testing.assert_allclose(results[8][0], results[1][0], rtol=2e-4)
-    np.testing.assert_allclose(results[8][1], results[1][1], rtol=2e-4)
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=8".strip()
+    r = _run_child(code, {"XLA_FLAGS": flags})
+    assert r.returncode == 0, r.stderr[-3000:]
+    ndev, val = json.loads(r.stdout.split("RESULT", 1)[1])
+    assert ndev == 8
+    np.testing.assert_allclose(_losses(tmp_path / "8"), _losses(tmp_path / "1"), rtol=2e-4)
+    np.testing.assert_allclose(val, one["val_l1"], rtol=2e-4)
 
 
 def test_a_kill_during_save_leaves_the_previous_checkpoint_loadable(tmp_path):
