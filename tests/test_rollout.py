@@ -156,8 +156,11 @@ def test_tap_decider_knobs_select_the_base_draw_and_the_lowest():
     ins = jnp.asarray(tapjax.language.embed(["open the drawer"] * b))
     key = jax.random.key(5)
     sampler = tapjax.SamplerConfig(num_policy=4, num_samples=6, gripper_dims=(-1,))
-    ref = tapjax.make_sample_and_select(sampler, policies.policy_fn(pol.config))(tap, obs, ins, key, None, pol)
-    dec = jax.jit(R.tap_decider(sampler, pol.config))
+    dec = R.tap_decider(sampler, pol.config)
+    # The decider's own jitted sample_and_select (one compile serves the reference and the decider):
+    # every candidate active, so the pool and all its scores come back.
+    ref = dec.sample_and_select(tap, obs, ins, key, policy_params=pol, knobs=R.knobs_for(b, R.NEVER, 10))
+    assert ref.scores.shape == (b, 10) and bool(jnp.all(jnp.isfinite(ref.scores)))
     # One active candidate and a threshold nothing passes: the base policy's own first draw.
     act1, aux1 = dec((pol, tap), obs, ins, key, R.knobs_for(b, R.NEVER, 1))
     np.testing.assert_allclose(act1, tapjax.selection.binarize(ref.candidates[:, 0], (-1,)), atol=1e-5)
