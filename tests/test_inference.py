@@ -8,6 +8,7 @@ from conftest import A, H, TINY_VAE
 
 import tapjax
 from tapjax import inference
+from tapjax.config import STRATEGIES
 
 CFG = tapjax.SamplerConfig(num_policy=4, num_samples=6, threshold=0.0, gripper_dims=(-1,))
 
@@ -59,15 +60,18 @@ def test_deterministic_per_key(models, batch):
 
 
 def test_policy_callable_and_every_strategy(models, batch):
+    """A policy callable with every sampler compiled in (one program): environment i draws its M
+    candidates with STRATEGIES[i]; the N policy chunks come first whatever the sampler."""
     obs, instr, _ = batch
     key = jax.random.key(6)
-    for strategy in ("posterior", "gaussian", "policy"):
-        cfg = dataclasses.replace(CFG, strategy=strategy)
-        out = tapjax.sample_and_select(models, obs, instr, key, cfg, policy=_policy, policy_params=jnp.float32(2.0))
-        k_policy = jax.random.split(key, 3)[0]
-        want = tapjax.sample_policy(_policy, jnp.float32(2.0), obs, instr, k_policy, 4)
-        np.testing.assert_allclose(out.candidates[:, :4], want, rtol=1e-5, atol=1e-6)
-        assert out.candidates.shape == (3, 10, H, A) and bool(jnp.all(jnp.isfinite(out.scores)))
+    every = dataclasses.replace(CFG, strategy=STRATEGIES)
+    assert len(STRATEGIES) == obs.shape[0] == 3
+    out = tapjax.sample_and_select(models, obs, instr, key, every, policy=_policy, policy_params=jnp.float32(2.0),
+                                   knobs=tapjax.default_knobs(every, 3, sampler=np.arange(3, dtype=np.int32)))
+    k_policy = jax.random.split(key, 3)[0]
+    want = tapjax.sample_policy(_policy, jnp.float32(2.0), obs, instr, k_policy, 4)
+    np.testing.assert_allclose(out.candidates[:, :4], want, rtol=1e-5, atol=1e-6)
+    assert out.candidates.shape == (3, 10, H, A) and bool(jnp.all(jnp.isfinite(out.scores)))
     none = tapjax.sample_and_select(models, obs, instr, key, dataclasses.replace(CFG, num_samples=0),
                                     policy=_policy, policy_params=jnp.float32(2.0))
     assert none.candidates.shape == (3, 4, H, A)
