@@ -165,7 +165,7 @@ class Runner:
         e = self.chain_env if env == "chain" else self.task_env
         if key not in self._runs:
             self._runs[key] = R.make_rollout(e, decide, R.rollout_config(e, protocol, self.cfg.execute, env == "chain"))
-        if splits is None:  # the env's default split, spelled out: every arm has one input structure (one reset compile)
+        if splits is None:  # the default split spelled out: one input structure for every arm, one reset compile
             splits = np.full(len(task_arg), e.default_split)
         t0 = time.perf_counter()
         rec = R.run_batched(self._runs[key], params, np.asarray(task_arg), np.asarray(seeds), knobs,

@@ -134,7 +134,7 @@ def test_one_and_eight_devices_give_the_same_losses(dataset, tmp_path):
     o = OptimConfig(steps=100, batch_size=32, lr=2e-3, steps_per_call=50, eval_every=50, checkpoint_every=50,
                     ema_decay=None)
     one = verifier.train(_cfg("verifier", dataset, tmp_path / "1", optim=o))
-    assert len(jax.devices()) == 1
+    assert len(jax.devices()) == 1, "the test process must have one device (XLA_FLAGS sets no device count)"
     code = f"""
         import dataclasses, json, jax, configs
         from tapjax.training import verifier
