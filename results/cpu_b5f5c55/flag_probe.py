@@ -7,17 +7,14 @@ os.environ.setdefault("NPROC", "8")
 import jax, jax.numpy as jnp, numpy as np
 import conftest as C
 import tapjax
-from tapjax import envs, pretrained
+from tapjax import envs, pretrained, timing
 from tapjax.envs import wrappers
 what = sys.argv[1:] or ["pipe", "env", "big"]
 res = []
-def timed(name, f, *a, reps=3):
+def timed(name, f, *a):  # XLA compile alone (lower + compile), then tapjax.timing's median of 5 calls
     t = time.perf_counter(); comp = jax.jit(f).lower(*a).compile(); tc = time.perf_counter() - t
-    r = comp(*a); jax.block_until_ready(r)
-    t = time.perf_counter()
-    for _ in range(reps): r = comp(*a)
-    jax.block_until_ready(r); te = (time.perf_counter() - t) / reps
-    res.append(f"{name}: compile {tc:.1f} s run {te*1000:.1f} ms")
+    run = timing.time_fn(comp, *a, repeats=5)["median_ms"]
+    res.append(f"{name}: compile {tc:.1f} s run {run:.1f} ms")
 if "pipe" in what:
     models = tapjax.TapModels(verifier=tapjax.verifier.init_model(C.TINY_VERIFIER, 1), vae=tapjax.vae.init_model(C.TINY_VAE, 0))
     obs = jax.random.normal(jax.random.key(10), (3, sum(C.OBS_SIZES))); instr = jax.random.normal(jax.random.key(12), (3, C.E))
