@@ -45,12 +45,11 @@ def _rollout_fn(env, steps):
     return run
 
 
-def test_mjx_trajectories_agree_with_cpu_mujoco():
-    """300 physics steps (0.6 s) of the arm closing its hand over resting blocks, same controls:
-    joint angles agree within 2e-3 rad and block positions within 1 mm (float32 MJX vs float64 C)."""
+def _closing_hand():
+    """The arm closing its hand over resting blocks: (model, qpos, ctrl, C MuJoCo's qpos after each
+    of 300 physics steps (0.6 s), float64)."""
     m = scene.mj_model()
     qpos = np.asarray(scene.random_qpos(jax.random.key(0)), np.float64)
-    ix = scene.ids()
     ctrl = np.concatenate([scene.HOME_QPOS + np.array([0.2, 0.1, -0.1, 0.1, 0.0, -0.1, 0.2]), [0.0, 0.0]])
     d = mujoco.MjData(m)
     d.qpos[:], d.ctrl[:] = qpos, ctrl
@@ -59,15 +58,46 @@ def test_mjx_trajectories_agree_with_cpu_mujoco():
     for _ in range(300):
         mujoco.mj_step(m, d)
         cpu.append(d.qpos.copy())
+    return m, qpos, ctrl, np.stack(cpu)
+
+
+def test_mjx_trajectories_agree_with_cpu_mujoco():
+    """300 physics steps (0.6 s) of the arm closing its hand over resting blocks, same controls:
+    joint angles agree within 2e-3 rad and block positions within 1 mm (float32 MJX vs float64 C)."""
+    m, qpos, ctrl, cpu = _closing_hand()
+    ix = scene.ids()
     mx = mjx.put_model(m, impl="jax")
     dx = mjx.make_data(mx).replace(qpos=jnp.asarray(qpos, jnp.float32), ctrl=jnp.asarray(ctrl, jnp.float32))
     run = jax.jit(lambda d: jax.lax.scan(lambda x, _: (mjx.step(mx, x), x.qpos), mjx.forward(mx, d), None, length=300))
     _, traj = run(dx)
-    traj, cpu = np.asarray(traj), np.stack(cpu)
+    traj = np.asarray(traj)
     np.testing.assert_allclose(traj[-1, ix.arm_qpos], cpu[-2, ix.arm_qpos], atol=2e-3)
     for a in ix.block_qpos:
         np.testing.assert_allclose(traj[-1, a : a + 3], cpu[-2, a : a + 3], atol=1e-3)
     assert abs(traj[-1, ix.arm_qpos[0]] - qpos[ix.arm_qpos[0]]) > 0.1  # the arm really moved
+
+
+def test_warp_physics_agrees_with_cpu_mujoco():
+    """The optional Warp backend through the suite's own stepper (`physics.make_stepper(..., "warp")`,
+    one call of 300 substeps) on the case above, within the MJX test's tolerances of C MuJoCo.
+    Skipped where warp-lang is absent (the test install leaves the `warp` extra out)."""
+    from mujoco.mjx import warp as mjxw
+
+    from tapjax.envs import physics
+
+    if not mjxw.WARP_INSTALLED:
+        pytest.skip("warp-lang is not installed (pip install 'tapjax[warp]')")
+    m, qpos, ctrl, cpu = _closing_hand()
+    ix = scene.ids()
+    mx = mjx.put_model(m, impl="jax")
+    dx = mjx.forward(mx, mjx.make_data(mx).replace(qpos=jnp.asarray(qpos, jnp.float32),
+                                                   ctrl=jnp.asarray(ctrl, jnp.float32)))
+    step = physics.make_stepper(m, mx, 300, "warp")
+    q = np.asarray(jax.jit(jax.vmap(step))(jax.tree.map(lambda x: x[None], dx)).qpos[0])
+    np.testing.assert_allclose(q[ix.arm_qpos], cpu[-1, ix.arm_qpos], atol=2e-3)
+    for a in ix.block_qpos:
+        np.testing.assert_allclose(q[a : a + 3], cpu[-1, a : a + 3], atol=1e-3)
+    assert abs(q[ix.arm_qpos[0]] - qpos[ix.arm_qpos[0]]) > 0.1  # the arm really moved
 
 
 def test_c_kinematics_agree_with_mjx_kinematics():
