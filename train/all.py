@@ -15,7 +15,9 @@ base policies with TapSampling is `python -m eval.experiments` on the same root.
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import json
+import os
 import pathlib
 import time
 
@@ -63,15 +65,10 @@ def run(cfg: AllConfig) -> dict:
     if (root / "training.json").exists():  # stages of an earlier (partial) run of this root are kept
         result["stages"] = json.loads((root / "training.json").read_text()).get("stages", {})
 
+    produced: set[str] = set()  # the stages this process ran (the rest come from the file)
+
     def write():
-        (root / "training.json").write_text(json.dumps(result, indent=2, default=str))
-        md = report(result)
-        (root / "training.md").write_text(md)
-        if cfg.report:
-            cfg.report.parent.mkdir(parents=True, exist_ok=True)
-            cfg.report.write_text(md)
-            cfg.report.with_suffix(".json").write_text(json.dumps(result, indent=2, default=str))
-        return md
+        return save(root, result, produced, cfg.report)
 
     root.mkdir(parents=True, exist_ok=True)
     if "collect" not in cfg.skip:
@@ -88,6 +85,7 @@ def run(cfg: AllConfig) -> dict:
             if getattr(cfg, name) is not None:
                 cc = dataclasses.replace(cc, **{name: getattr(cfg, name)})
         rates, count = demonstrations.write(cc)
+        produced.add("collect")
         result["stages"]["collect"] = {"episodes": count, "expert_success": rates, "wall_s": time.perf_counter() - t0,
                                        "dart": cc.dart, "dart_on": cc.dart_on, "dart_off": cc.dart_off,
                                        "episodes_per_task": cc.episodes_per_task, "chains": cc.chains}
@@ -102,6 +100,7 @@ def run(cfg: AllConfig) -> dict:
         if not closed and stage.startswith("policy"):
             c = dataclasses.replace(c, eval_episodes_per_task=0, eval_chains=0)
         result["stages"][stage] = fn(c)
+        produced.add(stage)
         write()
         if cfg.export and checkpoint.latest_step(root / stage / "checkpoints") is not None:
             from tapjax import pretrained
@@ -111,6 +110,36 @@ def run(cfg: AllConfig) -> dict:
     md = write()
     print(md)
     return result
+
+
+def save(root: pathlib.Path, result: dict, produced: set[str], extra: pathlib.Path | None = None) -> str:
+    """Writes <root>/training.{json,md} (and `extra`, its .json beside it): the stages the file holds
+    now, with this process's `produced` stages from `result` in their place; returns the markdown.
+
+    Several train.all processes may train stages of one root at once (scripts/gpu.sh runs the
+    trainers side by side): each merges under a lock and every file is replaced whole, so none
+    loses another's stages and no reader sees half a file. `result["stages"]` becomes the merge."""
+    with open(root / ".training.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if (root / "training.json").exists():
+            disk = json.loads((root / "training.json").read_text()).get("stages", {})
+            result["stages"] = {**disk, **{k: v for k, v in result["stages"].items() if k in produced}}
+        md = report(result)
+        text = json.dumps(result, indent=2, default=str)
+        _replace(root / "training.json", text)
+        _replace(root / "training.md", md)
+        if extra:
+            extra.parent.mkdir(parents=True, exist_ok=True)
+            _replace(extra, md)
+            _replace(extra.with_suffix(".json"), text)
+    return md
+
+
+def _replace(path: pathlib.Path, text: str) -> None:
+    """Writes `path` whole: a temporary file beside it, then an atomic rename."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 def report(r: dict) -> str:
