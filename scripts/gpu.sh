@@ -52,8 +52,8 @@ train_group() {  # trainer stages given one after another: side by side (PARALLE
     for s in "$@"; do train_stage "$s"; done
     return
   fi
-  # Each trainer alone leaves the GPU mostly idle (small kernels, a host sync per step), so running them
-  # together overlaps that idle time. JAX would give the first process 75% of the GPU's memory: share it.
+  # Each trainer runs small kernels with a host round trip per step, so side by side one's kernels can
+  # fill another's gaps (not yet timed on a GPU). JAX would give the first process 75% of the memory.
   local frac pids=() rc=0 s
   frac=$(python3 -c "print(round(0.9 / $#, 3))")
   for s in "$@"; do  # every line of a trainer's output (progress bars too) tagged with its stage
