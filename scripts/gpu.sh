@@ -34,44 +34,62 @@ echo "gpu.sh: preset $PRESET, stages [$stages] root $ROOT, commit ${COMMIT:-$(gi
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null || true
 
 train_stage() {  # one stage of train.all: the others are skipped, earlier results kept in training.json
-  local skip=()
+  local skip=() s
   for s in "${all[@]}"; do [ "$s" = "$1" ] || skip+=("$s"); done
   python3 -m train.all "$PRESET" --root "$ROOT" --skip "${skip[@]}" --report "$OUT/training.md" \
     --export "$ROOT/export" --export-dtype float16 --overwrite ${TRAIN_FLAGS:-}
-  pack_models
 }
 
-pack_models() {  # the exports so far into $OUT/models.tgz, replaced whole (trainers side by side each pack)
-  if [ -d "$ROOT/export" ]; then
-    tar czf "$OUT/models.$BASHPID.tgz" -C "$ROOT" export && mv -f "$OUT/models.$BASHPID.tgz" "$OUT/models.tgz"
+pack_models() {  # the finished exports into $OUT/models.tgz, replaced whole; a failed pack stops nothing
+  [ -d "$ROOT/export" ] || return 0
+  if tar czf "$OUT/models.part" -C "$ROOT" --exclude='*.tmp.npz' export; then
+    mv -f "$OUT/models.part" "$OUT/models.tgz"
+  else
+    rm -f "$OUT/models.part"; echo "gpu.sh: packing models.tgz failed; the exports stay in $ROOT/export" >&2
   fi
 }
 
 train_group() {  # trainer stages given one after another: side by side (PARALLEL=1), each its own process
-  if [ "${PARALLEL:-1}" != 1 ] || [ $# -eq 1 ]; then
-    for s in "$@"; do train_stage "$s"; done
+  if [ "$PARALLEL" = 0 ] || [ $# -eq 1 ]; then
+    for s in "$@"; do train_stage "$s"; pack_models; done
     return
   fi
   # Each trainer runs small kernels with a host round trip per step, so side by side one's kernels can
-  # fill another's gaps (not yet timed on a GPU). JAX would give the first process 75% of the memory.
-  local frac pids=() rc=0 s
-  frac=$(python3 -c "print(round(0.9 / $#, 3))")
-  for s in "$@"; do  # every line of a trainer's output (progress bars too) tagged with its stage
-    XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-$frac} train_stage "$s" \
-      > >(tr '\r' '\n' | sed -u "s/^/[$s] /") 2>&1 &
-    pids+=($!)
+  # fill another's gaps (not yet timed on a GPU). JAX would give each process 75% of the GPU's memory:
+  # the total (XLA_PYTHON_CLIENT_MEM_FRACTION, default 0.9) is split evenly instead.
+  local frac pids=() done_=() rc=0 s k
+  frac=$(python3 -c "print(round(${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.9} / $#, 3))")
+  for s in "$@"; do  # every line of a trainer's output (progress bars too) tagged with its stage, unbuffered
+    XLA_PYTHON_CLIENT_MEM_FRACTION=$frac train_stage "$s" > >(stdbuf -o0 tr '\r' '\n' | sed -u "s/^/[$s] /") 2>&1 &
+    pids+=($!); done_+=(0)
   done
-  for p in "${pids[@]}"; do wait "$p" || rc=$?; done
-  pack_models
+  trap 'kill "${pids[@]}" 2>/dev/null; exit 130' INT TERM  # background jobs ignore SIGINT: stop them too
+  # Pack as each trainer ends (the main shell packs, so no two packs run at once); a trainer that
+  # fails leaves the others running, and their rows and exports are kept.
+  while [[ " ${done_[*]} " == *" 0 "* ]]; do
+    for k in "${!pids[@]}"; do
+      if [ "${done_[$k]}" = 0 ] && ! kill -0 "${pids[$k]}" 2>/dev/null; then
+        wait "${pids[$k]}" || { rc=$?; echo "gpu.sh: trainer $(( k + 1 )) of the group failed (rc $rc)" >&2; }
+        done_[$k]=1; pack_models
+      fi
+    done
+    sleep 2
+  done
+  trap - INT TERM
   return $rc
 }
 
+PARALLEL=${PARALLEL:-1}
+case $PARALLEL in 0|1) ;; *) echo "gpu.sh: PARALLEL must be 0 or 1, got '$PARALLEL'"; exit 2 ;; esac
 read -r -a list <<< "$stages"
 for stage in "${list[@]}"; do
   case $stage in collect|policy-flow|policy-token|vae|verifier|main|report) ;;
     *) echo "gpu.sh: unknown stage $stage (stages: ${all[*]} main report)"; exit 2 ;;
   esac
 done
+if [ "$(printf '%s\n' "${list[@]}" | sort | uniq -d)" ]; then  # two trainers would share one folder
+  echo "gpu.sh: a stage named twice in [$stages]"; exit 2
+fi
 i=0
 while [ $i -lt ${#list[@]} ]; do
   stage=${list[$i]}

@@ -252,24 +252,28 @@ def test_chunks_spanning_a_perturbed_step_are_not_open_loop_targets():
 def test_train_all_processes_on_one_root_keep_each_others_stages(tmp_path):
     """Two train.all processes training stages of one root side by side (scripts/gpu.sh does): each
     saves its own stage into what the file holds then, so the later save keeps the earlier one's
-    row, and a stale copy of another's stage (read when the process began) never overwrites it."""
+    row, its own re-trained stage replaces the file's, and a stale copy of another's stage (read
+    when the process began) never overwrites it. (Sequential saves: the lock itself is not raced.)"""
     from train import all as train_all
 
     def row(loss):
         return {"train_loss": loss, "wall_s": 10.0, "steps_per_s": 100.0}
 
+    root = tmp_path / "run"
     start = {"preset": "tiny", "device": "cpu", "platform": "cpu", "jax": "0", "stages": {"vae": row(9.0)}}
-    a, b = json.loads(json.dumps(start)), json.loads(json.dumps(start))  # both began from this file
-    a["stages"]["vae"] = row(1.0)  # process a re-trained the VAE
-    train_all.save(tmp_path, a, {"vae"})
+    train_all.save(root, json.loads(json.dumps(start)), {"vae"})  # an earlier run's file (root made)
+    a, b = json.loads(json.dumps(start)), json.loads(json.dumps(start))  # both began from that file
+    a["stages"]["vae"] = row(1.0)  # process a re-trained the VAE: its own stage replaces the file's
+    train_all.save(root, a, {"vae"})
+    assert json.loads((root / "training.json").read_text())["stages"] == {"vae": row(1.0)}
     b["stages"]["verifier"] = row(2.0)  # process b trained the verifier; its "vae" is the stale 9.0
-    md = train_all.save(tmp_path, b, {"verifier"}, extra=tmp_path / "report" / "training.md")
-    on_disk = json.loads((tmp_path / "training.json").read_text())["stages"]
+    md = train_all.save(root, b, {"verifier"}, extra=root / "report" / "training.md")
+    on_disk = json.loads((root / "training.json").read_text())["stages"]
     assert on_disk == {"vae": row(1.0), "verifier": row(2.0)} and b["stages"] == on_disk
     assert "| vae | 1000 | 1 |" in md and "| verifier | 1000 | 2 |" in md
-    assert (tmp_path / "report" / "training.md").read_text() == md == (tmp_path / "training.md").read_text()
-    assert json.loads((tmp_path / "report" / "training.json").read_text())["stages"] == on_disk
-    assert sorted(p.name for p in tmp_path.iterdir()) == [".training.lock", "report", "training.json", "training.md"]
+    assert (root / "report" / "training.md").read_text() == md == (root / "training.md").read_text()
+    assert json.loads((root / "report" / "training.json").read_text())["stages"] == on_disk
+    assert sorted(p.name for p in root.iterdir()) == [".training.lock", "report", "training.json", "training.md"]
 
 
 @pytest.mark.timeout(1200)  # a collection, four trainers and one closed-loop rollout compiled on a CPU

@@ -119,6 +119,7 @@ def save(root: pathlib.Path, result: dict, produced: set[str], extra: pathlib.Pa
     Several train.all processes may train stages of one root at once (scripts/gpu.sh runs the
     trainers side by side): each merges under a lock and every file is replaced whole, so none
     loses another's stages and no reader sees half a file. `result["stages"]` becomes the merge."""
+    root.mkdir(parents=True, exist_ok=True)
     with open(root / ".training.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if (root / "training.json").exists():
