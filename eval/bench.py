@@ -22,7 +22,7 @@ import numpy as np
 import tyro
 
 import configs
-from tapjax import envs, language, policies, sampling, timing, vae as vae_lib, verifier as verifier_lib
+from tapjax import envs, files, language, policies, sampling, timing, vae as vae_lib, verifier as verifier_lib
 from tapjax import rollout as R
 from tapjax.config import QwenBackboneConfig, SamplerConfig, VerifierConfig
 from tapjax.inference import TapModels, make_sample_and_select
@@ -247,7 +247,7 @@ def render(path: pathlib.Path) -> dict:
     if not path.exists():
         raise FileNotFoundError(f"render: no bench JSON at {path}; make one with `python -m eval.bench`")
     res = json.loads(path.read_text())
-    path.with_suffix(".md").write_text(markdown(res))
+    files.write_text(path.with_suffix(".md"), markdown(res))
     plot(res, path.with_suffix(".png"))
     return res
 
@@ -281,10 +281,10 @@ def run(cfg: BenchConfig) -> dict:
             res[key] = fn()
             print(section, json.dumps(res[key], default=float), flush=True)
             # Written after every section, so a run cut short keeps what it measured.
-            (cfg.out / f"{cfg.name}.json").write_text(json.dumps(res, indent=2, default=float))
+            files.write_text(cfg.out / f"{cfg.name}.json", json.dumps(res, indent=2, default=float))
     res["wall_s"] = time.perf_counter() - t0
-    (cfg.out / f"{cfg.name}.json").write_text(json.dumps(res, indent=2, default=float))
-    (cfg.out / f"{cfg.name}.md").write_text(markdown(res))
+    files.write_text(cfg.out / f"{cfg.name}.json", json.dumps(res, indent=2, default=float))
+    files.write_text(cfg.out / f"{cfg.name}.md", markdown(res))
     plot(res, cfg.out / f"{cfg.name}.png")
     print(markdown(res))
     return res
@@ -373,7 +373,8 @@ def plot(r: dict, path: pathlib.Path) -> None:
         axes[1].set(xscale="log", yscale="log", xlabel="candidates k", ylabel="ms", title="Verification")
         axes[1].legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with files.replacing(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
 
 

@@ -30,7 +30,7 @@ import numpy as np
 import tyro
 
 from eval import stats
-from tapjax import envs, pretrained, rollout as R
+from tapjax import envs, files, pretrained, rollout as R
 from tapjax.config import SamplerConfig
 
 
@@ -113,12 +113,12 @@ def run(cfg: DemoConfig) -> dict:
     cfg.out.mkdir(parents=True, exist_ok=True)
     md = markdown(result)
     print(md, flush=True)
-    (cfg.out / "demo.md").write_text(md)
+    files.write_text(cfg.out / "demo.md", md)
     plot(result, cfg.out / "demo.png")
     if render is not None:
         result["video"] = finish_video(render)
     result["wall_s"]["total"] = time.perf_counter() - t_start
-    (cfg.out / "demo.json").write_text(json.dumps(result, indent=2, default=float))
+    files.write_text(cfg.out / "demo.json", json.dumps(result, indent=2, default=float))
     print(f"wrote {cfg.out}/demo.md, demo.png, demo.json" + (f", {result['video']}" if result.get("video") else "")
           + f" ({result['wall_s']['total']:.0f} s)")
     return result
@@ -157,7 +157,8 @@ def plot(r: dict, path: pathlib.Path) -> None:
     axes[1].set(xlabel="subtask", ylabel="chains reaching it (%)", title="Success by subtask")
     axes[1].legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with files.replacing(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
 
 
@@ -194,10 +195,11 @@ def start_video(cfg: DemoConfig, env, rec: R.Record, threshold: float) -> Render
     texts = [env.instruction_text(t, 0) for t in chain]
     cfg.out.mkdir(parents=True, exist_ok=True)
     data = cfg.out / "demo_trace.npz"
-    np.savez_compressed(data, qpos=tr["qpos"][:steps, i], led=tr["led"][:steps, i], light=tr["light"][:steps, i],
-                        subtask=tr["subtask"][:steps, i], scores=rec.aux["scores"][:, i], kept=rec.aux["kept"][:, i],
-                        decision_steps=decision_steps, texts=np.array(texts), threshold=np.float32(threshold),
-                        completed=np.int32(rec.completed[i]), chain_index=np.int32(i))
+    with files.replacing(data) as tmp:
+        np.savez_compressed(tmp, qpos=tr["qpos"][:steps, i], led=tr["led"][:steps, i], light=tr["light"][:steps, i],
+                            subtask=tr["subtask"][:steps, i], scores=rec.aux["scores"][:, i], kept=rec.aux["kept"][:, i],
+                            decision_steps=decision_steps, texts=np.array(texts), threshold=np.float32(threshold),
+                            completed=np.int32(rec.completed[i]), chain_index=np.int32(i))
     r = Render(data, cfg.out / "demo.gif", [os.environ["MUJOCO_GL"]] if os.environ.get("MUJOCO_GL") else ["egl", "osmesa"])
     _launch(r)
     return r

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import tapjax.envs as envs
+from tapjax import files
 from tapjax.envs.tabletop import expert_rollout
 
 
@@ -108,7 +109,7 @@ def main(cfg: SpeedConfig) -> dict:
         print(b, result["throughput"][b], flush=True)
     result["expert"] = expert_success(cfg.episodes_per_task, cfg.chains, cfg.joint_episodes_per_task, cfg.physics)
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
-    cfg.out.with_suffix(".json").write_text(json.dumps(result, indent=2))
+    files.write_text(cfg.out.with_suffix(".json"), json.dumps(result, indent=2))
     lines = [f"# Tabletop suite: speed and expert success ({result['device']}, {result['platform']}, jax {result['jax']}, "
              f"physics {result['physics']})", "",
              "| environments | physics steps/s | env steps/s | physics steps/s inside env.step |", "|---|---|---|---|"]
@@ -128,7 +129,7 @@ def main(cfg: SpeedConfig) -> dict:
         lines += ["", f"Expert on {c['n']} evaluation chains: average length {c['avg_len']:.2f}, all five "
                   f"{c['full_rate']:.1%}, success at 1..5: " + ", ".join(f"{s:.1%}" for s in c["success_at"]),
                   "", "Chains ended at: " + ", ".join(f"{t} {n}" for t, n in c["failed_at_task"].items())]
-    cfg.out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    files.write_text(cfg.out.with_suffix(".md"), "\n".join(lines) + "\n")
     print("\n".join(lines))
     return result
 

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import tapjax.envs as envs
-from tapjax import pretrained, rollout
+from tapjax import files, pretrained, rollout
 from tapjax.envs import wrappers
 from tapjax.envs.tabletop import dart_perturb
 
@@ -179,9 +179,9 @@ def run(cfg: OpenLoopConfig) -> dict:
     if cfg.models is not None:
         res["policy"] = policy_protocols(cfg)
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
-    cfg.out.with_suffix(".json").write_text(json.dumps(res, indent=2, default=str))
+    files.write_text(cfg.out.with_suffix(".json"), json.dumps(res, indent=2, default=str))
     md = report(res, cfg)
-    cfg.out.with_suffix(".md").write_text(md)
+    files.write_text(cfg.out.with_suffix(".md"), md)
     print(md)
     return res
 

@@ -15,6 +15,8 @@ import pathlib
 import numpy as np
 import tyro
 
+from tapjax import files
+
 # The paper's numbers (CALVIN ABC->D unless noted) beside ours; the simulator differs.
 PAPER = {
     "main_table": {"flow": ("DP", 2.41, 2.58), "token": ("OpenVLA", 3.30, 3.51)},
@@ -216,7 +218,8 @@ def plot(name: str, r: dict, path: pathlib.Path) -> None:
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with files.replacing(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
 
 
@@ -234,8 +237,8 @@ def write_experiment(out: pathlib.Path, name: str, r: dict) -> None:
     """<name>.json (NaN written as null), <name>.md and <name>.png under `out`."""
     out = pathlib.Path(out)
     clean = _nan_to_none(json.loads(json.dumps({k: v for k, v in r.items() if not k.startswith("_")}, default=float)))
-    (out / f"{name}.json").write_text(json.dumps(clean, indent=2, default=float))
-    (out / f"{name}.md").write_text(markdown(name, clean))
+    files.write_text(out / f"{name}.json", json.dumps(clean, indent=2, default=float))
+    files.write_text(out / f"{name}.md", markdown(name, clean))
     plot(name, clean, out / f"{name}.png")
 
 
@@ -267,5 +270,5 @@ def gather(cfg: ReportConfig) -> str:
 if __name__ == "__main__":
     c = tyro.cli(ReportConfig)
     text = gather(c)
-    (c.out or c.results / "REPORT.md").write_text(text)
+    files.write_text(c.out or c.results / "REPORT.md", text)
     print(text)

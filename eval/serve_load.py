@@ -32,7 +32,7 @@ import time
 import numpy as np
 import tyro
 
-from tapjax import wire
+from tapjax import files, wire
 
 
 @dataclasses.dataclass(frozen=True)
@@ -208,8 +208,8 @@ def run(cfg: LoadConfig) -> dict:
     if u:
         out["compute_bound"]["max_over_unbatched"] = {
             str(c): out["compute_bound"]["max_requests_per_s"] / u[c]["requests_per_s"] for c in u}
-    cfg.out.with_suffix(".json").write_text(json.dumps(out, indent=2, default=float))
-    cfg.out.write_text(markdown(out))
+    files.write_text(cfg.out.with_suffix(".json"), json.dumps(out, indent=2, default=float))
+    files.write_text(cfg.out, markdown(out))
     print(markdown(out))
     return out
 

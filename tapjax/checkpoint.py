@@ -34,7 +34,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import nnx
 
-from tapjax import config as config_lib
+from tapjax import config as config_lib, files
 from tapjax.model import abstract_model
 
 CONFIG_TYPES = {c.__name__: c for c in (config_lib.VAEConfig, config_lib.StateBackboneConfig,
@@ -119,9 +119,7 @@ def step_dir(directory, step: int) -> pathlib.Path:
 
 def _write_integrity(directory, step: int) -> None:
     d = step_dir(directory, step)
-    tmp = d / (INTEGRITY + ".tmp")
-    tmp.write_text(json.dumps({"step": int(step), "files": _files(d)}, indent=1))
-    os.replace(tmp, d / INTEGRITY)
+    files.write_text(d / INTEGRITY, json.dumps({"step": int(step), "files": _files(d)}, indent=1))
 
 
 def verify_step(directory, step: int) -> str | None:

@@ -28,7 +28,7 @@ import jax
 import numpy as np
 from flax import nnx
 
-from tapjax import checkpoint, config as config_lib
+from tapjax import checkpoint, config as config_lib, files
 from tapjax.inference import TapModels
 from tapjax.model import Model, abstract_model
 
@@ -82,10 +82,9 @@ def export(path: str | os.PathLike, model: Model, meta: dict, dtype: str = "floa
             raise ValueError(f"export: {big[0]} holds values beyond float16's range; export it as float32")
         flat = {k: v.astype(np.float16) if np.issubdtype(v.dtype, np.floating) else v for k, v in flat.items()}
     header = {"config": checkpoint.config_to_dict(model.config), "meta": checkpoint.jsonable(meta), "stored": dtype}
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, __header__=np.frombuffer(json.dumps(header).encode(), np.uint8),
-             **{f"params{_SEP}{k}": v for k, v in flat.items()})
-    os.replace(tmp, path)
+    with files.replacing(path) as tmp:
+        np.savez(tmp, __header__=np.frombuffer(json.dumps(header).encode(), np.uint8),
+                 **{f"params{_SEP}{k}": v for k, v in flat.items()})
     return path
 
 
@@ -137,11 +136,7 @@ def write_manifest(folder: str | os.PathLike) -> pathlib.Path:
     folder = pathlib.Path(folder)
     entries = {n: {"bytes": (folder / n).stat().st_size, "sha256": sha256(folder / n)}
                for n in FILES.values() if (folder / n).exists()}
-    path = folder / "MANIFEST.json"
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(entries, indent=2) + "\n")
-    os.replace(tmp, path)
-    return path
+    return files.write_text(folder / "MANIFEST.json", json.dumps(entries, indent=2) + "\n")
 
 
 def verify(folder: str | os.PathLike, names=tuple(FILES)) -> dict:

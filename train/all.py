@@ -17,7 +17,6 @@ from __future__ import annotations
 import dataclasses
 import fcntl
 import json
-import os
 import pathlib
 import time
 
@@ -25,7 +24,7 @@ import jax
 import tyro
 
 import configs
-from tapjax import checkpoint
+from tapjax import checkpoint, files
 from tapjax.envs import demonstrations
 from tapjax.training import policy, vae, verifier
 
@@ -127,20 +126,12 @@ def save(root: pathlib.Path, result: dict, produced: set[str], extra: pathlib.Pa
             result["stages"] = {**disk, **{k: v for k, v in result["stages"].items() if k in produced}}
         md = report(result)
         text = json.dumps(result, indent=2, default=str)
-        _replace(root / "training.json", text)
-        _replace(root / "training.md", md)
+        files.write_text(root / "training.json", text)
+        files.write_text(root / "training.md", md)
         if extra:
-            extra.parent.mkdir(parents=True, exist_ok=True)
-            _replace(extra, md)
-            _replace(extra.with_suffix(".json"), text)
+            files.write_text(extra, md)
+            files.write_text(extra.with_suffix(".json"), text)
     return md
-
-
-def _replace(path: pathlib.Path, text: str) -> None:
-    """Writes `path` whole: a temporary file beside it, then an atomic rename."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def report(r: dict) -> str:

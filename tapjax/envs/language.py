@@ -11,6 +11,7 @@ import pathlib
 
 import numpy as np
 
+from tapjax import files
 from tapjax.envs.tasks import REGISTRY, TASKS
 from tapjax.language import DEFAULT_ENCODER, embed, normalize, table_path
 
@@ -57,9 +58,8 @@ def write_table(encoder: str = DEFAULT_ENCODER) -> pathlib.Path:
     texts = sorted({normalize(t) for t in all_instructions()})
     vectors = minilm.default_encoder()(texts)
     path = table_path(encoder)
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(tmp, texts=np.array(texts), vectors=vectors.astype(np.float32))
-    tmp.replace(path)
+    with files.replacing(path) as tmp:
+        np.savez_compressed(tmp, texts=np.array(texts), vectors=vectors.astype(np.float32))
     return path
 
 

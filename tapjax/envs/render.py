@@ -18,6 +18,8 @@ import pathlib
 
 import numpy as np
 
+from tapjax import files
+
 
 GL_HINT = ("rendering needs an offscreen OpenGL: on a CPU machine `apt-get install libosmesa6` and "
            "`MUJOCO_GL=osmesa`; on a GPU machine `MUJOCO_GL=egl`")
@@ -68,11 +70,11 @@ def save_video(frames: list[np.ndarray], path: str | pathlib.Path, fps: float = 
     import imageio.v3 as iio
 
     path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix == ".gif":
-        iio.imwrite(path, np.stack(frames), duration=1000.0 / fps, loop=0)
-    else:
-        iio.imwrite(path, np.stack(frames), fps=fps)
+    with files.replacing(path) as tmp:  # the temporary name keeps the suffix that picks the format
+        if path.suffix == ".gif":
+            iio.imwrite(tmp, np.stack(frames), duration=1000.0 / fps, loop=0)
+        else:
+            iio.imwrite(tmp, np.stack(frames), fps=fps)
     return path
 
 

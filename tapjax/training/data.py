@@ -7,6 +7,7 @@ import pathlib
 
 import numpy as np
 
+from tapjax import files
 from tapjax.data import Episode
 from tapjax.data.chunks import check_episodes
 from tapjax.data.readers import KeyMap, read_episodes
@@ -57,7 +58,7 @@ def fingerprint(spec: str | pathlib.Path) -> dict:
 
 
 def write_summary(out: pathlib.Path, summary: dict) -> None:
-    (pathlib.Path(out) / "summary.json").write_text(json.dumps(summary, indent=2, default=lambda o: float(np.asarray(o))))
+    files.write_text(pathlib.Path(out) / "summary.json", json.dumps(summary, indent=2, default=lambda o: float(np.asarray(o))))
 
 
 def run_dict(cfg) -> dict:

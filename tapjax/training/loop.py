@@ -27,7 +27,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from tqdm import tqdm
 
-from tapjax import checkpoint
+from tapjax import checkpoint, files
 from tapjax.training.state import init_train_state, make_update
 
 
@@ -204,14 +204,14 @@ def fit(spec: FitSpec, optim: OptimConfig, out: str | os.PathLike, resume: bool 
                              + "; ".join(diff))
         state, base_key, _ = checkpoint.restore(ckpt_dir, state, step0)
         rows = [r for r in read_metrics_rows(metrics_file) if r["step"] <= int(state.step)]
-        metrics_file.write_text("".join(json.dumps(r) + "\n" for r in rows))
+        files.write_text(metrics_file, "".join(json.dumps(r) + "\n" for r in rows))
     else:
         if existing and not overwrite:
             raise ValueError(f"out: {out} already holds a run (checkpoint steps {existing}); pass --resume to "
                              f"continue it or --overwrite to replace it")
         if existing:
             shutil.rmtree(ckpt_dir)
-        metrics_file.write_text("")
+        files.write_text(metrics_file, "")
     # The key is placed like the state: a restored key is committed to one device, a fresh one is
     # not, and the two would compile the step program twice (a resumed run would miss the cache).
     state, base_key = jax.device_put((state, base_key), replicated)
@@ -316,5 +316,6 @@ def plot_losses(metrics_file: pathlib.Path, png: pathlib.Path, title: str) -> No
         ax.set(xlabel="step", title="held-out")
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(png, dpi=110)
+    with files.replacing(png) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)

@@ -1,0 +1,64 @@
+"""tapjax.files: a file is replaced whole or not at all, whatever happens while it is written."""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from tapjax import files
+
+
+def test_write_text_replaces_the_file_whole_and_leaves_no_temporary(tmp_path):
+    path = tmp_path / "new" / "result.json"  # the folder is made
+    files.write_text(path, "old")
+    assert files.write_text(path, "new") == path
+    assert path.read_text() == "new"
+    assert sorted(p.name for p in path.parent.iterdir()) == ["result.json"]
+
+
+def test_an_error_mid_write_keeps_the_previous_file_and_removes_the_temporary(tmp_path):
+    path = tmp_path / "result.md"
+    path.write_text("the previous result\n")
+    with pytest.raises(RuntimeError, match="disk full"):
+        with files.replacing(path) as tmp:
+            tmp.write_text("half of a new res")
+            raise RuntimeError("disk full")
+    assert path.read_text() == "the previous result\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["result.md"]
+
+
+def test_a_process_killed_mid_write_leaves_the_previous_file(tmp_path):
+    path = tmp_path / "training.json"
+    path.write_text('{"stages": {"vae": 1}}')
+    child = textwrap.dedent(f"""
+        import os, signal
+        from tapjax import files
+        with files.replacing({str(path)!r}) as tmp:
+            tmp.write_text('{{"stages": {{"va')
+            os.kill(os.getpid(), signal.SIGKILL)
+    """)
+    r = subprocess.run([sys.executable, "-c", child], env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert r.returncode == -9
+    assert path.read_text() == '{"stages": {"vae": 1}}'
+
+
+def test_the_temporary_keeps_the_suffix_so_format_picking_writers_write_the_target(tmp_path):
+    path = tmp_path / "table.npz"
+    assert files.temporary_name(path).name == f".table.npz.{os.getpid()}.tmp.npz"
+    with files.replacing(path) as tmp:
+        np.savez(tmp, x=np.arange(3))  # np.savez appends ".npz" to any name not ending in it
+    with np.load(path) as z:
+        np.testing.assert_array_equal(z["x"], [0, 1, 2])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["table.npz"]
+
+
+def test_a_writer_that_writes_nothing_is_an_error_naming_the_target(tmp_path):
+    path = tmp_path / "plot.png"
+    path.write_bytes(b"old png")
+    with pytest.raises(FileNotFoundError, match="plot.png: the writer left no file"):
+        with files.replacing(path):
+            pass
+    assert path.read_bytes() == b"old png"
