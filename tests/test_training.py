@@ -253,7 +253,7 @@ def test_train_all_processes_on_one_root_keep_each_others_stages(tmp_path):
     """Two train.all processes training stages of one root side by side (scripts/gpu.sh does): each
     saves its own stage into what the file holds then, so the later save keeps the earlier one's
     row, its own re-trained stage replaces the file's, and a stale copy of another's stage (read
-    when the process began) never overwrites it. (Sequential saves: the lock itself is not raced.)"""
+    when the process began) never overwrites it. (Sequential saves; the next test races the lock.)"""
     from train import all as train_all
 
     def row(loss):
@@ -274,6 +274,57 @@ def test_train_all_processes_on_one_root_keep_each_others_stages(tmp_path):
     assert (root / "report" / "training.md").read_text() == md == (root / "training.md").read_text()
     assert json.loads((root / "report" / "training.json").read_text())["stages"] == on_disk
     assert sorted(p.name for p in root.iterdir()) == [".training.lock", "report", "training.json", "training.md"]
+
+
+def test_train_all_saves_racing_from_four_processes_lose_no_stage(tmp_path):
+    """The lock raced: four processes each save their own stage 200 times at once, every save from
+    the row set it began with (as side-by-side trainers do). Each read-merge-write holds the lock,
+    so the file ends with every process's last row and every reader in between parsed a whole file.
+    (With the flock made a no-op, 3 of 4 runs of this test lost a stage.)"""
+    root, go = tmp_path / "run", tmp_path / "go"
+    child = textwrap.dedent(f"""
+        import json, os, pathlib, sys, time
+        from train import all as train_all
+        name, root, go = sys.argv[1], pathlib.Path({str(root)!r}), pathlib.Path({str(go)!r})
+        while not go.exists():
+            time.sleep(0.01)
+        for n in range(200):
+            r = {{"preset": "tiny", "device": "cpu", "platform": "cpu", "jax": "0",
+                 "stages": {{name: {{"train_loss": float(n), "wall_s": 1.0, "steps_per_s": 1.0}}}}}}
+            train_all.save(root, r, {{name}})
+            if (root / "training.json").exists():
+                json.loads((root / "training.json").read_text())  # never half a file
+    """)
+    names = ["policy-flow", "policy-token", "vae", "verifier"]
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(pathlib.Path(__file__).parents[1])}
+    procs = [subprocess.Popen([sys.executable, "-c", child, n], env=env, stderr=subprocess.PIPE, text=True)
+             for n in names]
+    time.sleep(0.5)
+    go.touch()
+    for pr in procs:
+        assert pr.wait(timeout=300) == 0, pr.stderr.read()
+    stages = json.loads((root / "training.json").read_text())["stages"]
+    assert {k: v["train_loss"] for k, v in stages.items()} == {n: 199.0 for n in names}
+
+
+@pytest.mark.parametrize("env, args, message", [
+    ({"PARALLEL": "2"}, ["vae"], "PARALLEL must be 0 or 1, got '2'"),
+    ({}, ["collect", "polcy-flow"], "unknown stage polcy-flow"),
+    ({}, ["vae", "verifier", "vae"], "a stage named twice in [vae verifier vae]"),
+])
+def test_gpu_sh_refuses_bad_input_before_it_installs_or_runs_anything(tmp_path, env, args, message):
+    repo = pathlib.Path(__file__).parents[1]
+    e = {**os.environ, **env, "ROOT": str(tmp_path / "root"), "OUT": str(tmp_path / "out"),
+         "PATH": f"{tmp_path / 'nobin'}:{os.environ['PATH']}"}
+    (tmp_path / "nobin").mkdir()
+    for tool in ("python3", "nvidia-smi"):  # either one started would mean work began
+        (tmp_path / "nobin" / tool).write_text("#!/bin/sh\necho STARTED >&2; exit 99\n")
+        (tmp_path / "nobin" / tool).chmod(0o755)
+    r = subprocess.run(["bash", str(repo / "scripts" / "gpu.sh"), *args], env=e, capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and message in r.stdout and "STARTED" not in r.stdout + r.stderr
+    assert message in (tmp_path / "out" / "log.txt").read_text()
+    assert not any((tmp_path / "root").iterdir())
 
 
 @pytest.mark.timeout(1200)  # a collection, four trainers and one closed-loop rollout compiled on a CPU
