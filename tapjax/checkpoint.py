@@ -20,7 +20,6 @@ Inference-only single-file models (what ships) are `tapjax.pretrained`.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import pathlib
@@ -100,16 +99,8 @@ def jsonable(meta: dict) -> dict:
     return json.loads(json.dumps(meta, default=lambda o: o.item() if isinstance(o, np.generic) else str(o)))
 
 
-def _sha256(path: pathlib.Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _files(step_dir: pathlib.Path) -> dict[str, dict]:
-    return {str(p.relative_to(step_dir)): {"bytes": p.stat().st_size, "sha256": _sha256(p)}
+    return {str(p.relative_to(step_dir)): {"bytes": p.stat().st_size, "sha256": files.sha256(p)}
             for p in sorted(step_dir.rglob("*")) if p.is_file() and p.name != INTEGRITY}
 
 
@@ -138,7 +129,7 @@ def verify_step(directory, step: int) -> str | None:
             return f"step {step}: {p} is missing"
         if p.stat().st_size != w["bytes"]:
             return f"step {step}: {p} has {p.stat().st_size} bytes, {w['bytes']} were written (truncated or replaced)"
-        if _sha256(p) != w["sha256"]:
+        if files.sha256(p) != w["sha256"]:
             return f"step {step}: {p} does not match its SHA-256 from the save (the file is damaged)"
     return None
 

@@ -1,4 +1,4 @@
-"""Files written whole: a temporary file beside the target, then one atomic rename.
+"""Files written whole (a temporary file beside the target, then one atomic rename), and their digests.
 
     with replacing("results/main_table.png") as tmp:   # tmp: ".main_table.png.<pid>.tmp.png"
         fig.savefig(tmp)                               # any writer that takes a path
@@ -15,6 +15,7 @@ the last rename wins whole.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import pathlib
 from collections.abc import Iterator
@@ -41,6 +42,16 @@ def replacing(path: str | os.PathLike) -> Iterator[pathlib.Path]:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def sha256(path: str | os.PathLike) -> str:
+    """The file's SHA-256 (hex), read in 1 MiB blocks: the digest that manifests and checkpoint
+    integrity records store."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def write_text(path: str | os.PathLike, text: str) -> pathlib.Path:

@@ -18,7 +18,6 @@ with an error that names it and the command that regenerates the set.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import pathlib
@@ -123,18 +122,10 @@ def load_file(path: str | os.PathLike) -> tuple[Model, dict]:
     return model, header["meta"]
 
 
-def sha256(path: pathlib.Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def write_manifest(folder: str | os.PathLike) -> pathlib.Path:
     """MANIFEST.json of a set: {file: {"bytes", "sha256"}} of the model files present."""
     folder = pathlib.Path(folder)
-    entries = {n: {"bytes": (folder / n).stat().st_size, "sha256": sha256(folder / n)}
+    entries = {n: {"bytes": (folder / n).stat().st_size, "sha256": files.sha256(folder / n)}
                for n in FILES.values() if (folder / n).exists()}
     return files.write_text(folder / "MANIFEST.json", json.dumps(entries, indent=2) + "\n")
 
@@ -157,7 +148,7 @@ def verify(folder: str | os.PathLike, names=tuple(FILES)) -> dict:
         if size != want["bytes"]:
             raise ValueError(f"{f}: {size} bytes, the manifest says {want['bytes']} (truncated or replaced); "
                              f"regenerate with {REGENERATE}")
-        digest = sha256(f)
+        digest = files.sha256(f)
         if digest != want["sha256"]:
             raise ValueError(f"{f}: SHA-256 {digest[:12]}... does not match the manifest's {want['sha256'][:12]}...; "
                              f"the file is damaged; regenerate with {REGENERATE}")

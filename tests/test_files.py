@@ -1,5 +1,6 @@
 """tapjax.files: a file is replaced whole or not at all, whatever happens while it is written."""
 
+import hashlib
 import os
 import subprocess
 import sys
@@ -53,6 +54,13 @@ def test_the_temporary_keeps_the_suffix_so_format_picking_writers_write_the_targ
     with np.load(path) as z:
         np.testing.assert_array_equal(z["x"], [0, 1, 2])
     assert sorted(p.name for p in tmp_path.iterdir()) == ["table.npz"]
+
+
+def test_sha256_is_the_standard_digest_of_the_bytes(tmp_path):
+    (tmp_path / "f").write_bytes(b"abc" * (1 << 19))  # 1.5 MiB: more than one 1 MiB block
+    assert files.sha256(tmp_path / "f") == hashlib.sha256(b"abc" * (1 << 19)).hexdigest()
+    (tmp_path / "g").write_bytes(b"abc")  # the NIST test vector
+    assert files.sha256(tmp_path / "g") == "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
 
 
 def test_a_writer_that_writes_nothing_is_an_error_naming_the_target(tmp_path):

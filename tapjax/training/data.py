@@ -42,9 +42,9 @@ def fingerprint(spec: str | pathlib.Path) -> dict:
 
     s = str(spec)
     path = pathlib.Path(s.split(":", 1)[1] if ":" in s and not pathlib.Path(s).exists() else s)
-    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path] if path.is_file() else []
+    paths = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path] if path.is_file() else []
     h = hashlib.sha256()
-    for f in files:
+    for f in paths:
         size = f.stat().st_size
         h.update(f"{f.relative_to(path) if path.is_dir() else f.name}:{size}".encode())
         with open(f, "rb") as fh:
@@ -54,7 +54,7 @@ def fingerprint(spec: str | pathlib.Path) -> dict:
                 h.update(fh.read(1 << 20))
                 fh.seek(-(1 << 20), 2)
                 h.update(fh.read())
-    return {"spec": s, "files": len(files), "sha256": h.hexdigest()}
+    return {"spec": s, "files": len(paths), "sha256": h.hexdigest()}
 
 
 def write_summary(out: pathlib.Path, summary: dict) -> None:
