@@ -52,14 +52,16 @@ train_stage() {  # one stage of train.all: the others are skipped, earlier resul
     --export "$ROOT/export" --export-dtype float16 --overwrite ${TRAIN_FLAGS:-}
 }
 
-pack_models() {  # the finished exports into $OUT/models.tgz, replaced whole; a failed pack stops nothing
-  [ -d "$ROOT/export" ] || return 0
-  if tar czf "$OUT/models.part" -C "$ROOT" --exclude='*.tmp.npz' export; then
-    mv -f "$OUT/models.part" "$OUT/models.tgz"
+pack() {  # pack NAME FOLDER: $ROOT/FOLDER into $OUT/NAME.tgz, replaced whole, without half-written
+  # files (tapjax.files' temporaries); a failed pack stops nothing
+  [ -d "$ROOT/$2" ] || return 0
+  if tar czf "$OUT/$1.part" -C "$ROOT" --exclude='.*.tmp*' "$2"; then
+    mv -f "$OUT/$1.part" "$OUT/$1.tgz"
   else
-    rm -f "$OUT/models.part"; echo "gpu.sh: packing models.tgz failed; the exports stay in $ROOT/export" >&2
+    rm -f "$OUT/$1.part"; echo "gpu.sh: packing $1.tgz failed; the files stay in $ROOT/$2" >&2
   fi
 }
+pack_models() { pack models export; }
 
 train_group() {  # trainer stages given one after another: side by side (PARALLEL=1), each its own process
   if [ "$PARALLEL" = 0 ] || [ $# -eq 1 ]; then
@@ -106,12 +108,12 @@ while [ $i -lt ${#list[@]} ]; do
       train_group "${group[@]}" ;;
     main) for exp in ${ONLY:-main_table single_task}; do  # one process each: each result lands on its own
             python3 -m eval.experiments "$PRESET" --models "${MODELS:-$ROOT}" --only "$exp" --out "$ROOT/results" ${EVAL_FLAGS:-}
-            tar czf "$OUT/results.tgz" -C "$ROOT" results
+            pack results results
           done ;;
     report) python3 -m eval.report --results "$ROOT/results" \
               --command "bash scripts/gpu.sh (commit ${COMMIT:-$(git rev-parse --short HEAD 2>/dev/null || echo '?')})" ;;
   esac
   echo "gpu.sh: stage $stage done in $((SECONDS - t0)) s (total $SECONDS s)"
-  if [ -d "$ROOT/results" ]; then tar czf "$OUT/results.tgz" -C "$ROOT" results; fi
+  pack results results
   i=$((i + 1))
 done

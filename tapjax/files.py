@@ -1,15 +1,21 @@
 """Files written whole (a temporary file beside the target, then one atomic rename), and their digests.
 
-    with replacing("results/main_table.png") as tmp:   # tmp: ".main_table.png.<pid>.tmp.png"
+    with replacing("results/main_table.png") as tmp:   # tmp: ".main_table.png.<pid>.<tid>.tmp.png"
         fig.savefig(tmp)                               # any writer that takes a path
     write_text("results/main_table.json", text)        # the common case
 
-A reader sees the old file or the new one, never a half-written one: a crash, a kill or an
-exception while writing leaves the previous file as it was (and, on an exception, no temporary
-file). The temporary file keeps the target's suffix, so writers that pick a format by extension
-(`np.savez` appends `.npz` to any other name; matplotlib's `savefig`) write the right one; it is
-named after the process, so two processes writing one target do not share a temporary file, and
-the last rename wins whole.
+A reader sees the old file or the new one, never a half-written one: a killed process, a crash or
+an exception while writing leaves the previous file as it was (an exception also removes the
+temporary file). The temporary file is flushed to disk before the rename and the folder after it,
+so a machine that stops just after a write keeps the new file, not an empty one. The temporary
+name keeps the target's suffix, so writers that pick a format by extension (`np.savez` appends
+`.npz` to any other name; matplotlib's `savefig`; imageio) write the right one. It names the
+process and thread, so two writers of one target never share a temporary file (the last rename
+wins whole), and a later successful write of the target removes the temporaries that killed
+processes left beside it.
+
+Appended logs (a trainer's `metrics.jsonl`, gpu.sh's `log.txt`) and folders replaced as a whole
+(`train.ship`'s set, a LeRobot dataset) are written their own way.
 """
 
 from __future__ import annotations
@@ -18,13 +24,40 @@ import contextlib
 import hashlib
 import os
 import pathlib
+import threading
 from collections.abc import Iterator
 
 
 def temporary_name(path: str | os.PathLike) -> pathlib.Path:
-    """The temporary file beside `path` that `replacing` writes: `.<name>.<pid>.tmp<suffix>`."""
+    """The temporary file beside `path` that `replacing` writes: `.<name>.<pid>.<tid>.tmp<suffix>`."""
     path = pathlib.Path(path)
-    return path.with_name(f".{path.name}.{os.getpid()}.tmp{path.suffix}")
+    return path.with_name(f".{path.name}.{os.getpid()}.{threading.get_native_id()}.tmp{path.suffix}")
+
+
+def _fsync(path: pathlib.Path, directory: bool = False) -> None:
+    fd = os.open(path, os.O_RDONLY | (os.O_DIRECTORY if directory else 0))
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def _remove_stale(path: pathlib.Path) -> None:
+    """Removes the temporaries of `path` whose writing process no longer runs."""
+    for p in path.parent.glob(f".{path.name}.*.tmp{path.suffix}"):
+        pid = p.name[len(path.name) + 2:].split(".", 1)[0]
+        if pid.isdigit() and not _alive(int(pid)):
+            p.unlink(missing_ok=True)
 
 
 @contextlib.contextmanager
@@ -36,12 +69,15 @@ def replacing(path: str | os.PathLike) -> Iterator[pathlib.Path]:
     tmp = temporary_name(path)
     try:
         yield tmp
-        if not tmp.exists():
+        if not tmp.is_file():
             raise FileNotFoundError(f"{path}: the writer left no file at {tmp}")
+        _fsync(tmp)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+    _fsync(path.parent, directory=True)
+    _remove_stale(path)
 
 
 def sha256(path: str | os.PathLike) -> str:

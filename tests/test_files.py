@@ -44,16 +44,54 @@ def test_a_process_killed_mid_write_leaves_the_previous_file(tmp_path):
     r = subprocess.run([sys.executable, "-c", child], env={**os.environ, "JAX_PLATFORMS": "cpu"})
     assert r.returncode == -9
     assert path.read_text() == '{"stages": {"vae": 1}}'
+    left = [p.name for p in tmp_path.iterdir() if p.name != "training.json"]
+    assert len(left) == 1 and left[0].startswith(".training.json.") and left[0].endswith(".tmp.json")
+    files.write_text(path, "{}")  # the next write of the target removes the dead writer's temporary
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["training.json"]
+
+
+def test_a_write_keeps_the_temporaries_of_writers_still_running(tmp_path):
+    path = tmp_path / "log.md"
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f".log.md.{dead.pid}.1.tmp.md"
+    running = tmp_path / f".log.md.{os.getppid()}.1.tmp.md"  # the process that started pytest
+    other = tmp_path / f".log.mdx.{dead.pid}.1.tmp.mdx"  # another target's
+    for p in (stale, running, other):
+        p.write_text("partial")
+    files.write_text(path, "done")
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([running.name, other.name, "log.md"])
 
 
 def test_the_temporary_keeps_the_suffix_so_format_picking_writers_write_the_target(tmp_path):
     path = tmp_path / "table.npz"
-    assert files.temporary_name(path).name == f".table.npz.{os.getpid()}.tmp.npz"
+    name = files.temporary_name(path).name
+    assert name.startswith(f".table.npz.{os.getpid()}.") and name.endswith(".tmp.npz")
     with files.replacing(path) as tmp:
         np.savez(tmp, x=np.arange(3))  # np.savez appends ".npz" to any name not ending in it
     with np.load(path) as z:
         np.testing.assert_array_equal(z["x"], [0, 1, 2])
     assert sorted(p.name for p in tmp_path.iterdir()) == ["table.npz"]
+
+
+def test_plots_and_gifs_written_through_a_temporary_keep_their_format(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tapjax.envs import render
+
+    fig, ax = plt.subplots()
+    ax.plot([0, 1])
+    with files.replacing(tmp_path / "plot.png") as tmp:
+        fig.savefig(tmp)
+    plt.close(fig)
+    assert (tmp_path / "plot.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    frames = [np.full((8, 8, 3), v, np.uint8) for v in (0, 255)]
+    render.save_video(frames, tmp_path / "clip.gif")
+    assert (tmp_path / "clip.gif").read_bytes()[:6] == b"GIF89a"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["clip.gif", "plot.png"]
 
 
 def test_sha256_is_the_standard_digest_of_the_bytes(tmp_path):

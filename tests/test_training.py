@@ -277,32 +277,39 @@ def test_train_all_processes_on_one_root_keep_each_others_stages(tmp_path):
 
 
 def test_train_all_saves_racing_from_four_processes_lose_no_stage(tmp_path):
-    """The lock raced: four processes each save their own stage 200 times at once, every save from
-    the row set it began with (as side-by-side trainers do). Each read-merge-write holds the lock,
-    so the file ends with every process's last row and every reader in between parsed a whole file.
-    (With the flock made a no-op, 3 of 4 runs of this test lost a stage.)"""
+    """The lock raced: four processes, started together once all have imported, each save their
+    own stage 200 times from the row set they began with (as side-by-side trainers do). Each
+    read-merge-write holds the lock, so right after its save every process finds its own latest
+    row in a whole file, and the file ends with every process's last row. (With the flock made a
+    no-op, every one of 4 runs of this test failed.)"""
     root, go = tmp_path / "run", tmp_path / "go"
     child = textwrap.dedent(f"""
         import json, os, pathlib, sys, time
         from train import all as train_all
         name, root, go = sys.argv[1], pathlib.Path({str(root)!r}), pathlib.Path({str(go)!r})
+        (go.parent / ("ready-" + name)).touch()
         while not go.exists():
-            time.sleep(0.01)
+            time.sleep(0.002)
         for n in range(200):
             r = {{"preset": "tiny", "device": "cpu", "platform": "cpu", "jax": "0",
                  "stages": {{name: {{"train_loss": float(n), "wall_s": 1.0, "steps_per_s": 1.0}}}}}}
             train_all.save(root, r, {{name}})
-            if (root / "training.json").exists():
-                json.loads((root / "training.json").read_text())  # never half a file
+            got = json.loads((root / "training.json").read_text())["stages"].get(name, {{}}).get("train_loss")
+            if got is None or got < n:  # another process's stale merge wrote over this one's save
+                sys.exit(f"{{name}}: saved row {{n}}, the file holds {{got}}")
     """)
     names = ["policy-flow", "policy-token", "vae", "verifier"]
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(pathlib.Path(__file__).parents[1])}
     procs = [subprocess.Popen([sys.executable, "-c", child, n], env=env, stderr=subprocess.PIPE, text=True)
              for n in names]
-    time.sleep(0.5)
+    deadline = time.time() + 240
+    while not all((tmp_path / f"ready-{n}").exists() for n in names):
+        assert time.time() < deadline and all(pr.poll() is None for pr in procs), "a child did not start"
+        time.sleep(0.05)
     go.touch()
     for pr in procs:
-        assert pr.wait(timeout=300) == 0, pr.stderr.read()
+        err = pr.communicate(timeout=300)[1]
+        assert pr.returncode == 0, err
     stages = json.loads((root / "training.json").read_text())["stages"]
     assert {k: v["train_loss"] for k, v in stages.items()} == {n: 199.0 for n in names}
 
@@ -314,7 +321,8 @@ def test_train_all_saves_racing_from_four_processes_lose_no_stage(tmp_path):
 ])
 def test_gpu_sh_refuses_bad_input_before_it_installs_or_runs_anything(tmp_path, env, args, message):
     repo = pathlib.Path(__file__).parents[1]
-    e = {**os.environ, **env, "ROOT": str(tmp_path / "root"), "OUT": str(tmp_path / "out"),
+    e = {**{k: v for k, v in os.environ.items() if k != "PARALLEL"}, **env,
+         "ROOT": str(tmp_path / "root"), "OUT": str(tmp_path / "out"),
          "PATH": f"{tmp_path / 'nobin'}:{os.environ['PATH']}"}
     (tmp_path / "nobin").mkdir()
     for tool in ("python3", "nvidia-smi"):  # either one started would mean work began
