@@ -76,7 +76,10 @@ def replacing(path: str | os.PathLike) -> Iterator[pathlib.Path]:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    _fsync(path.parent, directory=True)
+    try:  # the rename has happened; a file system that cannot sync a folder (EINVAL) loses nothing
+        _fsync(path.parent, directory=True)
+    except OSError:
+        pass
     _remove_stale(path)
 
 
