@@ -27,6 +27,20 @@ def test_jax_minilm_equals_sentence_transformers_reference():
     np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, atol=1e-5)
 
 
+def test_tokenizer_truncates_at_the_models_limit_and_pads_to_the_longest_text():
+    """Whatever tokenizers version is installed (0.x configures the tokenizer, 1.0 compiles it):
+    [CLS] ... [SEP] ids, a text past 256 tokens cut to 256 ending in [SEP], the rest padded with
+    0 under a False mask."""
+    from tapjax.language import minilm
+
+    ids, mask = _encoder().tokenize(["open the drawer", "block " * 400])
+    assert ids.shape == mask.shape == (2, minilm.MAX_TOKENS)
+    assert mask[0].sum() == 5 and mask[1].all()  # [CLS] open the drawer [SEP]
+    cls, sep = ids[0, 0], ids[0, 4]
+    assert (cls, sep) == (101, 102) and ids[1, 0] == cls and ids[1, -1] == sep
+    assert np.all(ids[0, 5:] == 0) and not mask[0, 5:].any()
+
+
 def test_shipped_table_is_the_encoder_on_every_suite_instruction():
     texts = suite_language.all_instructions()
     table = language.embed(texts, use_model=False)

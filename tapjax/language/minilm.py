@@ -117,6 +117,24 @@ def bert_forward(params: dict, ids: jax.Array, mask: jax.Array, num_heads: int =
     return pooled / jnp.maximum(jnp.linalg.norm(pooled, axis=-1, keepdims=True), 1e-12)
 
 
+def _configured(tok):
+    """The tokenizer truncating at MAX_TOKENS and not padding (the shipped tokenizer.json pads to
+    128; `MiniLM.tokenize` pads to the longest text), as an object with `encode_batch`.
+
+    tokenizers 0.x sets these on the tokenizer (`enable_truncation`, `no_padding`); 1.0 sets the
+    `truncation` / `padding` properties and encodes with the `CompiledTokenizer` of `compile()`.
+    """
+    if hasattr(tok, "enable_truncation"):  # tokenizers < 1.0
+        tok.enable_truncation(MAX_TOKENS)
+        tok.no_padding()
+        return tok
+    from tokenizers import Truncation
+
+    tok.truncation = Truncation(max_length=MAX_TOKENS)
+    tok.padding = None
+    return tok.compile()
+
+
 class MiniLM:
     """The encoder with its tokenizer: `enc(texts) -> (n, 384)` float32 numpy, unit norm."""
 
@@ -134,10 +152,7 @@ class MiniLM:
         except ImportError as e:
             raise ImportError(f"{NAME}: tokenizing needs the `tokenizers` package; {_HINT}") from e
         weights, tok_json = _read_files(pathlib.Path(path) if path is not None else find_weights())
-        tok = Tokenizer.from_str(tok_json)
-        tok.enable_truncation(MAX_TOKENS)
-        tok.no_padding()  # the shipped tokenizer.json pads to 128; `tokenize` pads to the longest text
-        return cls(load_params(weights), tok)
+        return cls(load_params(weights), _configured(Tokenizer.from_str(tok_json)))
 
     def tokenize(self, texts: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
         """(ids, mask), each (n, S) with S the longest text's length (padded with 0)."""
