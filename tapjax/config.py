@@ -252,6 +252,10 @@ class SamplerConfig:
     chunks alone. A tuple of strategies compiles each of them, and the per-environment knob
     `Knobs.sampler` picks one (an index into the tuple); a single one compiles only it.
     `threshold` is the default of the per-environment knob `Knobs.threshold`.
+    `gripper_dims` are the action dims of a -1/+1 gripper: the Gaussian sampler decides them by
+    majority vote of the N chunks, and the selected chunk gets their sign (0 -> +1) unless
+    `sign_gripper` is False, which leaves them continuous for an executor that averages
+    overlapping chunks first and takes the sign after (the authors' `rollout_hi3`; `tapjax.rollout`).
     """
 
     num_policy: int = 4  # N
@@ -262,6 +266,7 @@ class SamplerConfig:
     temperature: float = 0.05  # softmax rule only
     scoring: Scoring = "shared"
     gripper_dims: tuple[int, ...] = ()
+    sign_gripper: bool = True  # the selected chunk's gripper_dims set to their sign
     gaussian_std_floor: float = 1e-3
 
     @property
@@ -290,6 +295,7 @@ class SamplerConfig:
         _check(isinstance(self.gripper_dims, tuple) and all(isinstance(d, int) and not isinstance(d, bool)
                                                             for d in self.gripper_dims),
                n, "gripper_dims", "a tuple of ints (hashable: a static argument)", self.gripper_dims)
+        _check(isinstance(self.sign_gripper, bool), n, "sign_gripper", "a bool", self.sign_gripper)
         _check(isinstance(self.gaussian_std_floor, (int, float)) and math.isfinite(self.gaussian_std_floor)
                and self.gaussian_std_floor > 0, n, "gaussian_std_floor", "a finite number > 0",
                self.gaussian_std_floor)

@@ -136,7 +136,8 @@ def _pipeline(models: TapModels, obs, instruction, key, policy_chunks, policy_pa
     # 3. Selection, on the active candidates, by signed score.
     active = jnp.arange(config.num_candidates)[None, :] < knobs.active[:, None]
     scores = jnp.where(active, scores, jnp.nan)
-    sel = select(candidates, knobs.sign[:, None] * scores, knobs.threshold, gripper_dims=config.gripper_dims,
+    signed = config.gripper_dims if config.sign_gripper else ()
+    sel = select(candidates, knobs.sign[:, None] * scores, knobs.threshold, gripper_dims=signed,
                  rule=config.rule, temperature=config.temperature, key=k_select if config.rule == "softmax" else None)
     return SampleSelectOutput(sel.action, candidates, scores, sel.kept, sel.valid)
 

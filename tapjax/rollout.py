@@ -19,6 +19,10 @@ with the gripper dims then set to their sign (0 -> +1):
   "chunk": decide, run the first `execute` actions of the chunk, decide again.
 
 Environments that are done stay frozen (`tapjax.envs.wrappers`); the loop ends when all are done.
+In a chain, a subtask that succeeds mid-cycle ends that environment's cycle: it waits, frozen and
+not counting steps, until the next cycle, whose fresh decisions read the new instruction (the
+authors' `rollout_hi3` returns on success and the next subtask's call starts a new cycle, so no
+chunk planned for one subtask is executed in the next).
 `knobs` is a pytree of (B, ...) arrays that the decider reads per environment (`tapjax.Knobs` for
 TapSampling; a dict also gets "decision", the index of the current decision), so arms of an
 experiment that differ only there share one compiled rollout and one batch.
@@ -83,10 +87,11 @@ class RolloutConfig:
 
 
 def rollout_config(env, protocol: str = "hi3", execute: int = 5, chain: bool = False) -> RolloutConfig:
-    """Enough cycles for `env.max_steps` steps per subtask (five subtasks for a chain)."""
+    """Enough cycles for `env.max_steps` steps per subtask (five subtasks for a chain), each
+    subtask starting with a cycle of its own."""
     c = RolloutConfig(protocol, execute)
-    steps = (chains.CHAIN_LENGTH if chain else 1) * env.max_steps
-    return dataclasses.replace(c, num_cycles=math.ceil(steps / c.cycle))
+    per_task = math.ceil(env.max_steps / c.cycle)
+    return dataclasses.replace(c, num_cycles=(chains.CHAIN_LENGTH if chain else 1) * per_task)
 
 
 class Record(NamedTuple):
@@ -144,23 +149,28 @@ def _decide_now(decide, params, obs, chunks, made, j, key, knobs):
     return *_place(chunks, made, chunk, j), aux
 
 
-def _act(step, config: RolloutConfig, s, chunks, made, t, steps_at, bad, last_ok):
-    """Step t of a cycle: the planned action, one batched env step, the bookkeeping.
-    Returns (state, steps_at, bad, trace row or None)."""
-    b = s.done.shape[0]
+def _subtask(s) -> jax.Array:
+    """(B,) int: each environment's current subtask (0 for single-task environments)."""
+    return s.info.get("subtask", jnp.zeros(s.done.shape, jnp.int32))
+
+
+def _act(step, config: RolloutConfig, s, chunks, made, t, steps_at, bad, last_ok, sub0):
+    """Step t of a cycle: the planned action, one batched env step, the bookkeeping. sub0 (B,): the
+    subtask each environment was on when the cycle began; one that has moved on since waits for
+    the next cycle (frozen, no step counted). Returns (state, steps_at, bad, trace row or None)."""
     a = planned_action(chunks, made, t, config.decide_at, config.gripper_dims)
-    sub = s.info.get("subtask", jnp.zeros((b,), jnp.int32))
-    live = ~s.done
+    sub = _subtask(s)
+    wait = sub != sub0
+    live = ~s.done & ~wait
     steps_at = steps_at + (live[:, None] & (jnp.arange(steps_at.shape[1]) == sub[:, None]))
-    s2 = step(s, a)
+    s2 = wrappers.freeze(wait, s, step(s, a))
     ok = _finite(a) & last_ok & ~s2.info["nonfinite"]
     return s2, steps_at, bad + (live & ~ok), _row(s2) if config.trace else None
 
 
 def _row(s) -> dict:
-    b = s.done.shape[0]
     return {"qpos": s.data.qpos, "led": s.info["led"], "light": s.info["light"], "done": s.done,
-            "subtask": s.info.get("subtask", jnp.zeros((b,), jnp.int32))}
+            "subtask": _subtask(s)}
 
 
 def _check_fits(config: RolloutConfig, h: int):
@@ -210,6 +220,7 @@ def _device_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
 
         def cycle_body(c):
             n, s, steps_at, bad, aux_buf, tr = c
+            sub0 = _subtask(s)
 
             def one_step(carry, t):
                 s, chunks, made, steps_at, bad, aux_buf, tr = carry
@@ -225,7 +236,7 @@ def _device_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
                 s, chunks, made, aux_buf = jax.lax.cond(jnp.isin(t, jnp.asarray(decide_at)), now, lambda a: a,
                                                         (s, chunks, made, aux_buf))
                 last_ok = aux_buf["_ok"][n * q + jnp.sum(made) - 1]
-                s2, steps_at, bad, row = _act(step, config, s, chunks, made, t, steps_at, bad, last_ok)
+                s2, steps_at, bad, row = _act(step, config, s, chunks, made, t, steps_at, bad, last_ok, sub0)
                 if config.trace:
                     tr = jax.tree.map(lambda buf, x: jax.lax.dynamic_update_index_in_dim(buf, x, n * cycle + t, 0),
                                       tr, row)
@@ -345,6 +356,7 @@ def _host_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
                 break
             chunks = jax.device_put(jnp.zeros((q,) + chunk0.shape, chunk0.dtype), rep)
             made = jax.device_put(jnp.zeros((q,), bool), rep)
+            sub0 = _subtask(s)
             for t in range(cycle):
                 if t in decide_at:
                     j = decide_at.index(t)
@@ -353,7 +365,7 @@ def _host_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
                     chunks, made = place(chunks, made, chunk, jnp.int32(j))
                     last_ok = aux.pop("_ok")
                     taken.append((n * q + j, aux))
-                s, steps_at, bad, row = act(s, chunks, made, jnp.int32(t), steps_at, bad, last_ok)
+                s, steps_at, bad, row = act(s, chunks, made, jnp.int32(t), steps_at, bad, last_ok, sub0)
                 if config.trace:
                     rows.append((n * cycle + t, row))
         for i, row in rows:
@@ -451,6 +463,10 @@ def tap_decider(sampler: SamplerConfig, policy_config, record_candidates: bool =
     decision: the mean score of what was kept (the chosen one's when none), how many were kept,
     the best and the first (policy) candidate's score, and the candidates' spread.
 
+    The selected chunk's gripper stays continuous (`SamplerConfig.sign_gripper` False): the rollout
+    averages the cycle's overlapping chunks and then takes the sign, as the authors' `rollout_hi3`
+    does with its selected chunks and as it does with the base policy's own (`policy_decider`).
+
     `record_candidates` adds each decision's scores (B, K) and kept (B, K) to aux (for videos).
     One function per (sampler, policy config(s), record_candidates) (cached, as `policy_decider`).
 
@@ -469,7 +485,7 @@ def tap_decider(sampler: SamplerConfig, policy_config, record_candidates: bool =
             return out
     else:
         fn = policies.policy_fn(policy_config)
-    sas = make_sample_and_select(sampler, fn)
+    sas = make_sample_and_select(dataclasses.replace(sampler, sign_gripper=False), fn)
     several = isinstance(policy_config, tuple)
 
     def decide(params, obs, instruction, key, knobs):

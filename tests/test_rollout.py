@@ -9,6 +9,7 @@ import pathlib
 import subprocess
 import sys
 import textwrap
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -41,6 +42,9 @@ def test_hi3_plans_follow_the_authors_schedule():
     g = jnp.stack([jnp.zeros((1, 10, 2)), -jnp.ones((1, 10, 2)), jnp.ones((1, 10, 2))])
     a = R.planned_action(g, made, 5, c.decide_at, (-1,))  # mean 0 on both dims
     np.testing.assert_allclose(a, [[0.0, 1.0]])
+    # ... of the mean of the chunks' continuous grippers, not a vote of their signs: 0.9, -0.2, -0.2 -> +1.
+    g = jnp.stack([jnp.full((1, 10, 2), v) for v in (0.9, -0.2, -0.2)])
+    np.testing.assert_allclose(R.planned_action(g, made, 5, c.decide_at, (-1,)), [[0.5 / 3, 1.0]], rtol=1e-5)
     chunk = R.RolloutConfig("chunk", execute=5)
     assert (chunk.cycle, chunk.decide_at) == (5, (0,))
     with pytest.raises(ValueError, match="protocol"):
@@ -134,6 +138,72 @@ def test_rollout_matches_a_plain_python_loop(short_env, short_reset_step, protoc
                 np.testing.assert_allclose(np.asarray(x, float), np.asarray(y, float), atol=1e-5, err_msg=name)
 
 
+class _Data(NamedTuple):
+    qpos: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class _CountingConfig:
+    max_steps: int = 30
+
+
+class _CountingChain:
+    """A pure-JAX five-subtask chain (cheap to compile): each step moves x by speed * action[0];
+    subtask k succeeds once x >= k + 1, the next begins at once (its step count from 0), as in
+    `TabletopChain`. action[1] is the subtask the chunk was decided for: steps that execute a
+    chunk planned for another subtask than the current one are counted in metrics["stale"]."""
+
+    config = _CountingConfig()
+    max_steps = config.max_steps
+
+    def reset(self, key, task, split=None):
+        speed = jnp.asarray([0.25, 0.5, 1 / 3, 0.1])[task]
+        info = {"subtask": jnp.int32(0), "steps": jnp.int32(0), "nonfinite": jnp.bool_(False), "speed": speed,
+                "led": jnp.float32(0), "light": jnp.float32(0)}
+        return self._state(jnp.zeros((1,)), jnp.bool_(False), jnp.bool_(False),
+                           {"completed": jnp.int32(0), "stale": jnp.int32(0)}, info)
+
+    def _state(self, x, done, success, metrics, info):
+        obs = {"state": jnp.concatenate([x, info["subtask"][None].astype(jnp.float32)]),
+               "instruction": jax.nn.one_hot(info["subtask"], 5)}
+        return tapjax.envs.tabletop.State(_Data(x), obs, success.astype(jnp.float32), done, success, metrics, info)
+
+    def step(self, s, a):
+        sub, steps = s.info["subtask"], s.info["steps"] + 1
+        x = s.data.qpos + s.info["speed"] * a[0]
+        success = x[0] >= sub + 1 - 1e-4
+        last = sub >= 4
+        switch = success & ~last
+        done = (success & last) | (~success & (steps >= self.max_steps))
+        metrics = {"completed": s.metrics["completed"] + success,
+                   "stale": s.metrics["stale"] + (jnp.round(a[1]) != sub)}
+        info = dict(s.info, subtask=jnp.where(switch, sub + 1, sub), steps=jnp.where(switch, 0, steps))
+        return self._state(x, done, success, metrics, info)
+
+
+@pytest.mark.parametrize("loop", ["host", "device"])
+def test_a_subtask_that_succeeds_mid_cycle_waits_for_fresh_decisions(loop):
+    """As the authors' `rollout_hi3` returns on success and the next subtask starts a new cycle, no
+    chunk planned for one subtask runs in the next: subtasks of 4, 2, 3 and 10 steps (speeds 1/4,
+    1/2, 1/3, 1/10) each start at a cycle of 12 and take exactly their own steps, no stale step
+    runs, the environment does not move while it waits, and every chain ends after five cycles."""
+    env, b = _CountingChain(), 4
+
+    def decide(params, obs, instruction, key, knobs):  # move 1, and say which subtask this is for
+        return jnp.broadcast_to(jnp.stack([jnp.ones(obs.shape[0]), obs[:, 1], jnp.ones(obs.shape[0])], -1)[:, None],
+                                (obs.shape[0], 10, 3)), {"taken": jnp.ones(obs.shape[0])}
+
+    rc = R.RolloutConfig("hi3", num_cycles=7, trace=False, loop=loop)
+    run = R.make_rollout(env, decide, rc)
+    last, rec = run(None, jax.random.split(jax.random.key(0), b), jnp.arange(b), jax.random.key(1))
+    np.testing.assert_array_equal(rec.completed, 5)
+    np.testing.assert_array_equal(rec.steps_at, np.repeat([[4], [2], [3], [10]], 5, axis=1))
+    np.testing.assert_array_equal(last.metrics["stale"], 0)
+    np.testing.assert_allclose(last.data.qpos[:, 0], 5.0, atol=1e-3)
+    np.testing.assert_array_equal(np.asarray(rec.aux["taken"]).sum(0), 5 * 3)  # five cycles of three decisions
+    assert R.rollout_config(env, "hi3", chain=True).num_cycles == 5 * 3  # 30 steps a subtask, each from a cycle start
+
+
 def test_the_loop_is_a_checked_choice():
     assert R.RolloutConfig().loop == "auto" and R.default_loop() in ("host", "device")
     with pytest.raises(ValueError, match="loop"):
@@ -161,15 +231,17 @@ def test_tap_decider_knobs_select_the_base_draw_and_the_lowest():
     # every candidate active, so the pool and all its scores come back.
     ref = dec.sample_and_select(tap, obs, ins, key, policy_params=pol, knobs=R.knobs_for(b, R.NEVER, 10))
     assert ref.scores.shape == (b, 10) and bool(jnp.all(jnp.isfinite(ref.scores)))
-    # One active candidate and a threshold nothing passes: the base policy's own first draw.
+    # One active candidate and a threshold nothing passes: the base policy's own first draw, its
+    # gripper left continuous as `policy_decider` leaves it (the rollout signs after averaging).
     act1, aux1 = dec((pol, tap), obs, ins, key, R.knobs_for(b, R.NEVER, 1))
-    np.testing.assert_allclose(act1, tapjax.selection.binarize(ref.candidates[:, 0], (-1,)), atol=1e-5)
+    np.testing.assert_allclose(act1, ref.candidates[:, 0], atol=1e-5)
+    assert not np.all(np.isin(np.asarray(act1[..., -1]), [-1.0, 1.0]))
     assert np.all(np.asarray(aux1["num_kept"]) == 0)
     np.testing.assert_allclose(aux1["selected_score"], ref.scores[:, 0], atol=1e-5)
     # sign -1 with no threshold passed: the lowest-scoring candidate.
     actl, _ = dec((pol, tap), obs, ins, key, R.knobs_for(b, R.NEVER, 10, sign=-1.0))
     low = ref.candidates[jnp.arange(b), jnp.argmin(ref.scores, 1)]
-    np.testing.assert_allclose(actl, tapjax.selection.binarize(low, (-1,)), atol=1e-5)
+    np.testing.assert_allclose(actl, low, atol=1e-5)
     # Two policies in one decider: environment i keeps policy knobs["policy"][i]'s pool.
     tok = _tiny_policy("token")
     both = jax.jit(R.tap_decider(sampler, (pol.config, tok.config)))
