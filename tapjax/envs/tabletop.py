@@ -281,7 +281,8 @@ class TabletopChain(Tabletop):
     the subtasks done, `success` is True on a step where a subtask succeeded, `done` when the chain
     is complete or failed. `info["subtask"]` is the index of the current subtask. `seed`
     chains.TRAIN_SEED gives the training chains of demonstration collection instead of the
-    evaluation set.
+    evaluation set. `tapjax.rollout` holds an environment whose subtask changed until its next
+    execution cycle, so each subtask starts with fresh decisions (as the authors' `rollout_hi3`).
     """
 
     def __init__(self, config: TabletopConfig = TabletopConfig(), num_chains: int = chains.NUM_EVAL_CHAINS,
