@@ -99,7 +99,8 @@ class Record(NamedTuple):
 
     completed: jax.Array  # (B,) subtasks done (single task: 0 / 1)
     steps_at: jax.Array  # (B, 5) control steps spent in each subtask (0 where never reached)
-    success: jax.Array  # (B,) the episode ended in success (chain: all five done)
+    success: jax.Array  # (B,) the episode ended in success (chain: all five done; a chain still waiting
+    # for its next cycle when the cycles ran out has not)
     nonfinite: jax.Array  # (B,) control steps where the physics, an action or a decider's aux was NaN / inf
     aux: Any  # the decider's aux, stacked over decisions: leaves (D, B, ...)
     trace: Any = None  # with RolloutConfig.trace: {"qpos", "led", "light", "done", "subtask"}, leaves (T, B, ...)
@@ -261,7 +262,7 @@ def _device_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
         # chains costs one subtask, not five). Decisions never taken keep zeros in `aux`.
         _, s, steps_at, bad, aux_buf, tr = jax.lax.while_loop(cond, cycle_body, init)
         aux_buf.pop("_ok")
-        return s, Record(s.metrics["completed"], steps_at, s.success > 0, bad, aux_buf, tr)
+        return s, Record(s.metrics["completed"], steps_at, (s.success > 0) & s.done, bad, aux_buf, tr)
 
     @jax.jit
     def run(params, keys, task_arg, key, knobs=None, split=None):
@@ -291,7 +292,7 @@ def _mesh_of(keys: jax.Array) -> Mesh:
 
 
 def _env_pieces(env, config: RolloutConfig, mesh: Mesh):
-    """The jitted reset(keys, task_arg, split) and act(s, chunks, made, t, steps_at, bad, last_ok) of
+    """The jitted reset(keys, task_arg, split) and act(s, chunks, made, t, steps_at, bad, last_ok, sub0) of
     an env config: one reset per (env class, env config, mesh) and one act per that and the
     protocol's schedule (with or without a trace), so every host-loop rollout in a process shares
     one compile of the physics (an env is a pure function of its config)."""
@@ -372,7 +373,7 @@ def _host_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
             jax.tree.map(lambda buf, x: buf.__setitem__(i, np.asarray(x)), tr, row)
         for i, aux in taken:  # decisions never taken keep zeros, as in the device loop
             jax.tree.map(lambda buf, x: buf.__setitem__(i, np.asarray(x)), aux_buf, aux)
-        return s, Record(s.metrics["completed"], steps_at, s.success > 0, bad, aux_buf, tr)
+        return s, Record(s.metrics["completed"], steps_at, (s.success > 0) & s.done, bad, aux_buf, tr)
 
     return run
 
@@ -456,7 +457,6 @@ def policy_decider(config) -> Callable:
     return decide
 
 
-@functools.lru_cache(maxsize=None)
 def tap_decider(sampler: SamplerConfig, policy_config, record_candidates: bool = False) -> Callable:
     """TapSampling through `tapjax.make_sample_and_select`: params = (policy Model, TapModels),
     knobs = `tapjax.Knobs` (per-environment threshold, active candidates, sampler, sign). aux per
@@ -474,6 +474,11 @@ def tap_decider(sampler: SamplerConfig, policy_config, record_candidates: bool =
     with the `Knobs` fields and "policy" (B,) int: each environment's base policy (arms of several
     policies share one compiled rollout; every policy is evaluated, each environment keeps its own).
     """
+    return _tap_decider(dataclasses.replace(sampler, sign_gripper=False), policy_config, record_candidates)
+
+
+@functools.lru_cache(maxsize=None)
+def _tap_decider(sampler: SamplerConfig, policy_config, record_candidates: bool) -> Callable:
     if isinstance(policy_config, tuple):
         fns = [policies.policy_fn(c) for c in policy_config]
 
@@ -485,7 +490,7 @@ def tap_decider(sampler: SamplerConfig, policy_config, record_candidates: bool =
             return out
     else:
         fn = policies.policy_fn(policy_config)
-    sas = make_sample_and_select(dataclasses.replace(sampler, sign_gripper=False), fn)
+    sas = make_sample_and_select(sampler, fn)
     several = isinstance(policy_config, tuple)
 
     def decide(params, obs, instruction, key, knobs):

@@ -185,6 +185,8 @@ def test_values_that_used_to_pass_the_checks_are_refused():
         tapjax.SamplerConfig(gaussian_std_floor=float("inf"))
     with pytest.raises(ValueError, match="gripper_dims.*tuple"):
         tapjax.SamplerConfig(gripper_dims=[6])
+    with pytest.raises(ValueError, match="sign_gripper.*bool"):
+        tapjax.SamplerConfig(sign_gripper=1)
     with pytest.raises(ValueError, match="std_floor"):
         tapjax.gaussian_sample(jax.random.key(0), jnp.zeros((2, 10, 7)), 3, std_floor=float("inf"))
     with pytest.raises(ValueError, match="gamma"):

@@ -92,6 +92,15 @@ def test_selected_action_follows_select(models, batch):
     sel = tapjax.select(out.candidates, out.scores, CFG.threshold, gripper_dims=CFG.gripper_dims)
     np.testing.assert_allclose(out.action, sel.action, rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(out.kept, sel.kept)
+    # sign_gripper=False (for executors that average overlapping chunks, then sign): the same
+    # selection with the gripper left as the weighted average; only the gripper dim differs.
+    raw = tapjax.sample_and_select(models, obs, instr, jax.random.key(8), dataclasses.replace(CFG, sign_gripper=False),
+                                   policy_chunks=chunks)
+    unsigned = tapjax.select(out.candidates, out.scores, CFG.threshold)
+    np.testing.assert_allclose(raw.action, unsigned.action, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(raw.action[..., :-1], out.action[..., :-1], rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(np.where(raw.action[..., -1] >= 0, 1.0, -1.0), out.action[..., -1])
+    assert not set(np.unique(raw.action[..., -1])) <= {-1.0, 1.0}
 
 
 def test_factory_matches_the_function(models, batch):

@@ -113,12 +113,13 @@ def test_rollout_matches_a_plain_python_loop(short_env, short_reset_step, protoc
         s = reset(keys[i], i)
         steps = 0
         for n in range(rc.num_cycles):
+            sub0 = int(s.info["subtask"])  # a subtask begun mid-cycle waits for the next cycle
             for t in range(rc.cycle):
                 made = [n * len(rc.decide_at) + j for j, d in enumerate(rc.decide_at) if d <= t and t - d < 10]
                 plan = [np.asarray(acts[i, k, t - rc.decide_at[k - n * len(rc.decide_at)]]) for k in made]
                 a = np.mean(plan, axis=0)
                 a[-1] = 1.0 if a[-1] >= 0 else -1.0
-                if not bool(s.done):
+                if not bool(s.done) and int(s.info["subtask"]) == sub0:
                     s = step(s, jnp.asarray(a))
                     steps += 1
                     np.testing.assert_allclose(rec.trace["qpos"][n * rc.cycle + t, i], s.data.qpos, atol=1e-5)
@@ -181,26 +182,35 @@ class _CountingChain:
         return self._state(x, done, success, metrics, info)
 
 
-@pytest.mark.parametrize("loop", ["host", "device"])
-def test_a_subtask_that_succeeds_mid_cycle_waits_for_fresh_decisions(loop):
+def test_a_subtask_that_succeeds_mid_cycle_waits_for_fresh_decisions():
     """As the authors' `rollout_hi3` returns on success and the next subtask starts a new cycle, no
     chunk planned for one subtask runs in the next: subtasks of 4, 2, 3 and 10 steps (speeds 1/4,
     1/2, 1/3, 1/10) each start at a cycle of 12 and take exactly their own steps, no stale step
-    runs, the environment does not move while it waits, and every chain ends after five cycles."""
+    runs, the environment does not move while it waits, every chain ends after five cycles, and the
+    host and device loops give one record (trace included)."""
     env, b = _CountingChain(), 4
 
     def decide(params, obs, instruction, key, knobs):  # move 1, and say which subtask this is for
         return jnp.broadcast_to(jnp.stack([jnp.ones(obs.shape[0]), obs[:, 1], jnp.ones(obs.shape[0])], -1)[:, None],
                                 (obs.shape[0], 10, 3)), {"taken": jnp.ones(obs.shape[0])}
 
-    rc = R.RolloutConfig("hi3", num_cycles=7, trace=False, loop=loop)
-    run = R.make_rollout(env, decide, rc)
-    last, rec = run(None, jax.random.split(jax.random.key(0), b), jnp.arange(b), jax.random.key(1))
+    rc = R.RolloutConfig("hi3", num_cycles=7, trace=True, loop="host")
+    args = (None, jax.random.split(jax.random.key(0), b), jnp.arange(b), jax.random.key(1))
+    last, rec = R.make_rollout(env, decide, rc)(*args)
     np.testing.assert_array_equal(rec.completed, 5)
     np.testing.assert_array_equal(rec.steps_at, np.repeat([[4], [2], [3], [10]], 5, axis=1))
     np.testing.assert_array_equal(last.metrics["stale"], 0)
     np.testing.assert_allclose(last.data.qpos[:, 0], 5.0, atol=1e-3)
     np.testing.assert_array_equal(np.asarray(rec.aux["taken"]).sum(0), 5 * 3)  # five cycles of three decisions
+    x = np.asarray(rec.trace["qpos"])[:12, :, 0]  # cycle 0: subtask 1 reached at step 3 / 1 / 2 / 9, then still
+    for i, n in enumerate((4, 2, 3, 10)):
+        np.testing.assert_allclose(x[n - 1:, i], 1.0, atol=1e-4)
+        assert np.all(x[: n - 1, i] < 1.0 - 1e-3)
+    assert np.all(rec.success)
+    dev_last, dev = R.make_rollout(env, decide, dataclasses.replace(rc, loop="device"))(*args)
+    for name, a, d in zip(R.Record._fields, rec, dev):
+        for u, v in zip(jax.tree.leaves(a), jax.tree.leaves(d)):
+            np.testing.assert_allclose(np.asarray(u, float), np.asarray(v, float), atol=1e-5, err_msg=name)
     assert R.rollout_config(env, "hi3", chain=True).num_cycles == 5 * 3  # 30 steps a subtask, each from a cycle start
 
 
