@@ -154,7 +154,7 @@ def plot(r: dict, path: pathlib.Path) -> None:
     axes[0].set(ylabel="average length (of 5)", title=f"{r['chains']} chains, paired gain {r['gain']['gain']:+.2f}")
     for name, a in zip(names, arms):
         axes[1].plot(range(1, 6), [100 * x for x in a["success_at"]], marker="o", label=name)
-    axes[1].set(xlabel="subtask", ylabel="chains reaching it (%)", title="Success by subtask")
+    axes[1].set(xlabel="subtask", ylabel="chains completing it (%)", title="Success by subtask", xticks=range(1, 6))
     axes[1].legend()
     fig.tight_layout()
     with files.replacing(path) as tmp:
