@@ -31,5 +31,5 @@ ONLY=main_table MODELS=tapjax/assets/pretrained/tabletop \
   timeout 560 bash scripts/gpu.sh main
 echo "main rc=$? at $SECONDS s"
 while kill -0 $side 2>/dev/null && [ $SECONDS -lt 582 ]; do sleep 3; done  # the VAE trains on till the end
-pkill -f train.vae; sleep 2
+pkill -f train.vae; pkill -f "train.all default --root runs/side"; sleep 2
 echo "end at $SECONDS s"; tail -3 $OUT/side.log; tail -c 600 $OUT/vae50k.log | tr '\r' '\n' | tail -3
