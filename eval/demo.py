@@ -24,7 +24,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import tyro
@@ -40,11 +40,13 @@ class DemoConfig:
     from_scratch: bool = False  # train the tiny preset first (runs/tiny) and use those models
     policy: str = "flow"  # "flow" or "token"
     chains: int = 32
+    batch: int | None = None  # environments per compiled rollout call (None: all chains in one batch)
     instructions: str = "eval"  # "eval": held-out paraphrases; "train": the seen ones
     protocol: str = "hi3"
     num_policy: int = 4  # N
     num_samples: int = 20  # M
     threshold: float | None = None  # None: the tuned threshold recorded with the models, else 0.08
+    sign: float = 1.0  # score sign: -1 with --threshold 1e9 picks the lowest-scored candidate (a control arm)
     out: pathlib.Path = pathlib.Path("runs/demo")
     video: bool = True
     seed: int = 0
@@ -79,6 +81,11 @@ def run(cfg: DemoConfig) -> dict:
         raise ValueError(f"policy: expected 'flow' or 'token', got {cfg.policy!r}")
     if cfg.chains < 1:
         raise ValueError(f"chains: expected >= 1, got {cfg.chains}")
+    if cfg.sign not in (1.0, -1.0):
+        raise ValueError(f"sign: expected 1 or -1, got {cfg.sign}")
+    if cfg.batch is not None and cfg.batch < 1:
+        raise ValueError(f"batch: expected >= 1 or None, got {cfg.batch}")
+    batch = cfg.chains if cfg.batch is None else min(cfg.batch, cfg.chains)
     models, thr = _load(cfg)
     pol = models.policies[cfg.policy]
     over = {} if cfg.max_steps is None else {"max_steps": cfg.max_steps}
@@ -92,23 +99,36 @@ def run(cfg: DemoConfig) -> dict:
     sampler = SamplerConfig(num_policy=cfg.num_policy, num_samples=cfg.num_samples, gripper_dims=(-1,))
     dec = R.tap_decider(sampler, pol.config, record_candidates=cfg.video)
     t0 = time.perf_counter()
+
+    def progress(arm: str) -> Callable[[int], None]:  # a line per batch when the chains run in several
+        done = [0]
+
+        def tick(n: int) -> None:
+            done[0] += n
+            if batch < cfg.chains:
+                print(f"{arm}: {done[0]}/{cfg.chains} chains ({time.perf_counter() - t0:.0f} s)", flush=True)
+        return tick
+
     tap = R.run_batched(R.make_rollout(env, dec, dataclasses.replace(rc, trace=cfg.video)), (pol, models.tap), idx,
-                        seeds, R.knobs_for(cfg.chains, thr, sampler.num_candidates), cfg.chains, reset_ids=idx)
+                        seeds, R.knobs_for(cfg.chains, thr, sampler.num_candidates, sign=cfg.sign), batch, reset_ids=idx,
+                        progress=progress("tapsampling"))
     t_tap = time.perf_counter() - t0
     render = start_video(cfg, env, tap, thr) if cfg.video else None
     t0 = time.perf_counter()
     try:
-        base = R.run_batched(R.make_rollout(env, R.policy_decider(pol.config), rc), pol, idx, seeds, None, cfg.chains,
-                             reset_ids=idx)
+        base = R.run_batched(R.make_rollout(env, R.policy_decider(pol.config), rc), pol, idx, seeds, None, batch,
+                             reset_ids=idx, progress=progress("base"))
     except BaseException:
         if render is not None:  # no orphaned renderer
             render.proc.kill()
         raise
     t_base = time.perf_counter() - t0
     result = {"policy": cfg.policy, "chains": cfg.chains, "instructions": cfg.instructions, "protocol": cfg.protocol,
-              "threshold": thr, "num_policy": cfg.num_policy, "num_samples": cfg.num_samples, "physics": env.physics,
+              "threshold": thr, "sign": cfg.sign, "num_policy": cfg.num_policy, "num_samples": cfg.num_samples,
+              "physics": env.physics,
               "base": stats.chain_stats(base.completed), "tapsampling": stats.chain_stats(tap.completed),
               "gain": stats.paired_gain(base.completed, tap.completed), "wall_s": {"base": t_base, "tapsampling": t_tap},
+              "batch": batch, "completed": {"base": base.completed.tolist(), "tapsampling": tap.completed.tolist()},
               "models": cfg.models if not cfg.from_scratch else f"{cfg.scratch_root} (trained from scratch)"}
     cfg.out.mkdir(parents=True, exist_ok=True)
     md = markdown(result)

@@ -20,6 +20,8 @@ def _check(out, r, chains):
     md = (out / "demo.md").read_text()
     assert "Gain (paired: same chains, same reset keys)" in md and "+ TapSampling" in md
     assert r["gain"]["episodes"] == chains
+    for arm in ("base", "tapsampling"):  # the per-chain lengths, for pooling runs later
+        assert len(j["completed"][arm]) == chains and np.mean(j["completed"][arm]) == pytest.approx(j[arm]["avg_len"])
 
 
 def test_the_main_job_on_the_shipped_models_says_how_to_get_opengl(tmp_path, capsys, monkeypatch):
@@ -70,3 +72,5 @@ def test_from_scratch_trains_the_tiny_preset_then_loads_what_it_trained(tmp_path
         demo.run(demo.DemoConfig(policy="diffusion", out=tmp_path))
     with pytest.raises(ValueError, match="chains: expected >= 1"):
         demo.run(demo.DemoConfig(chains=0, out=tmp_path))
+    with pytest.raises(ValueError, match="batch: expected >= 1 or None"):
+        demo.run(demo.DemoConfig(batch=0, out=tmp_path))
