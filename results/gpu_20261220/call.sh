@@ -13,16 +13,23 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 export PYTHONPATH=/tmp/site:$PWD JAX_COMPILATION_CACHE_DIR=/tmp/jax-cache
 nvidia-smi -L | tee $OUT/device.txt
 echo "commit $COMMIT" >> $OUT/device.txt
-for split in train eval; do
-  [ $SECONDS -lt 360 ] || { echo "skip main_table $split at $SECONDS s"; continue; }
-  timeout $((585 - SECONDS)) python3 -m eval.experiments default --models tapjax/assets/pretrained/tabletop \
-    --only main_table --policies flow --second-protocol None --thresholds 0.0 --main-splits $split \
-    --out $OUT/main_$split > $OUT/main_$split.log 2>&1
-  echo "main_table $split rc=$? at $SECONDS s"; tail -25 $OUT/main_$split.log
-done
-if [ $SECONDS -lt 500 ]; then
-  timeout $((588 - SECONDS)) python3 -m eval.bench --preset default --models tapjax/assets/pretrained/tabletop \
-    --only verification sample_and_select token_cache batch --rm-k 1 16 --repeats 5 --out $OUT/bench > $OUT/bench.log 2>&1
+table() {
+  for split in train eval; do
+    [ $SECONDS -lt ${1:-360} ] || { echo "skip main_table $split at $SECONDS s"; continue; }
+    timeout $((585 - SECONDS)) python3 -m eval.experiments default --models tapjax/assets/pretrained/tabletop \
+      --only main_table --policies flow --second-protocol None --thresholds 0.0 --main-splits $split \
+      --out $OUT/main_$split > $OUT/main_$split.log 2>&1
+    echo "main_table $split rc=$? at $SECONDS s"; tail -25 $OUT/main_$split.log
+  done
+}
+bench() {
+  [ $SECONDS -lt ${1:-500} ] || { echo "skip bench at $SECONDS s"; return; }
+  timeout $((${2:-588} - SECONDS)) python3 -m eval.bench --preset default --models tapjax/assets/pretrained/tabletop \
+    --only ${SECTIONS:-verification sample_and_select token_cache batch} --rm-k 1 16 --repeats 5 --out $OUT/bench \
+    > $OUT/bench.log 2>&1
   echo "bench rc=$? at $SECONDS s"; tail -40 $OUT/bench.log
-fi
+}
+# ORDER=bench (a call with little device time left): the benchmarks first (they write after every
+# section), the seen table after them only if it can still finish
+if [ "${ORDER:-table}" = bench ]; then bench 500 ${BENCH_END:-240}; table 200; else table; bench; fi
 echo "end at $SECONDS s"
