@@ -29,7 +29,22 @@ bench() {
     > $OUT/bench.log 2>&1
   echo "bench rc=$? at $SECONDS s"; tail -40 $OUT/bench.log
 }
-# ORDER=bench (a call with little device time left): the benchmarks first (they write after every
-# section), the seen table after them only if it can still finish
-if [ "${ORDER:-table}" = bench ]; then bench 500 ${BENCH_END:-240}; table 200; else table; bench; fi
+bench_one() {  # NAME FLAGS...: one eval.bench process writing $OUT/bench/NAME.{json,md,png}, while time is left
+  local name=$1; shift
+  [ $SECONDS -lt 560 ] || { echo "skip bench $name at $SECONDS s"; return; }
+  timeout $((590 - SECONDS)) python3 -m eval.bench --preset default --models tapjax/assets/pretrained/tabletop \
+    --repeats 5 --out $OUT/bench --name $name "$@" > $OUT/bench_$name.log 2>&1
+  echo "bench $name rc=$? at $SECONDS s"; tail -30 $OUT/bench_$name.log
+}
+# ORDER=bench (a call with little device time left): the benchmarks alone, the most asked-for
+# figure first, each section its own process and files (a machine taken back keeps what finished)
+if [ "${ORDER:-table}" = bench ]; then
+  bench_one verify --only verification --rm-k
+  bench_one sample_and_select --only sample_and_select
+  bench_one token_cache --only token_cache
+  bench_one robomonkey --only verification --verify-k 1 --rm-k 1 16
+  bench_one batch --only batch
+else
+  table; bench
+fi
 echo "end at $SECONDS s"
