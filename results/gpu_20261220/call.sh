@@ -39,7 +39,7 @@ bench_one() {  # NAME FLAGS...: one eval.bench process writing $OUT/bench/NAME.{
 # ORDER=bench (a call with little device time left): the benchmarks alone, the most asked-for
 # figure first, each section its own process and files (a machine taken back keeps what finished)
 if [ "${ORDER:-table}" = bench ]; then
-  bench_one verify --only verification --rm-k
+  bench_one verify --only verification --rm-k ${VERIFY_K:+--verify-k $VERIFY_K}
   bench_one sample_and_select --only sample_and_select
   bench_one token_cache --only token_cache
   bench_one robomonkey --only verification --verify-k 1 --rm-k 1 16
