@@ -48,6 +48,7 @@ SPLITS = ("train", "eval")  # seen and held-out instruction paraphrases
 OOD_BINS = [-0.20, -0.16, -0.12, -0.08, -0.04, 0.0, 0.04, 0.08, 0.12, 0.16, 0.20]
 NUM_HELD_OUT = 1024  # chains 1000 .. 2023 of the seeded set: threshold tuning only
 PAPER_THRESHOLD = 0.08
+DIAGNOSIS_THRESHOLDS = (0.0, 0.04, PAPER_THRESHOLD)  # the diagnosis reports what each keeps of the probe's scores
 
 
 @dataclasses.dataclass(frozen=True)
@@ -656,7 +657,11 @@ def diagnosis(rn: Runner, res: dict) -> dict:
             "states_with_varied_outcomes": int(varied.sum()),
             "spearman_score_vs_success": float(np.nanmean(corr)) if corr and not np.all(np.isnan(corr)) else None,
             "mean_score_success": float(sc[cand_ok > 0].mean()) if (cand_ok > 0).any() else None,
-            "mean_score_failure": float(sc[cand_ok == 0].mean()) if (cand_ok == 0).any() else None}
+            "mean_score_failure": float(sc[cand_ok == 0].mean()) if (cand_ok == 0).any() else None,
+            # How the scores spread, and what a threshold keeps of them (selection's inputs at the probe).
+            "score_std_within_state": float(sc.std(1).mean()), "score_std_between_states": float(sc.mean(1).std()),
+            "kept_fraction": {str(t): float((sc > t).mean()) for t in DIAGNOSIS_THRESHOLDS},
+            "none_kept": {str(t): float((sc <= t).all(1).mean()) for t in DIAGNOSIS_THRESHOLDS}}
 
 
 def soak(rn: Runner, res: dict) -> dict:

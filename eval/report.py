@@ -139,6 +139,11 @@ def markdown(name: str, r: dict) -> str:
         lines += ["", f"States where candidates' outcomes differ: {r['states_with_varied_outcomes']}; mean Spearman "
                   f"(score vs success) there: {_f(r['spearman_score_vs_success'])}; mean score of candidates that "
                   f"succeeded {_f(r['mean_score_success'], 4)} vs failed {_f(r['mean_score_failure'], 4)}."]
+        if "kept_fraction" in r:  # absent from records made before these fields
+            lines += ["", f"Score spread: {_f(r['score_std_within_state'], 4)} within a state (std over candidates), "
+                      f"{_f(r['score_std_between_states'], 4)} between states. Kept by a threshold: "
+                      + "; ".join(f"{t}: {100 * v:.1f}% of candidates, none in {100 * r['none_kept'][t]:.1f}% of states"
+                                  for t, v in r["kept_fraction"].items()) + "."]
     elif name == "soak":
         lines += [f"{r['chains']} chains with TapSampling in the loop ({len(r['batches'])} batches): "
                   f"{r['nonfinite_steps']} control steps with a non-finite state, action or score; "

@@ -182,6 +182,11 @@ def _check_studies(d):
     assert rb["retries"] == [0, 1, 2] and all(a <= b for a, b in zip(rb["avg_len"], rb["avg_len"][1:]))
     soak = json.loads((d / "soak.json").read_text())
     assert soak["chains"] == 4 and soak["nonfinite_steps"] == 0
+    dg = json.loads((d / "diagnosis.json").read_text())
+    kept, none = ([dg[f][str(t)] for t in X.DIAGNOSIS_THRESHOLDS] for f in ("kept_fraction", "none_kept"))
+    assert all(0 <= v <= 1 for v in kept + none)
+    assert kept == sorted(kept, reverse=True) and none == sorted(none)  # a higher threshold keeps no more
+    assert dg["score_std_within_state"] >= 0 and dg["score_std_between_states"] >= 0
 
 
 @pytest.mark.timeout(2400)  # a handful of rollout compilations on two CPU cores
