@@ -85,7 +85,7 @@ def run(cfg: DemoConfig) -> dict:
         raise ValueError(f"sign: expected 1 or -1, got {cfg.sign}")
     if cfg.batch is not None and cfg.batch < 1:
         raise ValueError(f"batch: expected >= 1 or None, got {cfg.batch}")
-    batch = cfg.chains if cfg.batch is None else min(cfg.batch, cfg.chains)
+    batch = R.batch_size(cfg.chains if cfg.batch is None else min(cfg.batch, cfg.chains))  # as run_batched pads it
     models, thr = _load(cfg)
     pol = models.policies[cfg.policy]
     over = {} if cfg.max_steps is None else {"max_steps": cfg.max_steps}
@@ -94,7 +94,8 @@ def run(cfg: DemoConfig) -> dict:
     idx = np.arange(cfg.chains)
     seeds = np.full(cfg.chains, cfg.seed)
     print(f"{cfg.chains} chains, policy {cfg.policy}, protocol {cfg.protocol}, {cfg.instructions} instructions, "
-          f"physics {env.physics}; N = {cfg.num_policy}, M = {cfg.num_samples}, threshold {thr}", flush=True)
+          f"physics {env.physics}; N = {cfg.num_policy}, M = {cfg.num_samples}, threshold {thr}, sign {cfg.sign:+g}, "
+          f"batch {batch}", flush=True)
     # The TapSampling arm first: its GIF then renders in a subprocess while the base arm runs.
     sampler = SamplerConfig(num_policy=cfg.num_policy, num_samples=cfg.num_samples, gripper_dims=(-1,))
     dec = R.tap_decider(sampler, pol.config, record_candidates=cfg.video)
@@ -110,8 +111,8 @@ def run(cfg: DemoConfig) -> dict:
         return tick
 
     tap = R.run_batched(R.make_rollout(env, dec, dataclasses.replace(rc, trace=cfg.video)), (pol, models.tap), idx,
-                        seeds, R.knobs_for(cfg.chains, thr, sampler.num_candidates, sign=cfg.sign), batch, reset_ids=idx,
-                        progress=progress("tapsampling"))
+                        seeds, R.knobs_for(cfg.chains, thr, sampler.num_candidates, sign=cfg.sign), batch,
+                        reset_ids=idx, progress=progress("tapsampling"))
     t_tap = time.perf_counter() - t0
     render = start_video(cfg, env, tap, thr) if cfg.video else None
     t0 = time.perf_counter()
@@ -150,8 +151,9 @@ def markdown(r: dict) -> str:
     lines = [f"## {r['chains']} chains: `{r['policy']}` policy vs + TapSampling ({r['instructions']} instructions, "
              f"protocol {r['protocol']}, physics {r['physics']})", "",
              "| arm | avg len (95% CI) | task 1 | 2 | 3 | 4 | 5 |", "|---|---|---|---|---|---|---|"]
+    sign = "" if r.get("sign", 1.0) == 1.0 else ", sign -1: the lowest-scored"
     for name, a in (("base policy", b), (f"+ TapSampling (N {r['num_policy']}, M {r['num_samples']}, thr "
-                                         f"{r['threshold']})", t)):
+                                         f"{r['threshold']}{sign})", t)):
         lines.append(f"| {name} | {a['avg_len']:.2f} {ci(a['avg_len_ci'])} | "
                      + " | ".join(f"{100 * x:.0f}%" for x in a["success_at"]) + " |")
     lines += ["", f"Gain (paired: same chains, same reset keys): {g['gain']:+.2f} avg len, 95% CI {ci(g['gain_ci'])}; "

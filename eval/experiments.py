@@ -658,10 +658,17 @@ def diagnosis(rn: Runner, res: dict) -> dict:
             "spearman_score_vs_success": float(np.nanmean(corr)) if corr and not np.all(np.isnan(corr)) else None,
             "mean_score_success": float(sc[cand_ok > 0].mean()) if (cand_ok > 0).any() else None,
             "mean_score_failure": float(sc[cand_ok == 0].mean()) if (cand_ok == 0).any() else None,
-            # How the scores spread, and what a threshold keeps of them (selection's inputs at the probe).
-            "score_std_within_state": float(sc.std(1).mean()), "score_std_between_states": float(sc.mean(1).std()),
-            "kept_fraction": {str(t): float((sc > t).mean()) for t in DIAGNOSIS_THRESHOLDS},
-            "none_kept": {str(t): float((sc <= t).all(1).mean()) for t in DIAGNOSIS_THRESHOLDS}}
+            **score_summary(sc, DIAGNOSIS_THRESHOLDS)}
+
+
+def score_summary(scores: np.ndarray, thresholds) -> dict:
+    """How one decision's scores spread and what a threshold keeps of them. scores: (S, K), S states x
+    K candidates. Kept means score > threshold, as in `tapjax.selection`; none_kept: the fraction of
+    states where no candidate is kept (selection falls back to the top-scored one)."""
+    sc = np.asarray(scores, np.float64)
+    return {"score_std_within_state": float(sc.std(1).mean()), "score_std_between_states": float(sc.mean(1).std()),
+            "kept_fraction": {str(t): float((sc > t).mean()) for t in thresholds},
+            "none_kept": {str(t): float((sc <= t).all(1).mean()) for t in thresholds}}
 
 
 def soak(rn: Runner, res: dict) -> dict:

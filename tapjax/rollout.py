@@ -395,6 +395,13 @@ def replicate(tree, mesh: Mesh):
     return jax.tree.map(lambda x: jax.device_put(x, spec) if isinstance(x, jax.Array) else x, tree)
 
 
+def batch_size(batch: int, mesh: Mesh | None = None) -> int:
+    """The batch `run_batched` runs for a requested `batch`: rounded up to a multiple of the mesh's
+    devices (at least one environment per device)."""
+    per = len((mesh or env_mesh()).devices.flat)
+    return max(per, (batch + per - 1) // per * per)
+
+
 def run_batched(run: Callable, params, task_arg: np.ndarray, seeds: np.ndarray, knobs: Any,
                 batch: int, mesh: Mesh | None = None, progress: Callable | None = None,
                 reset_ids: np.ndarray | None = None, splits: np.ndarray | None = None) -> Record:
@@ -412,8 +419,7 @@ def run_batched(run: Callable, params, task_arg: np.ndarray, seeds: np.ndarray, 
     n = len(task_arg)
     if n == 0:
         raise ValueError("task_arg: no episodes to run")
-    per = len(mesh.devices.flat)
-    batch = max(per, (batch + per - 1) // per * per)  # fixed: every call has one shape (one compile)
+    batch = batch_size(batch, mesh)  # fixed: every call has one shape (one compile)
     params = replicate(params, mesh)
     out = []
     for i0 in range(0, n, batch):

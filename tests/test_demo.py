@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from eval import demo
+from eval import demo, stats
 from tapjax import pretrained
 
 
@@ -21,7 +21,9 @@ def _check(out, r, chains):
     assert "Gain (paired: same chains, same reset keys)" in md and "+ TapSampling" in md
     assert r["gain"]["episodes"] == chains
     for arm in ("base", "tapsampling"):  # the per-chain lengths, for pooling runs later
-        assert len(j["completed"][arm]) == chains and np.mean(j["completed"][arm]) == pytest.approx(j[arm]["avg_len"])
+        assert len(j["completed"][arm]) == chains and all(v in range(6) for v in j["completed"][arm])
+    # the saved lengths are the paired ones, in chain order: they give back the paired gain
+    assert stats.paired_gain(np.array(j["completed"]["base"]), np.array(j["completed"]["tapsampling"])) == j["gain"]
 
 
 def test_the_main_job_on_the_shipped_models_says_how_to_get_opengl(tmp_path, capsys, monkeypatch):
@@ -74,3 +76,5 @@ def test_from_scratch_trains_the_tiny_preset_then_loads_what_it_trained(tmp_path
         demo.run(demo.DemoConfig(chains=0, out=tmp_path))
     with pytest.raises(ValueError, match="batch: expected >= 1 or None"):
         demo.run(demo.DemoConfig(batch=0, out=tmp_path))
+    with pytest.raises(ValueError, match="sign: expected 1 or -1"):
+        demo.run(demo.DemoConfig(sign=0.5, out=tmp_path))

@@ -233,3 +233,12 @@ def test_bad_input_names_what_is_missing(tmp_path, tiny_models):
         X.load_models(tiny_models, ("flow",), joint)
     with pytest.raises(FileNotFoundError, match="eval.experiments"):
         report.gather(report.ReportConfig(results=tmp_path / "empty"))
+
+
+def test_score_summary_on_a_hand_case():
+    """Two states x two candidates: kept means score > threshold (strict, as selection keeps)."""
+    out = X.score_summary(np.array([[0.0, 0.1], [0.05, 0.05]]), (0.0, 0.08))
+    assert out["kept_fraction"] == pytest.approx({"0.0": 0.75, "0.08": 0.25})  # 0.0 itself is not kept
+    assert out["none_kept"] == pytest.approx({"0.0": 0.0, "0.08": 0.5})  # the second state keeps none at 0.08
+    assert out["score_std_within_state"] == pytest.approx(0.025)  # (0.05 + 0) / 2
+    assert out["score_std_between_states"] == pytest.approx(0.0)  # both states' means are 0.05

@@ -286,3 +286,11 @@ def test_one_and_eight_devices_give_the_same_rollout():
     assert r.returncode == 0, r.stderr[-3000:]
     ndev, out = json.loads(r.stdout.split("RESULT", 1)[1])
     assert ndev == 8 and out["1"] == out["8"]
+
+
+def test_batch_size_rounds_up_to_the_mesh_devices():
+    one = R.env_mesh(jax.devices()[:1])
+    assert [R.batch_size(b, one) for b in (1, 3, 256)] == [1, 3, 256]
+    if len(jax.devices()) >= 2:  # CI's host devices: one environment per device at least
+        two = R.env_mesh(jax.devices()[:2])
+        assert [R.batch_size(b, two) for b in (1, 3, 4)] == [2, 4, 4]
