@@ -24,10 +24,11 @@ import subprocess
 import sys
 import tempfile
 import time
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import tyro
+from tqdm import tqdm
 
 from eval import stats
 from tapjax import envs, files, pretrained, rollout as R
@@ -99,26 +100,19 @@ def run(cfg: DemoConfig) -> dict:
     # The TapSampling arm first: its GIF then renders in a subprocess while the base arm runs.
     sampler = SamplerConfig(num_policy=cfg.num_policy, num_samples=cfg.num_samples, gripper_dims=(-1,))
     dec = R.tap_decider(sampler, pol.config, record_candidates=cfg.video)
+    bar = lambda arm: tqdm(total=cfg.chains, desc=arm, unit="chain", disable=batch >= cfg.chains)  # noqa: E731
     t0 = time.perf_counter()
-
-    def progress(arm: str) -> Callable[[int], None]:  # a line per batch when the chains run in several
-        done = [0]
-
-        def tick(n: int) -> None:
-            done[0] += n
-            if batch < cfg.chains:
-                print(f"{arm}: {done[0]}/{cfg.chains} chains ({time.perf_counter() - t0:.0f} s)", flush=True)
-        return tick
-
-    tap = R.run_batched(R.make_rollout(env, dec, dataclasses.replace(rc, trace=cfg.video)), (pol, models.tap), idx,
-                        seeds, R.knobs_for(cfg.chains, thr, sampler.num_candidates, sign=cfg.sign), batch,
-                        reset_ids=idx, progress=progress("tapsampling"))
+    with bar("tapsampling") as b:  # a tick per batch when the chains run in several
+        tap = R.run_batched(R.make_rollout(env, dec, dataclasses.replace(rc, trace=cfg.video)), (pol, models.tap),
+                            idx, seeds, R.knobs_for(cfg.chains, thr, sampler.num_candidates, sign=cfg.sign), batch,
+                            reset_ids=idx, progress=b.update)
     t_tap = time.perf_counter() - t0
     render = start_video(cfg, env, tap, thr) if cfg.video else None
     t0 = time.perf_counter()
     try:
-        base = R.run_batched(R.make_rollout(env, R.policy_decider(pol.config), rc), pol, idx, seeds, None, batch,
-                             reset_ids=idx, progress=progress("base"))
+        with bar("base") as b:
+            base = R.run_batched(R.make_rollout(env, R.policy_decider(pol.config), rc), pol, idx, seeds, None, batch,
+                                 reset_ids=idx, progress=b.update)
     except BaseException:
         if render is not None:  # no orphaned renderer
             render.proc.kill()
