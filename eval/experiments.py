@@ -116,28 +116,9 @@ def resolved(cfg: ExperimentConfig) -> ExperimentConfig:
 # ---- models ----
 
 def load_models(root: pathlib.Path, policies: tuple[str, ...], env) -> pretrained.Pretrained:
-    """The policies, VAE and verifier under `root` (a training root or exported files), checked
-    against the suite's spaces and each other."""
-    pol, meta = {}, {}
-    for p in policies:
-        pol[p], meta[f"policy-{p}"] = pretrained.model_dir_or_file(root, f"policy-{p}")
-    vae, meta["vae"] = pretrained.model_dir_or_file(root, "vae")
-    ver, meta["verifier"] = pretrained.model_dir_or_file(root, "verifier")
-    obs_dim, act_dim = env.obs_dim, env.action_dim
-    for name, m in [*((f"policy-{p}", pol[p]) for p in policies), ("verifier", ver)]:
-        c = m.config
-        if (c.obs_dim, c.action_dim) != (obs_dim, act_dim):
-            raise ValueError(f"models: {name} reads obs {c.obs_dim} / actions {c.action_dim} dims but the suite's "
-                             f"{env.config.action_mode!r} action space has obs {obs_dim} / actions {act_dim}; train it "
-                             f"on demonstrations of that action space (`python -m train.all <preset>`)")
-        if c.backbone.encoder != env.config.encoder:
-            raise ValueError(f"models: {name} reads instructions encoded by {c.backbone.encoder!r}, the suite gives "
-                             f"{env.config.encoder!r}")
-    for name, m in [*((f"policy-{p}", pol[p]) for p in policies), ("vae", vae)]:
-        if (m.config.horizon, m.config.action_dim) != (ver.config.horizon, ver.config.action_dim):
-            raise ValueError(f"models: {name} makes chunks of (H, A) = {(m.config.horizon, m.config.action_dim)} but "
-                             f"the verifier scores {(ver.config.horizon, ver.config.action_dim)}")
-    return pretrained.Pretrained(pol, TapModels(verifier=ver, vae=vae), meta, pathlib.Path(root))
+    """The models under `root` (a training root, exported files or a shipped set's name), checked
+    against the suite's spaces and each other (`tapjax.pretrained.load_models`)."""
+    return pretrained.load_models(root, policies, env)
 
 
 # ---- the runner: compiled rollouts cached per (decider, env, protocol) ----

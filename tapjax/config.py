@@ -238,7 +238,8 @@ class PolicyConfig:
 
 STRATEGIES = ("posterior", "gaussian", "policy")  # the samplers of `tapjax.inference.SAMPLERS`
 Strategy = Literal["posterior", "gaussian", "policy"]
-Rule = Literal["threshold", "greedy", "softmax"]
+RULES = ("threshold", "greedy", "softmax", "mean")  # tapjax.selection's rules
+Rule = Literal["threshold", "greedy", "softmax", "mean"]
 Scoring = Literal["shared", "per_candidate"]
 
 
@@ -252,6 +253,10 @@ class SamplerConfig:
     chunks alone. A tuple of strategies compiles each of them, and the per-environment knob
     `Knobs.sampler` picks one (an index into the tuple); a single one compiles only it.
     `threshold` is the default of the per-environment knob `Knobs.threshold`.
+    `rule` is how the action comes from the scored pool (`tapjax.select`): "threshold" (the
+    paper), "greedy" (the top-scored candidate), "softmax", or "mean" (the uniform mean of the
+    active candidates: the ensemble baselines). A tuple compiles each, and `Knobs.rule` picks one
+    per environment (an index into the tuple), as `strategy` and `Knobs.sampler` do.
     `gripper_dims` are the action dims of a -1/+1 gripper: the Gaussian sampler decides them by
     majority vote of the N chunks, and the selected chunk gets their sign (0 -> +1) unless
     `sign_gripper` is False, which leaves them continuous for an executor that averages
@@ -262,7 +267,7 @@ class SamplerConfig:
     num_samples: int = 20  # M
     strategy: Strategy | tuple[Strategy, ...] = "posterior"
     threshold: float = 0.08
-    rule: Rule = "threshold"
+    rule: Rule | tuple[Rule, ...] = "threshold"
     temperature: float = 0.05  # softmax rule only
     scoring: Scoring = "shared"
     gripper_dims: tuple[int, ...] = ()
@@ -277,6 +282,10 @@ class SamplerConfig:
     def strategies(self) -> tuple[str, ...]:
         return (self.strategy,) if isinstance(self.strategy, str) else tuple(self.strategy)
 
+    @property
+    def rules(self) -> tuple[str, ...]:
+        return (self.rule,) if isinstance(self.rule, str) else tuple(self.rule)
+
     def __post_init__(self):
         n = type(self).__name__
         _check(isinstance(self.num_policy, int) and self.num_policy >= 1, n, "num_policy", "an int >= 1 (N)", self.num_policy)
@@ -286,7 +295,10 @@ class SamplerConfig:
                or (isinstance(self.strategy, tuple) and len(self.strategy) >= 1
                    and all(x in STRATEGIES for x in self.strategy) and len(set(self.strategy)) == len(self.strategy)),
                n, "strategy", f"one of {STRATEGIES} or a tuple of distinct ones", self.strategy)
-        _check(self.rule in ("threshold", "greedy", "softmax"), n, "rule", "'threshold', 'greedy' or 'softmax'", self.rule)
+        _check((isinstance(self.rule, str) and self.rule in RULES)
+               or (isinstance(self.rule, tuple) and len(self.rule) >= 1
+                   and all(x in RULES for x in self.rule) and len(set(self.rule)) == len(self.rule)),
+               n, "rule", f"one of {RULES} or a tuple of distinct ones", self.rule)
         _check(self.scoring in ("shared", "per_candidate"), n, "scoring", "'shared' or 'per_candidate'", self.scoring)
         _check(isinstance(self.threshold, (int, float)) and math.isfinite(self.threshold) and self.threshold >= 0,
                n, "threshold", "a finite number >= 0", self.threshold)

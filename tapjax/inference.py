@@ -11,9 +11,10 @@ configured sampler), 2. verification (the shared-backbone verifier scores all K)
 (threshold, score-weighted mean, or the best). There is no Python loop over B or K: the samplers
 are vmapped over environments, the VAE and the verifier head are batched over candidates.
 
-Static settings (shapes, the compiled samplers) live in a `SamplerConfig`; per-environment
+Static settings (shapes, the compiled samplers and rules) live in a `SamplerConfig`; per-environment
 settings that experiments vary inside one batch are traced `Knobs` (threshold, how many candidates
-count, which compiled sampler, the sign of the scores), so ablation arms share one compiled call.
+count, which compiled sampler, the sign of the scores, which compiled selection rule), so ablation
+arms (the ensembles, the top-scored candidate, TapSampling) share one compiled call.
 """
 
 from __future__ import annotations
@@ -48,21 +49,24 @@ class Knobs(NamedTuple):
     active: jax.Array  # int in [1, K]: only the first `active` candidates count (the rest are invalid)
     sampler: jax.Array  # int: index into config.strategies of the sampler that draws the M extra chunks
     sign: jax.Array  # float: +1 selects high scores (the paper); -1 selects the lowest (the step-count study)
+    rule: jax.Array  # int: index into config.rules of the selection rule (e.g. "threshold" or "mean")
 
 
 def default_knobs(config: SamplerConfig, batch: int, **overrides) -> Knobs:
-    """Knobs for B environments: config.threshold, all K candidates, the first strategy, sign +1;
-    keyword overrides (scalars or (B,) arrays) replace fields, e.g. `default_knobs(c, 8, threshold=0.0)`."""
+    """Knobs for B environments: config.threshold, all K candidates, the first strategy and rule,
+    sign +1; keyword overrides (scalars or (B,) arrays) replace fields, e.g.
+    `default_knobs(c, 8, threshold=0.0)`; `sampler` and `rule` also take a compiled one's name."""
     bad = sorted(set(overrides) - set(Knobs._fields))
     if bad:
         raise ValueError(f"knobs: unknown field(s) {bad}; known: {list(Knobs._fields)}")
-    base = {"threshold": config.threshold, "active": config.num_candidates, "sampler": 0, "sign": 1.0, **overrides}
-    if isinstance(base["sampler"], str):
-        if base["sampler"] not in config.strategies:
-            raise ValueError(f"knobs.sampler: {base['sampler']!r} is not compiled in; config.strategy = "
-                             f"{config.strategies}")
-        base["sampler"] = config.strategies.index(base["sampler"])
-    dtypes = {"threshold": np.float32, "active": np.int32, "sampler": np.int32, "sign": np.float32}
+    base = {"threshold": config.threshold, "active": config.num_candidates, "sampler": 0, "sign": 1.0, "rule": 0,
+            **overrides}
+    for field, compiled, cfg_field in (("sampler", config.strategies, "strategy"), ("rule", config.rules, "rule")):
+        if isinstance(base[field], str):
+            if base[field] not in compiled:
+                raise ValueError(f"knobs.{field}: {base[field]!r} is not compiled in; config.{cfg_field} = {compiled}")
+            base[field] = compiled.index(base[field])
+    dtypes = {"threshold": np.float32, "active": np.int32, "sampler": np.int32, "sign": np.float32, "rule": np.int32}
     return Knobs(**{k: np.broadcast_to(np.asarray(v, dtypes[k]), (batch,)).copy() for k, v in base.items()})
 
 
@@ -137,8 +141,13 @@ def _pipeline(models: TapModels, obs, instruction, key, policy_chunks, policy_pa
     active = jnp.arange(config.num_candidates)[None, :] < knobs.active[:, None]
     scores = jnp.where(active, scores, jnp.nan)
     signed = config.gripper_dims if config.sign_gripper else ()
-    sel = select(candidates, knobs.sign[:, None] * scores, knobs.threshold, gripper_dims=signed,
-                 rule=config.rule, temperature=config.temperature, key=k_select if config.rule == "softmax" else None)
+    sels = [select(candidates, knobs.sign[:, None] * scores, knobs.threshold, gripper_dims=signed, rule=rule,
+                   temperature=config.temperature, key=k_select if rule == "softmax" else None)
+            for rule in config.rules]
+    sel = sels[0]
+    for i, other in enumerate(sels[1:], start=1):  # each environment keeps the rule its knob names
+        pick = knobs.rule == i
+        sel = type(sel)(*(jnp.where(pick.reshape((-1,) + (1,) * (a.ndim - 1)), b, a) for a, b in zip(sel, other)))
     return SampleSelectOutput(sel.action, candidates, scores, sel.kept, sel.valid)
 
 
@@ -148,11 +157,13 @@ _jitted = jax.jit(_pipeline, static_argnames=("config", "policy"))
 def check_knobs(knobs: Knobs, config: SamplerConfig, batch: int) -> None:
     if not isinstance(knobs, Knobs):
         raise ValueError(f"knobs: expected a tapjax.Knobs (see default_knobs), got {type(knobs).__name__}")
-    for name, kind in (("threshold", "float"), ("active", "int"), ("sampler", "int"), ("sign", "float")):
+    for name, kind in (("threshold", "float"), ("active", "int"), ("sampler", "int"), ("sign", "float"),
+                       ("rule", "int")):
         _checks.check_array(f"knobs.{name}", getattr(knobs, name), shape=(batch,), kind=kind, finite=kind == "float")
     if _checks.is_concrete(knobs.threshold):
         _checks.check_threshold("knobs.threshold", knobs.threshold, shape=(batch,))
-    for name, lo, hi in (("active", 1, config.num_candidates), ("sampler", 0, len(config.strategies) - 1)):
+    for name, lo, hi in (("active", 1, config.num_candidates), ("sampler", 0, len(config.strategies) - 1),
+                         ("rule", 0, len(config.rules) - 1)):
         v = getattr(knobs, name)
         if _checks.is_concrete(v) and batch and (int(np.min(v)) < lo or int(np.max(v)) > hi):
             raise ValueError(f"knobs.{name}: expected values in [{lo}, {hi}], got range "

@@ -33,7 +33,11 @@ from tapjax.model import Model, abstract_model
 
 SETS = {"tabletop": pathlib.Path(__file__).parent / "assets" / "pretrained" / "tabletop"}
 FILES = {"policy-flow": "policy-flow.npz", "policy-token": "policy-token.npz", "vae": "vae.npz",
-         "verifier": "verifier.npz"}
+         "verifier": "verifier.npz", "verifier-sim": "verifier-sim.npz"}
+OPTIONAL = ("verifier-sim",)  # a set may lack these
+# The verifier of each label source (`tapjax.training.verifier.VerifierTrainConfig.labels`): the
+# paper's demonstration labels, and progress measured in simulation (`tapjax.envs.progress_labels`).
+VERIFIER_STAGES = {"demo": "verifier", "sim": "verifier-sim"}
 REGENERATE = ("bash scripts/gpu.sh (the GPU pipeline), then `python -m train.ship runs/default` "
               "(see tapjax/assets/pretrained/tabletop/MODEL_CARD.md)")
 _SEP = "/"
@@ -130,13 +134,16 @@ def write_manifest(folder: str | os.PathLike) -> pathlib.Path:
     return files.write_text(folder / "MANIFEST.json", json.dumps(entries, indent=2) + "\n")
 
 
-def verify(folder: str | os.PathLike, names=tuple(FILES)) -> dict:
-    """Checks the set's files against its manifest; returns the manifest. Errors name the file."""
+def verify(folder: str | os.PathLike, names=None) -> dict:
+    """Checks the set's files against its manifest (every required file, and each optional one the
+    manifest lists; or `names`); returns the manifest. Errors name the file."""
     folder = pathlib.Path(folder)
     man_path = folder / "MANIFEST.json"
     if not man_path.is_file():
         raise FileNotFoundError(f"{man_path}: the pretrained set's manifest is missing; regenerate with {REGENERATE}")
     manifest = json.loads(man_path.read_text())
+    if names is None:
+        names = [n for n in FILES if n not in OPTIONAL or FILES[n] in manifest]
     for name in names:
         f = folder / FILES[name]
         want = manifest.get(FILES[name])
@@ -158,9 +165,20 @@ def verify(folder: str | os.PathLike, names=tuple(FILES)) -> dict:
 @dataclasses.dataclass
 class Pretrained:
     policies: dict[str, Model]  # "flow", "token"
-    tap: TapModels
+    tap: TapModels  # the verifier of demonstration labels (the paper's) and the Action-VAE
     meta: dict[str, dict]  # per stage
     folder: pathlib.Path
+    verifiers: dict[str, Model] = dataclasses.field(default_factory=dict)  # label source -> verifier
+
+    def __post_init__(self):
+        self.verifiers = {"demo": self.tap.verifier, **self.verifiers}
+
+    def with_verifier(self, labels: str) -> TapModels:
+        """TapModels with the verifier of `labels` ("demo" or "sim")."""
+        if labels not in self.verifiers:
+            raise ValueError(f"verifier: no verifier of {labels!r} labels in {self.folder}; have "
+                             f"{sorted(self.verifiers)} (the sim one: `python -m train.verifier <preset> --labels sim`)")
+        return TapModels(verifier=self.verifiers[labels], vae=self.tap.vae)
 
     @property
     def cards(self) -> dict[str, str]:
@@ -175,12 +193,64 @@ def load(name: str = "tabletop", folder: str | os.PathLike | None = None) -> Pre
             raise ValueError(f"pretrained: unknown set {name!r}; known: {sorted(SETS)}")
         folder = SETS[name]
     folder = pathlib.Path(folder)
-    verify(folder)
+    manifest = verify(folder)
     models, meta = {}, {}
     for stage, fname in FILES.items():
-        models[stage], meta[stage] = load_file(folder / fname)
+        if fname in manifest:
+            models[stage], meta[stage] = load_file(folder / fname)
     return Pretrained(policies={"flow": models["policy-flow"], "token": models["policy-token"]},
-                      tap=TapModels(verifier=models["verifier"], vae=models["vae"]), meta=meta, folder=folder)
+                      tap=TapModels(verifier=models["verifier"], vae=models["vae"]), meta=meta, folder=folder,
+                      verifiers={lab: models[st] for lab, st in VERIFIER_STAGES.items() if st in models})
+
+
+def load_models(source: str | os.PathLike, policies=("flow", "token"), env=None) -> Pretrained:
+    """The models of `source`: a shipped set's name (`SETS`), or a folder that is a training root
+    (<root>/<stage>/checkpoints, as `python -m train.all` writes) or holds exports (<stage>.npz).
+    The named `policies`, the Action-VAE, the verifier and, where present, the verifier trained on
+    simulated progress labels ("verifier-sim"). With `env`, each is checked against the suite's
+    observation / action spaces and instruction encoder, and all against each other's chunk shape."""
+    if str(source) in SETS:
+        out = load(str(source))
+        out.policies = {p: out.policies[p] for p in policies}
+    else:
+        root = pathlib.Path(source)
+        pol, meta = {}, {}
+        for p in policies:
+            pol[p], meta[f"policy-{p}"] = model_dir_or_file(root, f"policy-{p}")
+        vae, meta["vae"] = model_dir_or_file(root, "vae")
+        ver, meta["verifier"] = model_dir_or_file(root, "verifier")
+        extra = {}
+        for lab, st in VERIFIER_STAGES.items():
+            if st != "verifier" and _has_model(root, st):
+                extra[lab], meta[st] = model_dir_or_file(root, st)
+        out = Pretrained(pol, TapModels(verifier=ver, vae=vae), meta, root, extra)
+    if env is not None:
+        _check_against(out, env)
+    return out
+
+
+def _has_model(root: pathlib.Path, stage: str) -> bool:
+    return checkpoint.latest_step(root / stage / "checkpoints") is not None or (root / f"{stage}.npz").is_file()
+
+
+def _check_against(models: Pretrained, env) -> None:
+    named = [*((f"policy-{p}", m) for p, m in models.policies.items()),
+             *((VERIFIER_STAGES[lab], v) for lab, v in models.verifiers.items())]
+    for name, m in named:
+        c = m.config
+        if (c.obs_dim, c.action_dim) != (env.obs_dim, env.action_dim):
+            raise ValueError(f"models: {name} reads obs {c.obs_dim} / actions {c.action_dim} dims but the suite's "
+                             f"{env.config.action_mode!r} action space has obs {env.obs_dim} / actions "
+                             f"{env.action_dim}; train it on demonstrations of that action space "
+                             f"(`python -m train.all <preset>`)")
+        if c.backbone.encoder != env.config.encoder:
+            raise ValueError(f"models: {name} reads instructions encoded by {c.backbone.encoder!r}, the suite gives "
+                             f"{env.config.encoder!r}")
+    ver = models.tap.verifier.config
+    for name, m in [*((f"policy-{p}", m) for p, m in models.policies.items()), ("vae", models.tap.vae), *named]:
+        if (m.config.horizon, m.config.action_dim) != (ver.horizon, ver.action_dim):
+            raise ValueError(f"models: {name} makes chunks of (H, A) = {(m.config.horizon, m.config.action_dim)} but "
+                             f"the verifier scores {(ver.horizon, ver.action_dim)}")
 
 
 def model_dir_or_file(root: pathlib.Path, stage: str) -> Any:

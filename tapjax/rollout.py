@@ -155,16 +155,22 @@ def _subtask(s) -> jax.Array:
     return s.info.get("subtask", jnp.zeros(s.done.shape, jnp.int32))
 
 
-def _act(step, config: RolloutConfig, s, chunks, made, t, steps_at, bad, last_ok, sub0):
+def _stopped(steps_at, stop_at) -> jax.Array:
+    """(B,) bool: the environments that have taken their `stop_at` control steps."""
+    return jnp.sum(steps_at, axis=1) >= stop_at
+
+
+def _act(step, config: RolloutConfig, s, chunks, made, t, steps_at, bad, last_ok, sub0, stop_at):
     """Step t of a cycle: the planned action, one batched env step, the bookkeeping. sub0 (B,): the
     subtask each environment was on when the cycle began; one that has moved on since waits for
-    the next cycle (frozen, no step counted). Returns (state, steps_at, bad, trace row or None)."""
+    the next cycle (frozen, no step counted); one that has taken its stop_at (B,) steps stays
+    frozen. Returns (state, steps_at, bad, trace row or None)."""
     a = planned_action(chunks, made, t, config.decide_at, config.gripper_dims)
     sub = _subtask(s)
-    wait = sub != sub0
-    live = ~s.done & ~wait
+    hold = (sub != sub0) | _stopped(steps_at, stop_at)
+    live = ~s.done & ~hold
     steps_at = steps_at + (live[:, None] & (jnp.arange(steps_at.shape[1]) == sub[:, None]))
-    s2 = wrappers.freeze(wait, s, step(s, a))
+    s2 = wrappers.freeze(hold, s, step(s, a))
     ok = _finite(a) & last_ok & ~s2.info["nonfinite"]
     return s2, steps_at, bad + (live & ~ok), _row(s2) if config.trace else None
 
@@ -195,8 +201,11 @@ def default_loop() -> str:
 
 
 def make_rollout(env, decide: Callable, config: RolloutConfig = RolloutConfig()) -> Callable:
-    """`run(params, keys (B,), task_arg (B,), key, knobs=None, split=None) -> (last State, Record)`;
-    split (B,) int picks each environment's instruction paraphrases (0 train, 1 eval; None: the env's).
+    """`run(params, keys (B,), task_arg (B,), key, knobs=None, split=None, stop_at=None) -> (last
+    State, Record)`; split (B,) int picks each environment's instruction paraphrases (0 train, 1
+    eval; None: the env's); stop_at (B,) int freezes each environment once it has taken that many
+    control steps, so `last` holds the states a policy visits (None: no limit). The decisions do not
+    depend on stop_at: the same keys give the same trajectory up to each environment's stop.
 
     config.loop "device": one jitted program (a while loop over cycles, a scan over their steps);
     "host": a Python loop over jitted pieces, the env's reset and step shared by every rollout of
@@ -212,7 +221,7 @@ def _device_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
     step = wrappers.batch_step(env)
     decision_of = [dict((t, j) for j, t in enumerate(decide_at)).get(u, 0) for u in range(cycle)]
 
-    def from_state(params, s0, key, knobs):
+    def from_state(params, s0, key, knobs, stop_at):
         b = s0.done.shape[0]
         chunk0, aux0 = jax.eval_shape(lambda: decide(params, s0.obs["state"], s0.obs["instruction"], key,
                                                      _at(knobs, 0)))
@@ -237,7 +246,8 @@ def _device_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
                 s, chunks, made, aux_buf = jax.lax.cond(jnp.isin(t, jnp.asarray(decide_at)), now, lambda a: a,
                                                         (s, chunks, made, aux_buf))
                 last_ok = aux_buf["_ok"][n * q + jnp.sum(made) - 1]
-                s2, steps_at, bad, row = _act(step, config, s, chunks, made, t, steps_at, bad, last_ok, sub0)
+                s2, steps_at, bad, row = _act(step, config, s, chunks, made, t, steps_at, bad, last_ok, sub0,
+                                              stop_at)
                 if config.trace:
                     tr = jax.tree.map(lambda buf, x: jax.lax.dynamic_update_index_in_dim(buf, x, n * cycle + t, 0),
                                       tr, row)
@@ -250,8 +260,8 @@ def _device_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
             return n + 1, s, steps_at, bad, aux_buf, tr
 
         def cond(c):
-            n, s = c[0], c[1]
-            return (n < config.num_cycles) & ~jnp.all(s.done)
+            n, s, steps_at = c[0], c[1], c[2]
+            return (n < config.num_cycles) & ~jnp.all(s.done | _stopped(steps_at, stop_at))
 
         aux_shapes = dict(aux0, _ok=jax.ShapeDtypeStruct((b,), jnp.bool_))
         aux_buf = jax.tree.map(lambda x: jnp.zeros((config.num_decisions,) + x.shape, x.dtype), aux_shapes)
@@ -265,11 +275,15 @@ def _device_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
         return s, Record(s.metrics["completed"], steps_at, (s.success > 0) & s.done, bad, aux_buf, tr)
 
     @jax.jit
-    def run(params, keys, task_arg, key, knobs=None, split=None):
+    def run(params, keys, task_arg, key, knobs=None, split=None, stop_at=None):
         s0 = jax.vmap(env.reset, in_axes=(0, 0, None if split is None else 0))(keys, task_arg, split)
-        return from_state(params, s0, key, knobs)
+        return from_state(params, s0, key, knobs, _no_stop(keys) if stop_at is None else stop_at)
 
     return run
+
+
+def _no_stop(keys) -> jax.Array:
+    return jnp.full(keys.shape[:1], np.iinfo(np.int32).max, jnp.int32)
 
 
 _RESETS: dict = {}
@@ -336,7 +350,7 @@ def _decide_piece(decide: Callable, mesh: Mesh) -> tuple[Callable, Callable]:
 def _host_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
     decide_at, cycle, q = config.decide_at, config.cycle, len(config.decide_at)
 
-    def run(params, keys, task_arg, key, knobs=None, split=None):
+    def run(params, keys, task_arg, key, knobs=None, split=None, stop_at=None):
         mesh = _mesh_of(keys)
         reset, act = _env_pieces(env, config, mesh)
         decide_jit, place = _decide_piece(decide, mesh)
@@ -351,9 +365,10 @@ def _host_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
         tr = jax.tree.map(np.array, _empty_trace(config, s)) if config.trace else None
         steps_at = jax.device_put(jnp.zeros((b, chains.CHAIN_LENGTH), jnp.int32), per_env)
         bad = jax.device_put(jnp.zeros((b,), jnp.int32), per_env)
+        stop_at = jax.device_put(_no_stop(keys) if stop_at is None else jnp.asarray(stop_at, jnp.int32), per_env)
         taken, rows = [], []  # device arrays, fetched once at the end (no host sync per step)
         for n in range(config.num_cycles):
-            if bool(jnp.all(s.done)):  # as the device loop: stop once every environment is done
+            if bool(jnp.all(s.done | _stopped(steps_at, stop_at))):  # as the device loop: stop once all are done
                 break
             chunks = jax.device_put(jnp.zeros((q,) + chunk0.shape, chunk0.dtype), rep)
             made = jax.device_put(jnp.zeros((q,), bool), rep)
@@ -366,7 +381,7 @@ def _host_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
                     chunks, made = place(chunks, made, chunk, jnp.int32(j))
                     last_ok = aux.pop("_ok")
                     taken.append((n * q + j, aux))
-                s, steps_at, bad, row = act(s, chunks, made, jnp.int32(t), steps_at, bad, last_ok, sub0)
+                s, steps_at, bad, row = act(s, chunks, made, jnp.int32(t), steps_at, bad, last_ok, sub0, stop_at)
                 if config.trace:
                     rows.append((n * cycle + t, row))
         for i, row in rows:
@@ -404,7 +419,8 @@ def batch_size(batch: int, mesh: Mesh | None = None) -> int:
 
 def run_batched(run: Callable, params, task_arg: np.ndarray, seeds: np.ndarray, knobs: Any,
                 batch: int, mesh: Mesh | None = None, progress: Callable | None = None,
-                reset_ids: np.ndarray | None = None, splits: np.ndarray | None = None) -> Record:
+                reset_ids: np.ndarray | None = None, splits: np.ndarray | None = None,
+                stop_at: np.ndarray | None = None, last: list | None = None) -> Record:
     """Runs `len(task_arg)` episodes in batches of exactly `batch` environments (the last padded
     with repeats that are dropped; sharded over `mesh`), results on host.
 
@@ -413,7 +429,9 @@ def run_batched(run: Callable, params, task_arg: np.ndarray, seeds: np.ndarray, 
     fold_in(key(seeds[i0]), i0) of its first episode i0, so results do not depend on how many
     episodes are run together only through the batch composition (fixed for a fixed `batch`).
     `knobs`: None, or a pytree of (len(task_arg), ...) arrays (e.g. `tapjax.Knobs`); `splits`: None
-    or (len(task_arg),) instruction splits (0 train, 1 eval).
+    or (len(task_arg),) instruction splits (0 train, 1 eval); `stop_at`: None or (len(task_arg),)
+    control steps after which each episode stops (`make_rollout`). With a list `last`, each batch's
+    final `State` (on device, padding included) is appended to it.
     """
     mesh = mesh or env_mesh()
     n = len(task_arg)
@@ -429,8 +447,11 @@ def run_batched(run: Callable, params, task_arg: np.ndarray, seeds: np.ndarray, 
                                                                                jnp.asarray(ids))
         kn = None if knobs is None else jax.tree.map(lambda v: jnp.asarray(np.asarray(v)[idx]), knobs)
         sp = None if splits is None else jnp.asarray(np.asarray(splits)[idx], jnp.int32)
-        args = shard((keys, jnp.asarray(np.asarray(task_arg)[idx], jnp.int32), kn, sp), mesh)
-        _, rec = run(params, *args[:2], jax.random.fold_in(jax.random.key(int(seeds[i0])), i0), args[2], args[3])
+        st = None if stop_at is None else jnp.asarray(np.asarray(stop_at)[idx], jnp.int32)
+        args = shard((keys, jnp.asarray(np.asarray(task_arg)[idx], jnp.int32), kn, sp, st), mesh)
+        final, rec = run(params, *args[:2], jax.random.fold_in(jax.random.key(int(seeds[i0])), i0), *args[2:])
+        if last is not None:
+            last.append(final)
         take = min(batch, n - i0)
         out.append(Record(*(np.asarray(x)[:take] for x in rec[:4]),
                           jax.tree.map(lambda x: np.asarray(x)[:, :take], rec.aux),
@@ -574,10 +595,13 @@ def probe_decider(tap: Callable, policy_config) -> Callable:
     return decide
 
 
-def knobs_for(n_env: int, threshold: float, active: int, sampler: int = 0, sign: float = 1.0) -> Knobs:
-    """`tapjax.Knobs` for n environments, all alike (numpy; concatenate arms with `cat_knobs`)."""
+def knobs_for(n_env: int, threshold: float, active: int, sampler: int = 0, sign: float = 1.0,
+              rule: int = 0) -> Knobs:
+    """`tapjax.Knobs` for n environments, all alike (numpy; concatenate arms with `cat_knobs`).
+    `sampler` and `rule` index the decider's `SamplerConfig.strategies` and `.rules`."""
     f = lambda v, dt: np.full((n_env,), v, dt)  # noqa: E731
-    return Knobs(f(threshold, np.float32), f(active, np.int32), f(sampler, np.int32), f(sign, np.float32))
+    return Knobs(f(threshold, np.float32), f(active, np.int32), f(sampler, np.int32), f(sign, np.float32),
+                 f(rule, np.int32))
 
 
 def cat_knobs(parts: Sequence[Any]):

@@ -11,6 +11,9 @@ Rules:
   "greedy": the valid candidate of highest score (kept = that one).
   "softmax" (V-GPS style): a candidate drawn with probability softmax(score / temperature) over the
       valid ones (needs `key`; kept = the drawn one).
+  "mean" (the ensemble baselines): the uniform mean of every valid candidate, scores unused except
+      for validity (kept = the valid ones). With the active candidates limited to the N policy
+      draws (`tapjax.Knobs.active`) it is the policy ensemble; over all K, the posterior ensemble.
 Listed `gripper_dims` are binarised to -1/+1 (sign, 0 -> +1) after averaging.
 """
 
@@ -22,6 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from tapjax import _checks
+from tapjax.config import RULES
 
 
 class Selection(NamedTuple):
@@ -58,6 +62,10 @@ def _select_one(candidates, scores, threshold, rule, temperature, key):
         action = jnp.where(jnp.any(kept), avg, candidates[best])
     elif rule == "greedy":
         kept, action = one_hot, candidates[best]
+    elif rule == "mean":
+        kept = valid
+        action = jnp.einsum("k,kha->ha", valid / jnp.maximum(jnp.sum(valid), 1), safe)
+        action = jnp.where(any_valid, action, candidates[0])
     elif rule == "softmax":
         logits = jnp.where(valid, jnp.where(valid, scores, 0.0) / temperature, -jnp.inf)
         drawn = jax.random.categorical(key, jnp.where(any_valid, logits, 0.0))
@@ -65,7 +73,7 @@ def _select_one(candidates, scores, threshold, rule, temperature, key):
         kept = (jnp.arange(scores.shape[0]) == choice) & valid
         action = candidates[choice]
     else:
-        raise ValueError(f"rule: expected 'threshold', 'greedy' or 'softmax', got {rule!r}")
+        raise ValueError(f"rule: expected one of {RULES}, got {rule!r}")
     return action, kept, any_valid
 
 
@@ -88,7 +96,7 @@ def select(
         strictly above it are kept ("threshold" rule). Traced thresholds are not checked: a negative
         one keeps negative scores, which then weigh 0 (the action stays a convex combination).
       gripper_dims: last-axis dims binarised after selection (e.g. (-1,) for a -1/+1 gripper).
-      rule: "threshold", "greedy" or "softmax".
+      rule: "threshold", "greedy", "softmax" or "mean".
       temperature: softmax temperature, > 0.
       key: PRNG key, required by "softmax" (split over the batch axes).
     Returns:
@@ -102,8 +110,8 @@ def select(
         raise ValueError(f"candidates: expected K >= 1 candidates, got shape {tuple(candidates.shape)}")
     _checks.check_threshold("threshold", threshold, shape=tuple(candidates.shape[:-3]))
     dims = _checks.check_dims("gripper_dims", gripper_dims, candidates.shape[-1])
-    if rule not in ("threshold", "greedy", "softmax"):
-        raise ValueError(f"rule: expected 'threshold', 'greedy' or 'softmax', got {rule!r}")
+    if rule not in RULES:
+        raise ValueError(f"rule: expected one of {RULES}, got {rule!r}")
     if rule == "softmax":
         if key is None:
             raise ValueError("key: the 'softmax' rule draws a candidate and needs a PRNG key")

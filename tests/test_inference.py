@@ -219,6 +219,29 @@ def test_only_the_configured_samplers_are_compiled_and_knobs_pick_among_them(mod
         tapjax.default_knobs(CFG, 3, sampler="gaussian")
 
 
+def test_the_rule_knob_picks_a_compiled_rule_per_environment(models, batch):
+    """One compiled call, three arms: env 0 the threshold rule, env 1 the policy ensemble (the mean of
+    the N = 4 policy chunks), env 2 the top-scored candidate; each equals `select` with that rule."""
+    obs, instr, chunks = batch
+    key = jax.random.key(13)
+    cfg = dataclasses.replace(CFG, rule=("threshold", "mean", "greedy"), sign_gripper=False)
+    kn = tapjax.default_knobs(cfg, 3, rule=np.array([0, 1, 2], np.int32), active=np.array([10, 4, 10], np.int32))
+    out = tapjax.sample_and_select(models, obs, instr, key, cfg, policy_chunks=chunks, knobs=kn)
+    np.testing.assert_allclose(out.action[1], np.mean(np.asarray(chunks[1]), axis=0), atol=1e-6)
+    np.testing.assert_array_equal(out.kept[1], [True] * 4 + [False] * 6)
+    for env, rule in ((0, "threshold"), (2, "greedy")):
+        ref = tapjax.select(out.candidates[env], out.scores[env], 0.0, rule=rule)
+        np.testing.assert_allclose(out.action[env], ref.action, atol=1e-6)
+    assert tapjax.default_knobs(cfg, 2, rule="greedy").rule.tolist() == [2, 2]
+    with pytest.raises(ValueError, match="not compiled in"):
+        tapjax.default_knobs(CFG, 3, rule="mean")
+    with pytest.raises(ValueError, match=r"knobs.rule: expected values in \[0, 2\]"):
+        tapjax.sample_and_select(models, obs, instr, key, cfg, policy_chunks=chunks,
+                                 knobs=tapjax.default_knobs(cfg, 3, rule=3))
+    with pytest.raises(ValueError, match="SamplerConfig.rule"):
+        tapjax.SamplerConfig(rule=("mean", "mean"))
+
+
 def test_the_gaussian_baseline_votes_the_gripper():
     """RoboMonkey: the gripper of every Gaussian sample is the majority of the N chunks' (ties -> +1)."""
     chunks = jnp.zeros((3, 4, 2)).at[:, :, 1].set(jnp.array([[1.0, -1, -1, 1], [-1, -1, 1, 1], [1, 1, -1, -1]]))

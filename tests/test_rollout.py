@@ -214,6 +214,28 @@ def test_a_subtask_that_succeeds_mid_cycle_waits_for_fresh_decisions():
     assert R.rollout_config(env, "hi3", chain=True).num_cycles == 5 * 3  # 30 steps a subtask, each from a cycle start
 
 
+def test_stop_at_leaves_each_environment_where_its_policy_took_it_after_that_many_steps():
+    """stop_at (B,) freezes environment i after stop_at[i] control steps (the states a policy
+    visits, for labelling): speeds 1/4, 1/2, 1/3, 1/10 and stops 0, 3, 7, 100. Env 0 never moves;
+    env 1 finishes subtask 0 on step 2 (x = 1), waits for the next cycle, and its third step gives
+    x = 1.5; env 2 reaches x = 1 on step 3 and x = 2 on step 6, and step 7 gives 2 + 1/3; env 3
+    (50 steps for the chain) runs to the end. Host and device loops agree."""
+    env, b = _CountingChain(), 4
+
+    def decide(params, obs, instruction, key, knobs):
+        return jnp.broadcast_to(jnp.stack([jnp.ones(obs.shape[0]), obs[:, 1], jnp.ones(obs.shape[0])], -1)[:, None],
+                                (obs.shape[0], 10, 3)), {}
+
+    rc = R.RolloutConfig("hi3", num_cycles=7, loop="host")
+    stop = jnp.array([0, 3, 7, 100], jnp.int32)
+    args = (None, jax.random.split(jax.random.key(0), b), jnp.arange(b), jax.random.key(1))
+    for loop in ("host", "device"):
+        last, rec = R.make_rollout(env, decide, dataclasses.replace(rc, loop=loop))(*args, stop_at=stop)
+        np.testing.assert_allclose(last.data.qpos[:, 0], [0.0, 1.5, 2 + 1 / 3, 5.0], atol=1e-4, err_msg=loop)
+        np.testing.assert_array_equal(rec.steps_at.sum(1), [0, 3, 7, 50])
+        np.testing.assert_array_equal(rec.completed, [0, 1, 2, 5])
+
+
 def test_the_loop_is_a_checked_choice():
     assert R.RolloutConfig().loop == "auto" and R.default_loop() in ("host", "device")
     with pytest.raises(ValueError, match="loop"):

@@ -52,6 +52,20 @@ def test_greedy_picks_the_argmax():
     np.testing.assert_array_equal(sel.kept, [False, True, False])
 
 
+def test_mean_is_the_uniform_mean_of_the_valid_candidates_whatever_the_scores():
+    # Valid: 1, 2 and 4 (candidate 2 has a NaN score); mean (1 + 2 + 4) / 3 = 7/3; scores and the
+    # threshold play no part, and the gripper is signed after the mean: (-1 - 1 + 1) / 3 < 0 -> -1.
+    cands = _const([1.0, 2.0, 3.0, 4.0]).at[:, :, -1].set(jnp.array([-1.0, -1.0, 1.0, 1.0])[:, None])
+    sel = tapjax.select(cands, jnp.array([-5.0, 0.01, jnp.nan, -0.2]), 1e9, rule="mean", gripper_dims=(-1,))
+    np.testing.assert_array_equal(sel.kept, [True, True, False, True])
+    np.testing.assert_allclose(sel.action[..., :-1], 7.0 / 3.0, rtol=1e-6)
+    np.testing.assert_array_equal(sel.action[..., -1], -1.0)
+    assert bool(sel.valid)
+    none = tapjax.select(cands, jnp.full((4,), jnp.nan), 0.0, rule="mean")
+    assert not bool(none.valid)
+    np.testing.assert_array_equal(none.action, cands[0])
+
+
 def test_softmax_draws_with_softmax_probabilities():
     # scores 0 and T ln 2: probabilities 1/3 and 2/3; 20k draws, binomial sd 0.0033, tolerance 0.015.
     t = 0.1

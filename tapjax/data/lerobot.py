@@ -89,7 +89,10 @@ def _tasks_table(instructions: list[str]) -> pa.Table:
     return table.replace_schema_metadata({b"pandas": json.dumps(meta).encode()})
 
 
-def write_lerobot(path: str | os.PathLike, episodes: Sequence[Episode], *, fps: float, robot_type: str = "tapjax",
+ROBOT_TYPE = "tapjax"  # the robot type of the suite's own demonstrations (what simulated labels can replay)
+
+
+def write_lerobot(path: str | os.PathLike, episodes: Sequence[Episode], *, fps: float, robot_type: str = ROBOT_TYPE,
                   action_names: Sequence[str] | None = None, state_names: Sequence[str] | None = None) -> pathlib.Path:
     """Writes `episodes` as one LeRobot v3.0 dataset at `path` (replacing it atomically)."""
     path = pathlib.Path(path)

@@ -58,7 +58,7 @@ def detect_format(path: pathlib.Path) -> str:
         return "hdf5"
     if path.is_dir() and ((path / "ep_start_end_ids.npy").exists() or any(path.glob("episode_*.npz"))):
         return "calvin"
-    if path.is_dir() and len(list(path.glob("*.hdf5"))) == 1:
+    if path.is_dir() and any(path.glob("*.hdf5")):  # one robomimic file, or a LIBERO suite's several
         return "hdf5"
     raise ValueError(f"data: cannot tell the format of {path}; write it as 'lerobot:PATH', 'hdf5:PATH' or "
                      f"'calvin:PATH' (formats: {', '.join(FORMATS)})")
@@ -111,11 +111,29 @@ def _note_videos(info: dict, where: pathlib.Path) -> None:
         warnings.warn(f"{where}: skipping image/video features {videos} (state-based training)", stacklevel=3)
 
 
-def read_lerobot_any(path: pathlib.Path, keys: KeyMap = KeyMap()) -> list[Episode]:
-    info_file = path / "meta" / "info.json"
+def read_info(path: pathlib.Path) -> dict:
+    """A LeRobot folder's meta/info.json; a missing, truncated or invalid file is named."""
+    info_file = pathlib.Path(path) / "meta" / "info.json"
     if not info_file.exists():
         raise FileNotFoundError(f"{info_file}: missing; not a LeRobot dataset folder")
-    info = json.loads(info_file.read_text())
+    try:
+        info = json.loads(info_file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{info_file}: not valid JSON (truncated or damaged?): {e}") from e
+    if not isinstance(info, dict):
+        raise ValueError(f"{info_file}: expected a JSON object, got {type(info).__name__}")
+    return info
+
+
+def robot_type(spec: str | pathlib.Path) -> str | None:
+    """The robot type a dataset records (LeRobot's info.json "robot_type"); None for formats that
+    name none (HDF5, CALVIN)."""
+    fmt, path = split_spec(spec)
+    return read_info(path).get("robot_type") if fmt == "lerobot" else None
+
+
+def read_lerobot_any(path: pathlib.Path, keys: KeyMap = KeyMap()) -> list[Episode]:
+    info = read_info(path)
     version = str(info.get("codebase_version", ""))
     _note_videos(info, path)
     if version.startswith("v3"):

@@ -1,12 +1,19 @@
-"""Trains the progress verifier on `progress_samples` of the demonstrations.
+"""Trains the progress verifier on `progress_samples` of the demonstrations, and optionally on
+candidates labelled in simulation.
 
     python -m train.verifier tiny --data runs/tiny/demos --out runs/tiny/verifier
+    python -m train.verifier default --labels sim --sim-labels runs/default/sim_labels.npz --out runs/default/verifier-sim
 
-Every step draws batch_size / 2 training episodes; from each, one start index i and one k uniform
-in [3, 12]: the positive chunk a[i : i + k] (label +k/T) and the reversed previous chunk (label
--k/T), both resampled to the horizon, scored from the observation at i. L1 loss, AdamW with cosine
-decay. Reports the held-out L1 and the mean predicted score of forward vs reversed chunks (and how
-often forward outranks reversed) on a fixed set of held-out samples.
+labels "demo" (the paper's): every step draws batch_size / 2 training episodes; from each, one
+start index i and one k uniform in [3, 12]: the positive chunk a[i : i + k] (label +k/T) and the
+reversed previous chunk (label -k/T), both resampled to the horizon, scored from the observation at
+i. labels "sim": a fraction `sim_fraction` of every batch is instead (state, candidate, label) rows
+of a label file (`tapjax.training.sim_labels`: the policy's own candidates at states it visits,
+labelled by the measured change in the expert's remaining steps), the rest demonstration pairs as
+above; the same architecture and L1 loss, AdamW with cosine decay. Reports the held-out L1 and the
+mean predicted score of forward vs reversed chunks (and how often forward outranks reversed) on a
+fixed set of held-out samples; with sim labels also, on held-out labelled states, the L1 and the
+within-state rank correlation of score and label (does it rank one state's candidates?).
 """
 
 from __future__ import annotations
@@ -18,12 +25,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from flax import nnx
+
 from tapjax import checkpoint, progress, verifier as verifier_lib
 from tapjax.config import VerifierConfig
 from tapjax.data.chunks import action_stats, episode_arrays, obs_stats, split_episodes
 from tapjax.verifier import ProgressBatch
-from tapjax.data.readers import KeyMap
-from tapjax.training import data as common
+from tapjax.data.readers import KeyMap, robot_type
+from tapjax.training import data as common, sim_labels as sim_labels_lib
 from tapjax.training.loop import FitSpec, OptimConfig, fit
 
 
@@ -42,9 +51,33 @@ class VerifierTrainConfig:
     val_fraction: float = 0.1
     split_seed: int = 0
     val_samples_per_episode: int = 8
+    labels: str = "demo"  # "demo": the paper's demonstration pairs; "sim": mixed with simulated progress labels
+    sim_labels: str | None = None  # labels "sim": the label file (`python -m train.sim_labels`)
+    sim_fraction: float = 0.5  # labels "sim": the share of every batch drawn from the label file
+    sim_label_clip: float = 1.0  # labels "sim": labels clipped to [-c, c] (a broken state is far below -1)
+    sim_val_fraction: float = 0.1  # labels "sim": held-out labelled states (seeded by split_seed)
     resume: bool = False
     overwrite: bool = False  # replace a run already in `out` (otherwise refused unless --resume)
     stop_at: int | None = None  # end early at this step (a checkpoint is written); --resume continues
+
+    def __post_init__(self):
+        n = type(self).__name__
+        if self.labels not in LABELS:
+            raise ValueError(f"{n}.labels: expected one of {LABELS}, got {self.labels!r}")
+        if self.labels == "sim" and not self.sim_labels:
+            raise ValueError(f"{n}.sim_labels: labels 'sim' needs a label file (make one with "
+                             f"`python -m train.sim_labels`)")
+        if self.labels == "demo" and self.sim_labels:
+            raise ValueError(f"{n}.sim_labels: a label file is given but labels is 'demo'; pass --labels sim")
+        if not 0.0 < self.sim_fraction <= 1.0:
+            raise ValueError(f"{n}.sim_fraction: expected a fraction in (0, 1], got {self.sim_fraction!r}")
+        if not self.sim_label_clip > 0:
+            raise ValueError(f"{n}.sim_label_clip: expected > 0, got {self.sim_label_clip!r}")
+        if not 0.0 <= self.sim_val_fraction < 1.0:
+            raise ValueError(f"{n}.sim_val_fraction: expected a fraction in [0, 1), got {self.sim_val_fraction!r}")
+
+
+LABELS = ("demo", "sim")
 
 
 def _samples(data, key, per_episode, cfg: VerifierTrainConfig, horizon):
@@ -65,24 +98,75 @@ def _samples(data, key, per_episode, cfg: VerifierTrainConfig, horizon):
 
 
 def make_batcher(cfg: VerifierTrainConfig, horizon: int):
-    def make_batch(data, key, batch_size):
+    """make_batch(data, key, batch_size) -> ProgressBatch. data: the padded demonstration arrays, or
+    {"demo": those, "sim": a label file's train arrays} (labels "sim": `sim_rows(batch_size)` rows
+    from the label file, uniform over (state, candidate), the rest demonstration pairs)."""
+
+    def demo_batch(data, key, pairs):
         k_ep, k_s = jax.random.split(key)
-        idx = jax.random.randint(k_ep, (batch_size // 2,), 0, data["actions"].shape[0])
+        idx = jax.random.randint(k_ep, (pairs,), 0, data["actions"].shape[0])
         return _samples(jax.tree.map(lambda x: x[idx], data), k_s, 1, cfg, horizon)
+
+    def make_batch(data, key, batch_size):
+        if cfg.labels == "demo":
+            return demo_batch(data, key, batch_size // 2)
+        n_sim = sim_rows(cfg, batch_size)
+        k_demo, k_sim = jax.random.split(key)
+        sim = sim_batch(data["sim"], k_sim, n_sim, cfg.sim_label_clip)
+        if n_sim == batch_size:
+            return sim
+        demo = demo_batch(data["demo"], k_demo, (batch_size - n_sim) // 2)
+        return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), demo, sim)
 
     return make_batch
 
 
-def _evaluator(graphdef, val: ProgressBatch):
+def sim_rows(cfg: VerifierTrainConfig, batch_size: int) -> int:
+    """Rows of a batch from the label file: sim_fraction of it, leaving an even number for the
+    demonstration pairs."""
+    n = int(round(batch_size * cfg.sim_fraction))
+    return batch_size if n >= batch_size else max(1, n + (batch_size - n) % 2)
+
+
+def sim_batch(sim: dict, key, n: int, clip: float) -> ProgressBatch:
+    """n (state, candidate) rows drawn uniformly from a label file's arrays (obs (S, O), instruction
+    (S, E), candidates (S, C, H, A), labels (S, C)); labels clipped to [-clip, clip]."""
+    s, c = sim["labels"].shape
+    k_s, k_c = jax.random.split(key)
+    i = jax.random.randint(k_s, (n,), 0, s)
+    j = jax.random.randint(k_c, (n,), 0, c)
+    return ProgressBatch(obs=sim["obs"][i], instruction=sim["instruction"][i], actions=sim["candidates"][i, j],
+                         target=jnp.clip(sim["labels"][i, j], -clip, clip))
+
+
+def within_state_rank(scores: np.ndarray, labels: np.ndarray) -> float:
+    """The mean over states of the Spearman rank correlation between one state's C scores and
+    labels (ties share their mean rank; states whose labels are all equal are skipped). (S, C) each."""
+    from scipy.stats import spearmanr
+
+    rho = [spearmanr(a, b)[0] for a, b in zip(scores, labels) if np.ptp(b) > 0 and np.ptp(a) > 0]
+    return float(np.mean(rho)) if rho else float("nan")
+
+
+def _evaluator(graphdef, val: ProgressBatch, sim_val: dict | None = None, clip: float = 1.0):
     loss = jax.jit(verifier_lib.make_loss(graphdef))
     half = val.target.shape[0] // 2
+    score = jax.jit(lambda params, o, t, c: nnx.merge(graphdef, params)(o, t, c))
 
     def evaluate(params) -> dict:
         l1, pred = loss(params, val)
         pred = np.asarray(pred)
         fwd, bwd = pred[:half], pred[half:]
-        return {"val_l1": float(l1), "val_forward_mean": float(fwd.mean()), "val_reversed_mean": float(bwd.mean()),
-                "val_forward_above_reversed": float((fwd > bwd).mean())}
+        out = {"val_l1": float(l1), "val_forward_mean": float(fwd.mean()), "val_reversed_mean": float(bwd.mean()),
+               "val_forward_above_reversed": float((fwd > bwd).mean())}
+        if sim_val is not None:
+            sc = np.asarray(score(params, sim_val["obs"], sim_val["instruction"], sim_val["candidates"]))
+            lab = np.asarray(sim_val["labels"])
+            out.update(val_sim_l1=float(np.abs(sc - np.clip(lab, -clip, clip)).mean()),
+                       val_sim_rank=within_state_rank(sc, lab),
+                       val_sim_top_label=float(lab[np.arange(len(lab)), sc.argmax(1)].mean()),
+                       val_sim_mean_label=float(lab.mean()))
+        return out
 
     return evaluate
 
@@ -109,12 +193,44 @@ def train(cfg: VerifierTrainConfig) -> dict:
     model = verifier_lib.init_model(c, jax.random.key(cfg.optim.seed))
     meta = {"model_config": checkpoint.config_to_dict(c), "train_config": common.run_dict(cfg),
             "data": common.fingerprint(cfg.data),
-            "extra": {"action_stats": action_stats(train_eps), "episodes": len(episodes)}}
+            "extra": {"action_stats": action_stats(train_eps), "episodes": len(episodes), "labels": cfg.labels}}
+    sim_val = None
+    if cfg.labels == "sim":
+        sim_tr, sim_val, header = _sim_split(cfg, c)
+        tr = {"demo": tr, "sim": sim_tr}
+        meta["sim_labels"] = common.fingerprint(cfg.sim_labels)
+        meta["extra"].update(sim_states=int(sim_tr["labels"].shape[0]), sim_val_states=int(sim_val["labels"].shape[0]),
+                             sim_candidates=int(sim_tr["labels"].shape[1]), sim_sources=header.get("sources"),
+                             sim_fraction=cfg.sim_fraction)
     spec = FitSpec("verifier", model, verifier_lib.make_loss(model.graphdef), tr, make_batcher(cfg, c.horizon),
-                   _evaluator(model.graphdef, val), meta)
+                   _evaluator(model.graphdef, val, sim_val, cfg.sim_label_clip), meta)
     hist = fit(spec, cfg.optim, cfg.out, resume=cfg.resume, stop_at=cfg.stop_at, overwrite=cfg.overwrite)
     summary = {"model": "verifier", "train_loss": hist["train_loss"][-1][1], **hist["final"],
                "wall_s": hist["wall_s"], "steps_per_s": hist["steps_per_s"], "train_episodes": len(train_eps),
                "val_episodes": len(val_eps)}
     common.write_summary(cfg.out, summary)
     return summary
+
+
+def _sim_split(cfg: VerifierTrainConfig, c: VerifierConfig):
+    """The label file's train and held-out states (arrays on device), checked against the suite of
+    the demonstrations and the verifier's spaces."""
+    robot = robot_type(cfg.data)
+    if robot != sim_labels_lib.ROBOT_TYPE:
+        raise ValueError(f"labels 'sim': the demonstrations {cfg.data} were not recorded by the simulator that "
+                         f"labels candidates (robot type {robot!r}, not {sim_labels_lib.ROBOT_TYPE!r}): sim labels "
+                         f"need tapjax's tabletop suite to replay states; use labels 'demo' for this dataset")
+    d = sim_labels_lib.load(cfg.sim_labels, obs_dim=c.obs_dim, action_dim=c.action_dim, encoder=c.backbone.encoder)
+    if d["header"].get("suite") != sim_labels_lib.SUITE:
+        raise ValueError(f"{cfg.sim_labels}: labelled by {d['header'].get('suite')!r}, not {sim_labels_lib.SUITE!r}")
+    if d["candidates"].shape[2] != c.horizon:
+        raise ValueError(f"{cfg.sim_labels}: chunks of {d['candidates'].shape[2]} steps, the verifier reads {c.horizon}")
+    s = d["labels"].shape[0]
+    order = np.random.default_rng(cfg.split_seed).permutation(s)
+    n_val = 0 if cfg.sim_val_fraction == 0 else max(1, int(round(cfg.sim_val_fraction * s)))
+    if n_val >= s:
+        raise ValueError(f"{cfg.sim_labels}: {s} labelled state(s) cannot give both a train and a held-out split")
+    keep = ("obs", "instruction", "candidates", "labels")
+    pick = lambda idx: {f: jnp.asarray(d[f][np.sort(idx)], jnp.float32) for f in keep}  # noqa: E731
+    val = pick(order[:n_val]) if n_val else pick(order[:1])
+    return pick(order[n_val:]), val, d["header"]
