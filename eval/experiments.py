@@ -42,12 +42,17 @@ from tapjax.sampling import sample_policy
 from tapjax.training import data as train_data
 
 EXPERIMENTS = ("main_table", "single_task", "sampling_ablation", "mmd", "ood_verification", "step_count", "candidate_count",
-               "latent_dim", "retry_bound", "diagnosis", "soak")
+               "latent_dim", "retry_bound", "diagnosis", "label_ranking", "soak")
 POLICIES = ("flow", "token")
 SPLITS = ("train", "eval")  # seen and held-out instruction paraphrases
 OOD_BINS = [-0.20, -0.16, -0.12, -0.08, -0.04, 0.0, 0.04, 0.08, 0.12, 0.16, 0.20]
 NUM_HELD_OUT = 1024  # chains 1000 .. 2023 of the seeded set: threshold tuning only
 PAPER_THRESHOLD = 0.08
+# The selection rules every experiment's decider compiles (Knobs.rule indexes them): the paper's
+# threshold rule, the uniform mean (the ensemble baselines) and the top-scored candidate.
+RULES = ("threshold", "mean", "greedy")
+THRESHOLD, MEAN, GREEDY = range(3)
+VERIFIERS = ("demo", "sim")  # the verifiers' label sources (tapjax.pretrained.VERIFIER_STAGES)
 DIAGNOSIS_THRESHOLDS = (0.0, 0.04, PAPER_THRESHOLD)  # the diagnosis reports what each keeps of the probe's scores
 
 
@@ -60,7 +65,16 @@ class ExperimentConfig:
     only: tuple[str, ...] = ()  # experiments to run (default all)
     policies: tuple[str, ...] = POLICIES
     protocol: str = "hi3"  # the headline execution protocol (tapjax.rollout.PROTOCOLS)
-    second_protocol: str | None = "chunk"  # the main table's second row (None: none)
+    second_protocol: str | None = None  # the main table's second protocol, seen instructions (None: none)
+    verifiers: tuple[str, ...] = ("demo",)  # label sources of the verifiers compared ("demo", "sim")
+    # main_table: a main_table.json whose threshold tuning is reused (no tuning run) and whose rows
+    # are kept where this run does not recompute them (a table built over several processes)
+    tuning_from: pathlib.Path | None = None
+    # label_ranking: a sim-label file (`python -m train.sim_labels`); its held-out states are the
+    # verifier trainer's (split_seed, sim_val_fraction)
+    sim_labels: pathlib.Path | None = None
+    sim_split_seed: int = 0
+    sim_val_fraction: float = 0.1
     main_splits: tuple[str, ...] = SPLITS  # the main table's instruction splits (headline protocol)
     task_episodes: int | None = None  # single_task: episodes per task and split
     execute: int = 5  # the "chunk" protocol's actions per decision
@@ -97,6 +111,9 @@ def resolved(cfg: ExperimentConfig) -> ExperimentConfig:
     for p in (cfg.protocol, cfg.second_protocol):
         if p is not None and p not in R.PROTOCOLS:
             raise ValueError(f"protocol: expected one of {R.PROTOCOLS}, got {p!r}")
+    badv = sorted(set(cfg.verifiers) - set(VERIFIERS))
+    if badv or not cfg.verifiers:
+        raise ValueError(f"verifiers: unknown or no verifier {badv or list(cfg.verifiers)}; known: {list(VERIFIERS)}")
     if not cfg.main_splits or set(cfg.main_splits) - set(SPLITS):
         raise ValueError(f"main_splits: expected some of {SPLITS}, got {cfg.main_splits}")
     counts = dataclasses.asdict(preset.experiments)
@@ -132,11 +149,18 @@ class Runner:
         self.mesh = R.env_mesh()
         self._runs: dict = {}
         self.timings: dict[str, float] = {}
+        self.partial = lambda name, out: None  # writes an experiment's results so far (set by `run`)
 
     def sampler(self, num_samples: int | None = None, strategy="posterior") -> SamplerConfig:
         """N = cfg.num_policy, M = num_samples (default cfg.num_samples)."""
         m = self.cfg.num_samples if num_samples is None else num_samples
-        return SamplerConfig(num_policy=self.cfg.num_policy, num_samples=m, strategy=strategy, gripper_dims=(-1,))
+        return SamplerConfig(num_policy=self.cfg.num_policy, num_samples=m, strategy=strategy, rule=RULES,
+                             gripper_dims=(-1,))
+
+    def tap_models(self, vae=None, labels: str = "demo") -> TapModels:
+        """TapModels with the verifier of `labels` and the shipped VAE (or `vae`)."""
+        tapm = self.models.with_verifier(labels)
+        return tapm if vae is None else TapModels(tapm.verifier, vae)
 
     def run(self, name: str, decide, params, task_arg, seeds, knobs=None, env="chain", protocol: str | None = None,
             label: str | None = None, batch: int | None = None, reset_ids=None, splits=None) -> R.Record:
@@ -158,8 +182,9 @@ class Runner:
         return rec
 
     def tap(self, p: str, chains_idx, knobs, seed: int, vae=None, num_samples=None, strategy="posterior",
-            protocol=None, batch=None, splits=None, reset_ids=None, env="chain") -> R.Record:
-        """TapSampling arms of policy p (base = one active candidate, threshold NEVER)."""
+            protocol=None, batch=None, splits=None, reset_ids=None, env="chain", labels="demo") -> R.Record:
+        """TapSampling arms of policy p with the verifier of `labels` (base = one active candidate,
+        the mean rule)."""
         m = self.models.policies[p]
         sc = self.sampler(num_samples, strategy)
         if self.cfg.policy_batches == "shared" and sc.num_candidates == self.sampler().num_candidates:
@@ -167,17 +192,17 @@ class Runner:
             # the one rollout per environment and protocol that holds every policy and strategy.
             return self.shared(chains_idx, knobs, np.full(len(chains_idx), self.cfg.policies.index(p)), seed,
                                strategies=sc.strategies, vae=vae, protocol=protocol, splits=splits,
-                               reset_ids=reset_ids, env=env)
+                               reset_ids=reset_ids, env=env, labels=labels)
         st = "+".join(sc.strategies)
         name = f"tap-{p}-{st}-k{sc.num_candidates}"
-        tapm = self.models.tap if vae is None else TapModels(self.models.tap.verifier, vae)
+        tapm = self.tap_models(vae, labels)
         label = None if vae is None else f"{name}-z{vae.config.latent_dim}"
         return self.run(name, R.tap_decider(sc, m.config), (m, tapm), chains_idx, np.full(len(chains_idx), seed),
                         knobs, env=env, protocol=protocol, label=label, batch=batch, splits=splits,
                         reset_ids=np.asarray(chains_idx) if reset_ids is None else reset_ids)
 
     def shared(self, chains_idx, knobs, policy_idx, seed: int, strategies=None, vae=None, protocol=None, splits=None,
-               env="chain", reset_ids=None) -> R.Record:
+               env="chain", reset_ids=None, labels="demo") -> R.Record:
         """cfg.policy_batches "shared": environment i runs policy cfg.policies[policy_idx[i]] with
         strategy strategies[knobs.sampler[i]] (default: self.sampler()'s) in the one compiled
         rollout that holds every policy and every strategy (a vmapped select runs all branches,
@@ -189,7 +214,7 @@ class Runner:
         kn = {**knobs._replace(sampler=to_all[np.asarray(knobs.sampler)])._asdict(),
               "policy": np.asarray(policy_idx).astype(np.int32)}
         dec = R.tap_decider(dataclasses.replace(self.sampler(), strategy=STRATEGIES), tuple(m.config for m in ms))
-        tapm = self.models.tap if vae is None else TapModels(self.models.tap.verifier, vae)
+        tapm = self.tap_models(vae, labels)
         name = f"tap-{'+'.join(self.cfg.policies)}"
         label = None if vae is None else f"{name}-{protocol or self.cfg.protocol}-z{vae.config.latent_dim}"
         return self.run(name, dec, (ms, tapm), chains_idx, np.full(len(chains_idx), seed), kn, env=env,
@@ -197,7 +222,7 @@ class Runner:
                         reset_ids=chains_idx if reset_ids is None else np.asarray(reset_ids))
 
     def tap_all(self, chains_idx, knobs, policy_idx, seed: int, protocol=None, splits=None, env="chain",
-                reset_ids=None) -> R.Record:
+                reset_ids=None, labels="demo") -> R.Record:
         """TapSampling arms of several policies: environment i runs policy cfg.policies[policy_idx[i]].
 
         cfg.policy_batches "separate": each policy's environments run as one batch of that policy's
@@ -208,14 +233,14 @@ class Runner:
         reset_ids = chains_idx if reset_ids is None else np.asarray(reset_ids)
         if self.cfg.policy_batches == "shared":
             return self.shared(chains_idx, knobs, policy_idx, seed, protocol=protocol, splits=splits, env=env,
-                               reset_ids=reset_ids)
+                               reset_ids=reset_ids, labels=labels)
         order, parts = [], []
         for i in np.unique(policy_idx):
             sel = np.flatnonzero(policy_idx == i)
             kn = jax.tree.map(lambda x: np.asarray(x)[sel], knobs)
             parts.append(self.tap(self.cfg.policies[i], chains_idx[sel], kn, seed, protocol=protocol, batch=len(sel),
                                   splits=None if splits is None else np.asarray(splits)[sel],
-                                  reset_ids=reset_ids[sel], env=env))
+                                  reset_ids=reset_ids[sel], env=env, labels=labels))
             order.append(sel)
         return merge_records(parts, np.concatenate(order))
 
@@ -248,75 +273,127 @@ def _arms(rec: R.Record, sizes: list[int]) -> list[np.ndarray]:
     return out
 
 
-def base_knobs(n: int, k: int) -> Any:
-    """The base policy as a TapSampling arm: only the first (policy) candidate counts, nothing passes."""
-    return R.knobs_for(n, R.NEVER, 1)
+def base_knobs(n: int, k: int | None = None) -> Any:
+    """The base policy as an arm of the TapSampling decider: the mean of one active candidate, the
+    policy's first draw."""
+    return R.knobs_for(n, 0.0, 1, rule=MEAN)
 
 
 # ---- experiments ----
 
 def tune_thresholds(rn: Runner) -> dict:
-    """Per policy, the threshold of cfg.thresholds with the best average length on the held-out
-    chains (seen instructions, the headline protocol); all policies and thresholds in one batch."""
+    """Per policy and verifier, the threshold of cfg.thresholds with the best average length on the
+    held-out chains (indices >= 1000, never evaluated; seen instructions, the headline protocol);
+    each verifier's arms of every policy and threshold in one batch. tuning[p]["threshold"] is the
+    demonstration verifier's (or the first compared one's); tuning[p]["by_verifier"][v] each one's."""
     c = rn.cfg
     k = c.num_policy + c.num_samples
     held = 1000 + np.arange(c.tune_chains)
-    if len(c.thresholds) == 1:  # nothing to choose: no tuning run
-        return {p: {"held_out_chains": 0, "split": "train", "protocol": c.protocol, "avg_len": {},
-                    "threshold": c.thresholds[0]} for p in c.policies}
-    arms = [(p, t) for p in c.policies for t in c.thresholds]
-    kn = R.cat_knobs([R.knobs_for(len(held), t, k) for _, t in arms])
-    which = np.concatenate([np.full(len(held), c.policies.index(p)) for p, _ in arms])
-    rec = rn.tap_all(np.tile(held, len(arms)), kn, which, c.seed + 100, splits=np.zeros(len(held) * len(arms), int))
-    lens = {arm: float(x.mean()) for arm, x in zip(arms, _arms(rec, [len(held)] * len(arms)))}
-    out = {}
+    out = {p: {"held_out_chains": 0 if len(c.thresholds) == 1 else len(held), "split": "train",
+               "protocol": c.protocol, "by_verifier": {}} for p in c.policies}
+    for v in c.verifiers:
+        if len(c.thresholds) == 1:  # nothing to choose: no tuning run
+            for p in c.policies:
+                out[p]["by_verifier"][v] = {"threshold": c.thresholds[0], "avg_len": {}}
+            continue
+        arms = [(p, t) for p in c.policies for t in c.thresholds]
+        kn = R.cat_knobs([R.knobs_for(len(held), t, k, rule=THRESHOLD) for _, t in arms])
+        which = np.concatenate([np.full(len(held), c.policies.index(p)) for p, _ in arms])
+        rec = rn.tap_all(np.tile(held, len(arms)), kn, which, c.seed + 100, splits=np.zeros(len(held) * len(arms), int),
+                         labels=v)
+        lens = {arm: float(x.mean()) for arm, x in zip(arms, _arms(rec, [len(held)] * len(arms)))}
+        for p in c.policies:
+            best = max(c.thresholds, key=lambda t: (lens[(p, t)], -t))
+            out[p]["by_verifier"][v] = {"threshold": best, "avg_len": {str(t): lens[(p, t)] for t in c.thresholds}}
     for p in c.policies:
-        best = max(c.thresholds, key=lambda t: (lens[(p, t)], -t))
-        out[p] = {"held_out_chains": len(held), "split": "train", "protocol": c.protocol,
-                  "avg_len": {str(t): lens[(p, t)] for t in c.thresholds}, "threshold": best}
+        first = out[p]["by_verifier"]["demo" if "demo" in c.verifiers else c.verifiers[0]]
+        out[p].update(threshold=first["threshold"], avg_len=first["avg_len"])
     return out
 
 
+# The attribution table's arms: (name, what it is, rule, active candidates: "1", "N" or "K",
+# threshold: None, "paper" or "tuned", whether it reads the verifier).
+ARMS = (
+    ("base", "the policy's first draw", MEAN, "1", None, False),
+    ("policy_ensemble", "uniform mean of the N policy draws", MEAN, "N", None, False),
+    ("posterior_ensemble", "uniform mean of all K candidates", MEAN, "K", None, False),
+    ("top_scored", "the single top-scored of the K", GREEDY, "K", None, True),
+    ("tap_m0", "TapSampling on the N policy draws alone (M = 0), tuned threshold", THRESHOLD, "N", "tuned", True),
+    ("tap_0.08", "TapSampling (N + M), the paper's threshold 0.08", THRESHOLD, "K", "paper", True),
+    ("tap_tuned", "TapSampling (N + M), threshold tuned on held-out chains", THRESHOLD, "K", "tuned", True),
+)
+
+
+def arm_name(arm: str, verifier: str) -> str:
+    return arm if not dict((a[0], a[5]) for a in ARMS)[arm] else f"{arm}[{verifier}]"
+
+
 def main_table(rn: Runner, res: dict) -> dict:
-    """Every policy x seen / held-out paraphrases x {base, the paper's 0.08, tuned}, `chains` chains
-    per arm, all in one batch (the headline protocol); the second protocol as a second row (seen
-    paraphrases, its own batch). Gains are paired (same chains, same reset keys)."""
+    """The attribution table: every policy x seen / held-out instructions x the arms of `ARMS` (the
+    verifier's arms once per compared verifier), `chains` chains per arm on the same chains with the
+    same reset keys, each verifier's arms of one instruction split in one batch of one compiled
+    rollout (they differ only in `tapjax.Knobs`). Gains are paired: every arm over base, every
+    verifier arm over the policy ensemble, and TapSampling (N + M) over TapSampling on the N policy
+    draws alone. With cfg.second_protocol, the same for seen instructions under that protocol. The
+    table is written after every split (`Runner.partial`); cfg.tuning_from reuses a tuning and keeps
+    that file's other rows."""
     c = rn.cfg
-    k = c.num_policy + c.num_samples
-    n = c.chains
+    n, big_n, k = c.chains, c.num_policy, c.num_policy + c.num_samples
     evalc = np.arange(n)
-    tuning = tune_thresholds(rn)
-    rows, records = {}, {}
+    prior = json.loads(pathlib.Path(c.tuning_from).read_text()) if c.tuning_from else None
+    if prior is not None:
+        missing = [(p, v) for p in c.policies for v in c.verifiers
+                   if v not in prior.get("tuning", {}).get(p, {}).get("by_verifier", {})]
+        if missing:
+            raise ValueError(f"tuning_from: {c.tuning_from} has no tuning for (policy, verifier) {missing}")
+        tuning = {p: prior["tuning"][p] for p in c.policies}
+    else:
+        tuning = tune_thresholds(rn)
+    active = {"1": 1, "N": big_n, "K": k}
+    rows = dict(prior.get("rows", {})) if prior is not None and prior.get("chains") == n else {}
+    records = {}
+    out = {"rows": rows, "tuning": tuning, "num_policy": c.num_policy, "num_samples": c.num_samples,
+           "protocol": c.protocol, "second_protocol": c.second_protocol, "chains": n, "verifiers": list(c.verifiers),
+           "arm_descriptions": {a[0]: a[1] for a in ARMS}, "timings_s": rn.timings}
+    arm_list = list(dict.fromkeys(["base", "policy_ensemble", "posterior_ensemble",
+                                   *(arm_name(a[0], v) for v in c.verifiers for a in ARMS if a[5])]))
     protocols = [c.protocol] + ([c.second_protocol] if c.second_protocol else [])
     for proto in protocols:
-        splits = c.main_splits if proto == c.protocol else ("train",)
-        cells = [(p, s, arm, thr) for p in c.policies for s in splits
-                 for arm, thr in (("base", None), ("tap_0.08", PAPER_THRESHOLD), ("tap_tuned", tuning[p]["threshold"]))
-                 if not (arm == "tap_tuned" and thr == PAPER_THRESHOLD)]  # tuned to 0.08: the same arm, run once
-        kn = R.cat_knobs([base_knobs(n, k) if thr is None else R.knobs_for(n, thr, k) for _, _, _, thr in cells])
-        which = np.concatenate([np.full(n, c.policies.index(p)) for p, _, _, _ in cells])
-        sp = np.concatenate([np.full(n, SPLITS.index(s)) for _, s, _, _ in cells])
-        rec = rn.tap_all(np.tile(evalc, len(cells)), kn, which, c.seed, protocol=proto, splits=sp)
-        got = dict(zip([(p, s, arm) for p, s, arm, _ in cells], _arms(rec, [n] * len(cells))))
-        for p in c.policies:
-            for s in splits:
-                got.setdefault((p, s, "tap_tuned"), got[(p, s, "tap_0.08")])
-        for p in c.policies:
-            for s in splits:
-                inst = "seen" if s == "train" else "held-out"
-                row = {"policy": p, "protocol": proto, "instructions": inst, "threshold_tuned": tuning[p]["threshold"]}
-                for arm in ("base", "tap_0.08", "tap_tuned"):
-                    row[arm] = stats.chain_stats(got[(p, s, arm)])
-                for arm in ("tap_0.08", "tap_tuned"):
-                    row[f"gain_{arm}"] = stats.paired_gain(got[(p, s, "base")], got[(p, s, arm)])
-                rows[f"{p}/{proto}/{inst}"] = row
+        for s in (c.main_splits if proto == c.protocol else ("train",)):
+            got: dict = {}
+            for vi, v in enumerate(c.verifiers):
+                arms = [a for a in ARMS if a[5] or vi == 0]  # verifier-free arms once, in the first batch
+                cells = [(p, a) for p in c.policies for a in arms]
+
+                def thr(p, a):
+                    return {None: 0.0, "paper": PAPER_THRESHOLD, "tuned": tuning[p]["by_verifier"][v]["threshold"]}[a[4]]
+
+                kn = R.cat_knobs([R.knobs_for(n, thr(p, a), active[a[3]], rule=a[2]) for p, a in cells])
+                which = np.concatenate([np.full(n, c.policies.index(p)) for p, _ in cells])
+                rec = rn.tap_all(np.tile(evalc, len(cells)), kn, which, c.seed, protocol=proto,
+                                 splits=np.full(n * len(cells), SPLITS.index(s)), labels=v)
+                for (p, a), comp in zip(cells, _arms(rec, [n] * len(cells))):
+                    got[(p, arm_name(a[0], v))] = comp
+            inst = "seen" if s == "train" else "held-out"
+            for p in c.policies:
+                g = {a: got[(p, a)] for a in arm_list}
+                rows[f"{p}/{proto}/{inst}"] = {
+                    "policy": p, "protocol": proto, "instructions": inst,
+                    "arms": {a: stats.chain_stats(x) for a, x in g.items()},
+                    "threshold_tuned": {v: tuning[p]["by_verifier"][v]["threshold"] for v in c.verifiers},
+                    "gain_vs_base": {a: stats.paired_gain(g["base"], x) for a, x in g.items() if a != "base"},
+                    "gain_vs_policy_ensemble": {a: stats.paired_gain(g["policy_ensemble"], x)
+                                                for a, x in g.items() if "[" in a},
+                    "gain_vs_tap_m0": {v: stats.paired_gain(g[arm_name("tap_m0", v)], g[arm_name("tap_tuned", v)])
+                                       for v in c.verifiers}}
                 if proto == c.protocol and s == "train":
-                    records[p] = {"base": got[(p, s, "base")], "tap": got[(p, s, "tap_tuned")]}
+                    records[p] = {"base": g["base"], "tap": g[arm_name("tap_tuned", c.verifiers[0])]}
+            rn.partial("main_table", out)
     res["_records"] = records
     res["_thresholds"] = {p: tuning[p]["threshold"] for p in c.policies}
-    return {"rows": rows, "tuning": tuning, "num_policy": c.num_policy, "num_samples": c.num_samples,
-            "protocol": c.protocol, "second_protocol": c.second_protocol, "chains": n,
-            "timings_s": dict(rn.timings)}
+    res["_thresholds_by_verifier"] = {v: {p: tuning[p]["by_verifier"][v]["threshold"] for p in c.policies}
+                                      for v in c.verifiers}
+    return out
 
 
 def single_task(rn: Runner, res: dict) -> dict:
@@ -356,8 +433,10 @@ def single_task(rn: Runner, res: dict) -> dict:
             "num_samples": c.num_samples, "timings_s": dict(rn.timings)}
 
 
-def _threshold(res: dict, rn: Runner, p: str) -> float:
-    return res.get("_thresholds", {}).get(p, rn.cfg.thresholds[min(2, len(rn.cfg.thresholds) - 1)])
+def _threshold(res: dict, rn: Runner, p: str, labels: str = "demo") -> float:
+    """The threshold the main table tuned for policy p and the verifier of `labels` when it ran
+    first (or its earlier run's, `run`), else the paper's 0.08."""
+    return res.get("_thresholds_by_verifier", {}).get(labels, {}).get(p, PAPER_THRESHOLD)
 
 
 def _base_records(res: dict, rn: Runner, p: str, n: int) -> np.ndarray:
@@ -502,8 +581,8 @@ def step_count(rn: Runner, res: dict) -> dict:
     p = c.policies[0]
     n = c.ablation_chains
     idx = np.arange(n)
-    kn = R.cat_knobs([R.knobs_for(n, R.NEVER, c.step_count_k, sign=1.0),
-                      R.knobs_for(n, R.NEVER, c.step_count_k, sign=-1.0)])
+    kn = R.cat_knobs([R.knobs_for(n, 0.0, c.step_count_k, sign=1.0, rule=GREEDY),
+                      R.knobs_for(n, 0.0, c.step_count_k, sign=-1.0, rule=GREEDY)])
     rec = rn.tap(p, np.tile(idx, 2), kn, c.seed, strategy="policy")
     out = {"policy": p, "k": c.step_count_k, "candidates_compiled": c.num_policy + c.num_samples}
     for j, arm in enumerate(("high", "low")):
@@ -516,26 +595,35 @@ def step_count(rn: Runner, res: dict) -> dict:
 
 
 def candidate_count(rn: Runner, res: dict) -> dict:
-    """App. G: average length against the number of candidates n (N policy draws + posterior samples)."""
+    """App. G: average length against the number of candidates n = N policy draws + (n - N)
+    posterior samples, per verifier, at its tuned threshold; gains paired against n = N (M = 0,
+    TapSampling on the policy's own draws) where that n is in the sweep."""
     c = rn.cfg
     p = c.policies[0]
     n = c.ablation_chains
     idx = np.arange(n)
-    thr = _threshold(res, rn, p)
     k_main = c.num_policy + c.num_samples
-    out = {"policy": p, "threshold": thr, "n": [], "avg_len": [], "avg_len_ci": []}
     groups = [[s for s in c.sample_counts if s <= k_main], [s for s in c.sample_counts if s > k_main]]
-    for g in groups:
-        if not g:
-            continue
-        kmax = k_main if max(g) <= k_main else max(g)
-        kn = R.cat_knobs([R.knobs_for(n, thr, s) for s in g])
-        rec = rn.tap(p, np.tile(idx, len(g)), kn, c.seed, num_samples=kmax - c.num_policy)
-        for s, comp in zip(g, _arms(rec, [n] * len(g))):
+    out = {"policy": p, "num_policy": c.num_policy, "by_verifier": {}}
+    for v in c.verifiers:
+        thr = _threshold(res, rn, p, v)
+        got = {}
+        for g in groups:
+            if not g:
+                continue
+            kmax = k_main if max(g) <= k_main else max(g)
+            kn = R.cat_knobs([R.knobs_for(n, thr, s, rule=THRESHOLD) for s in g])
+            rec = rn.tap(p, np.tile(idx, len(g)), kn, c.seed, num_samples=kmax - c.num_policy, labels=v)
+            got.update(zip(g, _arms(rec, [n] * len(g))))
+        cell = {"threshold": thr, "n": [int(x) for x in got], "avg_len": [], "avg_len_ci": [], "gain_vs_m0": []}
+        for x, comp in got.items():
             st = stats.chain_stats(comp)
-            out["n"].append(int(s))
-            out["avg_len"].append(st["avg_len"])
-            out["avg_len_ci"].append(st["avg_len_ci"])
+            cell["avg_len"].append(st["avg_len"])
+            cell["avg_len_ci"].append(st["avg_len_ci"])
+            cell["gain_vs_m0"].append(stats.paired_gain(got[c.num_policy], comp) if c.num_policy in got else None)
+        out["by_verifier"][v] = cell
+    first = out["by_verifier"][c.verifiers[0]]
+    out.update(threshold=first["threshold"], n=first["n"], avg_len=first["avg_len"], avg_len_ci=first["avg_len_ci"])
     out["base_avg_len"] = float(_base_records(res, rn, p, n).mean())
     return out
 
@@ -599,47 +687,127 @@ def retry_bound(rn: Runner, res: dict) -> dict:
 
 
 def diagnosis(rn: Runner, res: dict) -> dict:
-    """Does the verifier rank TapSampling's candidates by their real outcome?
+    """Does each verifier rank TapSampling's candidates by their real outcome, and what does a
+    threshold keep?
 
-    S single-task states (all tasks), reached by the base policy after `diagnosis_at` decisions;
-    from each, K + 1 copies execute candidate r (r < K) or the selected chunk (r = K) once, then
-    the base policy to the end of the episode. Outcome: task success.
-    """
+    Probe: S single-task states (all tasks), reached by the base policy after `diagnosis_at`
+    decisions; from each, K + V copies execute candidate r (r < K) or the chunk each of the V
+    verifiers' threshold rule selects, once, then the base policy to the end of the episode
+    (outcome: task success). The pool is drawn once; every verifier scores the same candidates.
+    Along chains: `ablation_chains` evaluation chains (protocol `hi3`, seen instructions) per
+    verifier and threshold of DIAGNOSIS_THRESHOLDS; the kept candidates of every decision taken
+    while the chain ran (the rollout's `num_kept`, `live`)."""
     c = rn.cfg
     p = c.policies[0]
     m = rn.models.policies[p]
     k = c.num_policy + c.num_samples
-    thr = _threshold(res, rn, p)
+    vs = list(c.verifiers)
+    thr = {v: _threshold(res, rn, p, v) for v in vs}
     tasks = len(rn.task_env.tasks)
     s = max(1, c.diagnosis_states // tasks) * tasks if c.diagnosis_states >= tasks else c.diagnosis_states
     task_ids = np.arange(s) % tasks
-    reps = k + 1
+    reps = k + len(vs)
     group = np.repeat(np.arange(s), reps)
-    base = R.knobs_for(s * reps, thr, k)
+    base = R.knobs_for(s * reps, thr[vs[0]], k, rule=THRESHOLD)._replace(
+        threshold=np.repeat(np.full(s, thr[vs[0]], np.float32), reps))
     kn = {**base._asdict(), "group": group.astype(np.int32), "replica": np.tile(np.arange(reps), s).astype(np.int32),
           "force_at": np.full(s * reps, c.diagnosis_at, np.int32)}
     tap = R.tap_decider(rn.sampler(), m.config)
-    dec = R.probe_decider(tap, m.config)
-    # The K + 1 copies of a state share its reset key (reset id = its group) and one batch.
-    rec = rn.run(f"probe-{p}", dec, (m, rn.models.tap), np.repeat(task_ids, reps), np.full(s * reps, c.seed + 77),
-                 kn, env="task", batch=s * reps, reset_ids=group, protocol="chunk")
+    dec = R.probe_decider(tap, m.config, num_extra=len(vs) - 1)
+    extra = tuple(rn.models.with_verifier(v).verifier for v in vs[1:])
+    # The K + V copies of a state share its reset key (reset id = its group) and one batch.
+    rec = rn.run(f"probe-{p}-v{len(vs)}", dec, (m, rn.tap_models(labels=vs[0]), extra), np.repeat(task_ids, reps),
+                 np.full(s * reps, c.seed + 77), kn, env="task", batch=s * reps, reset_ids=group, protocol="chunk")
     ok = rec.success.reshape(s, reps).astype(float)
-    sc = rec.aux["forced_scores"].sum(0).reshape(s, reps, k)[:, 0]  # (S, K): the same in every copy
-    cand_ok, sel_ok = ok[:, :k], ok[:, k]
-    top = cand_ok[np.arange(s), sc.argmax(1)]
-    low = cand_ok[np.arange(s), sc.argmin(1)]
-    varied = (cand_ok.min(1) < cand_ok.max(1))
-    corr = [stats.rank_corr(sc[i], cand_ok[i]) for i in np.where(varied)[0]]
-    pol_first = cand_ok[:, 0]
-    return {"policy": p, "states": int(s), "candidates": k, "threshold": thr, "forced_at_step": c.diagnosis_at * c.execute,
-            "success": {"mean_candidate": float(cand_ok.mean()), "policy_first_chunk": float(pol_first.mean()),
-                        "top_scored": float(top.mean()), "lowest_scored": float(low.mean()),
-                        "selected": float(sel_ok.mean()), "oracle_best": float(cand_ok.max(1).mean())},
-            "states_with_varied_outcomes": int(varied.sum()),
+    scores = rec.aux["forced_scores"].sum(0).reshape(s, reps, len(vs), k)[:, 0]  # (S, V, K): the same in every copy
+    cand_ok = ok[:, :k]
+    varied = cand_ok.min(1) < cand_ok.max(1)
+    out = {"policy": p, "states": int(s), "candidates": k, "forced_at_step": c.diagnosis_at * c.execute,
+           "verifiers": vs, "states_with_varied_outcomes": int(varied.sum()),
+           "success": {"mean_candidate": float(cand_ok.mean()), "policy_first_chunk": float(cand_ok[:, 0].mean()),
+                       "policy_chunks": float(cand_ok[:, :c.num_policy].mean()),
+                       "posterior_samples": float(cand_ok[:, c.num_policy:].mean()) if k > c.num_policy else None,
+                       "oracle_best": float(cand_ok.max(1).mean())},
+           "by_verifier": {}}
+    for j, v in enumerate(vs):
+        sc = scores[:, j]
+        corr = [stats.rank_corr(sc[i], cand_ok[i]) for i in np.where(varied)[0]]
+        out["by_verifier"][v] = {
+            "threshold": thr[v], "top_scored": float(cand_ok[np.arange(s), sc.argmax(1)].mean()),
+            "lowest_scored": float(cand_ok[np.arange(s), sc.argmin(1)].mean()), "selected": float(ok[:, k + j].mean()),
             "spearman_score_vs_success": float(np.nanmean(corr)) if corr and not np.all(np.isnan(corr)) else None,
             "mean_score_success": float(sc[cand_ok > 0].mean()) if (cand_ok > 0).any() else None,
             "mean_score_failure": float(sc[cand_ok == 0].mean()) if (cand_ok == 0).any() else None,
+            "mean_score_policy_chunks": float(sc[:, :c.num_policy].mean()),
+            "mean_score_posterior_samples": float(sc[:, c.num_policy:].mean()) if k > c.num_policy else None,
             **score_summary(sc, DIAGNOSIS_THRESHOLDS)}
+    # Along chains: what each threshold keeps at the decisions of closed-loop hi3 chains.
+    n = c.ablation_chains
+    idx = np.arange(n)
+    out["along_chains"] = {"chains": n, "protocol": c.protocol}
+    for v in vs:
+        kn = R.cat_knobs([R.knobs_for(n, t, k, rule=THRESHOLD) for t in DIAGNOSIS_THRESHOLDS])
+        rec = rn.tap(p, np.tile(idx, len(DIAGNOSIS_THRESHOLDS)), kn, c.seed + 300, labels=v,
+                     splits=np.zeros(n * len(DIAGNOSIS_THRESHOLDS), int))
+        cells = {}
+        for i, t in enumerate(DIAGNOSIS_THRESHOLDS):
+            sl = slice(i * n, (i + 1) * n)
+            live = np.asarray(rec.aux["live"])[:, sl]
+            kept = np.asarray(rec.aux["num_kept"])[:, sl]
+            cells[str(t)] = {"kept_fraction": float((kept * live).sum() / max(k * live.sum(), 1)),
+                             "none_kept": float(((kept == 0) & live).sum() / max(live.sum(), 1)),
+                             "decisions": int(live.sum()), **stats.chain_stats(rec.completed[sl])}
+        out["along_chains"][v] = cells
+    return out
+
+
+def label_ranking(rn: Runner, res: dict) -> dict:
+    """Open loop, against measured labels: on the held-out states of a sim-label file (the policy's
+    candidates at states it visits, each labelled by its simulated effect on the expert's remaining
+    steps), how each verifier ranks one state's candidates and what its choices are worth; and what
+    the candidates of each source (policy draws, posterior samples, the expert's chunk) are worth."""
+    c = rn.cfg
+    if c.sim_labels is None:
+        raise ValueError("label_ranking: needs --sim-labels (a file of `python -m train.sim_labels`)")
+    from tapjax.training import sim_labels as sim_lib
+    from tapjax.training.verifier import within_state_rank
+
+    vc = rn.models.tap.verifier.config
+    d = sim_lib.load(c.sim_labels, obs_dim=vc.obs_dim, action_dim=vc.action_dim, encoder=vc.backbone.encoder)
+    s_all = d["labels"].shape[0]
+    order = np.random.default_rng(c.sim_split_seed).permutation(s_all)
+    n_val = max(1, int(round(c.sim_val_fraction * s_all))) if c.sim_val_fraction > 0 else s_all
+    held = np.sort(order[:n_val])
+    lab = d["labels"][held]
+    sources = d["header"]["sources"]
+    src = np.asarray(sources)
+    pool = src != "expert"  # TapSampling's own pool: policy draws and posterior samples
+    out = {"states": int(len(held)), "of_states": int(s_all), "candidates": int(lab.shape[1]), "sources": sources,
+           "file": str(c.sim_labels), "by_source": {}, "by_verifier": {}}
+    for name in dict.fromkeys(sources):
+        x = lab[:, src == name]
+        out["by_source"][name] = {"mean": float(x.mean()), "median": float(np.median(x)),
+                                  "below_zero": float((x < 0).mean()), "below_minus_half": float((x < -0.5).mean())}
+    lp = lab[:, pool]
+    rows = np.arange(len(held))
+    out["pool"] = {"mean_candidate": float(lp.mean()), "oracle_best": float(lp.max(1).mean()),
+                   "oracle_worst": float(lp.min(1).mean()), "first_policy_draw": float(lp[:, 0].mean())}
+    score = jax.jit(lambda m, o, t, a: m.module()(o, t, a))
+    for v in c.verifiers:
+        ver = rn.models.with_verifier(v).verifier
+        sc = np.concatenate([np.asarray(score(ver, jnp.asarray(d["obs"][i]), jnp.asarray(d["instruction"][i]),
+                                              jnp.asarray(d["candidates"][i])))
+                             for i in np.array_split(held, max(1, len(held) // 256))])[:, pool]
+        thr = _threshold(res, rn, c.policies[0], v)
+        kept = sc > thr
+        out["by_verifier"][v] = {
+            "within_state_spearman": within_state_rank(sc, lp), "top_scored": float(lp[rows, sc.argmax(1)].mean()),
+            "lowest_scored": float(lp[rows, sc.argmin(1)].mean()), "threshold": thr,
+            "kept_fraction": float(kept.mean()),
+            "mean_label_kept": float(lp[kept].mean()) if kept.any() else None,
+            "mean_label_dropped": float(lp[~kept].mean()) if (~kept).any() else None,
+            "mean_score_by_source": {name: float(sc[:, src[pool] == name].mean()) for name in dict.fromkeys(src[pool])}}
+    return out
 
 
 def score_summary(scores: np.ndarray, thresholds) -> dict:
@@ -683,7 +851,8 @@ def soak(rn: Runner, res: dict) -> dict:
 
 RUNNERS = {"main_table": main_table, "single_task": single_task, "sampling_ablation": sampling_ablation, "mmd": mmd_experiment,
            "ood_verification": ood_verification, "step_count": step_count, "candidate_count": candidate_count,
-           "latent_dim": latent_dim, "retry_bound": retry_bound, "diagnosis": diagnosis, "soak": soak}
+           "latent_dim": latent_dim, "retry_bound": retry_bound, "diagnosis": diagnosis, "label_ranking": label_ranking,
+           "soak": soak}
 
 
 def run(cfg: ExperimentConfig) -> dict:
@@ -698,19 +867,25 @@ def run(cfg: ExperimentConfig) -> dict:
     res: dict = {}
     prev = cfg.out / "main_table.json"
     if "main_table" not in names and prev.exists():  # thresholds tuned by an earlier main-table run
-        res["_thresholds"] = {p: a["threshold"] for p, a in json.loads(prev.read_text()).get("tuning", {}).items()}
+        tuning = json.loads(prev.read_text()).get("tuning", {})
+        res["_thresholds"] = {p: a["threshold"] for p, a in tuning.items()}
+        res["_thresholds_by_verifier"] = {v: {p: a["by_verifier"][v]["threshold"] for p, a in tuning.items()
+                                              if v in a.get("by_verifier", {})} for v in VERIFIERS}
     device = f"{jax.devices()[0].device_kind} x{len(jax.devices())} ({jax.devices()[0].platform}), jax {jax.__version__}"
     written = {}
-    for name in names:
-        t0 = time.perf_counter()
-        print(f"== {name}", flush=True)
-        out = RUNNERS[name](rn, res)
-        out["wall_s"] = time.perf_counter() - t0
-        out["device"] = device
-        out["physics"] = rn.chain_env.physics
-        out["preset"] = cfg.preset
-        out["config"] = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+    started = {}
+
+    def finish(name, out):
+        out = dict(out, wall_s=time.perf_counter() - started[name], device=device, physics=rn.chain_env.physics,
+                   preset=cfg.preset, config=json.loads(json.dumps(dataclasses.asdict(cfg), default=str)))
         report.write_experiment(cfg.out, name, out)
+        return out
+
+    rn.partial = finish  # an experiment writes what it has so far (a machine taken back keeps it)
+    for name in names:
+        started[name] = time.perf_counter()
+        print(f"== {name}", flush=True)
+        out = finish(name, RUNNERS[name](rn, res))
         written[name] = out
         print(report.markdown(name, out), flush=True)
     return written

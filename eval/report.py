@@ -37,32 +37,42 @@ def _ci(ci):
     return f"[{ci[0]:.2f}, {ci[1]:.2f}]"
 
 
+def main_table_lines(r: dict) -> list[str]:
+    """The attribution table: per policy and instruction split, every arm's average length and its
+    paired gains over base and over the policy ensemble."""
+    gain = lambda g: f"{g['gain']:+.2f} {_ci(g['gain_ci'])}" if g else ""  # noqa: E731
+    lines = [f"Average length over {r['chains']} five-task chains per arm (95% bootstrap CI), every arm on the same "
+             f"chains with the same reset keys; gains paired (paired-bootstrap 95% CI). N = {r['num_policy']} policy "
+             f"draws + M = {r['num_samples']} posterior samples; protocol `{r['protocol']}`; verifiers: "
+             + ", ".join(f"`{v}` ({'demonstration labels, the paper' if v == 'demo' else 'simulated progress labels'})"
+                         for v in r["verifiers"]) + ". Arms:", ""]
+    lines += [f"- `{a}`: {d}" for a, d in r["arm_descriptions"].items()]
+    for key, row in r["rows"].items():
+        pp = PAPER["main_table"].get(row["policy"])
+        lines += ["", f"**{row['policy']}, {row['instructions']} instructions, `{row['protocol']}`** (tuned thresholds: "
+                  + ", ".join(f"{v} {t}" for v, t in row["threshold_tuned"].items())
+                  + (f"; paper: {pp[0]} {pp[1]:.2f} -> {pp[2]:.2f}" if pp else "") + ")", "",
+                  "| arm | avg len (95% CI) | gain vs base | gain vs policy ensemble | success at 1 / 3 / 5 (%) |",
+                  "|---|---|---|---|---|"]
+        for arm, a in row["arms"].items():
+            sa = a["success_at"]
+            lines.append(f"| {arm} | {a['avg_len']:.2f} {_ci(a['avg_len_ci'])} | {gain(row['gain_vs_base'].get(arm))} | "
+                         f"{gain(row['gain_vs_policy_ensemble'].get(arm))} | "
+                         f"{100 * sa[0]:.0f} / {100 * sa[2]:.0f} / {100 * sa[4]:.0f} |")
+        lines.append("")
+        lines.append("TapSampling (N + M) over TapSampling on the N policy draws alone: "
+                     + "; ".join(f"{v} {gain(g)}" for v, g in row["gain_vs_tap_m0"].items()) + ".")
+    lines += ["", "Thresholds tuned on held-out chains (indices >= 1000, seen instructions, headline protocol): "
+              + "; ".join(f"{p} / {v}: {b['threshold']} (avg len " + ", ".join(f"{k}: {x:.2f}" for k, x in
+                                                                            b["avg_len"].items()) + ")"
+                          for p, t in r["tuning"].items() for v, b in t["by_verifier"].items())]
+    return lines
+
+
 def markdown(name: str, r: dict) -> str:
     lines = [f"### {name}", ""]
     if name == "main_table":
-        lines += [f"Average length over {r['chains']} five-task chains (95% bootstrap CI); gains paired (same chains, "
-                  f"same reset keys) with paired-bootstrap 95% CIs. N = {r['num_policy']} policy draws + M = "
-                  f"{r['num_samples']} posterior samples. Protocol `{r['protocol']}` is the headline"
-                  + (f", `{r['second_protocol']}` the second row." if r.get("second_protocol") else "."), "",
-                  "| policy | protocol | instructions | base | + TapSampling 0.08 | gain | + TapSampling tuned (thr) | gain "
-                  "| paper base -> + TapSampling |", "|---|---|---|---|---|---|---|---|---|"]
-        for key, row in r["rows"].items():
-            pp = PAPER["main_table"].get(row["policy"])
-            paper = "" if pp is None else f"{pp[0]} {pp[1]:.2f} -> {pp[2]:.2f}"
-            cell = lambda a: f"{a['avg_len']:.2f} {_ci(a['avg_len_ci'])}"  # noqa: E731
-            gain = lambda g: f"{g['gain']:+.2f} {_ci(g['gain_ci'])}"  # noqa: E731
-            lines.append(f"| {row['policy']} | {row['protocol']} | {row['instructions']} | {cell(row['base'])} | "
-                         f"{cell(row['tap_0.08'])} | {gain(row['gain_tap_0.08'])} | {cell(row['tap_tuned'])} "
-                         f"({row['threshold_tuned']}) | {gain(row['gain_tap_tuned'])} | {paper} |")
-        lines += ["", "Success rate (%) at subtask 1..5:", "", "| policy / protocol / instructions | arm | 1 | 2 | 3 | 4 | 5 |",
-                  "|---|---|---|---|---|---|---|"]
-        for key, row in r["rows"].items():
-            for arm in ("base", "tap_0.08", "tap_tuned"):
-                lines.append(f"| {key} | {arm} | " + " | ".join(f"{100 * x:.1f}" for x in row[arm]["success_at"]) + " |")
-        lines += ["", "Thresholds tuned on held-out chains (indices >= 1000, seen instructions, headline protocol): "
-                  + "; ".join(f"{p}: {t['threshold']} (avg len " + ", ".join(f"{k}: {v:.2f}" for k, v in
-                                                                            t["avg_len"].items()) + ")"
-                              for p, t in r["tuning"].items())]
+        lines += main_table_lines(r)
     elif name == "single_task":
         lines += [f"Success (%) on each task alone, {next(iter(r['rows'].values()))['episodes_per_task']} episodes per "
                   f"task; base and + TapSampling (N = {r['num_policy']}, M = {r['num_samples']}) start from the same "
@@ -117,9 +127,15 @@ def markdown(name: str, r: dict) -> str:
             lines.append(f"| {arm}est-scoring | {_f(a['mean_steps'], 1)} | {100 * a['success']:.1f} | "
                          f"{a['avg_len']:.2f} {_ci(a['avg_len_ci'])} |")
     elif name == "candidate_count":
-        lines += [f"Policy `{r['policy']}` (base avg len {r['base_avg_len']:.2f}), threshold {r['threshold']}.", "",
-                  "| n | avg len (95% CI) |", "|---|---|"]
-        lines += [f"| {n} | {a:.2f} {_ci(c)} |" for n, a, c in zip(r["n"], r["avg_len"], r["avg_len_ci"])]
+        bv = r.get("by_verifier") or {"demo": {k: r[k] for k in ("threshold", "n", "avg_len", "avg_len_ci")}}
+        lines += [f"Policy `{r['policy']}` (base avg len {r['base_avg_len']:.2f}); n = N policy draws + n - N "
+                  "posterior samples; gains paired against n = N (M = 0).", "",
+                  "| verifier (threshold) | n | avg len (95% CI) | gain vs M = 0 |", "|---|---|---|---|"]
+        for v, cell in bv.items():
+            gains = cell.get("gain_vs_m0") or [None] * len(cell["n"])
+            lines += [f"| {v} ({cell['threshold']}) | {n} | {a:.2f} {_ci(c)} | "
+                      + ("" if g is None else f"{g['gain']:+.2f} {_ci(g['gain_ci'])}") + " |"
+                      for n, a, c, g in zip(cell["n"], cell["avg_len"], cell["avg_len_ci"], gains)]
     elif name == "latent_dim":
         lines += [f"Policy `{r['policy']}`; each VAE trained {r['vae_steps']} steps.", "",
                   "| latent | val recon MSE | avg len (95% CI) |", "|---|---|---|"]
@@ -131,19 +147,56 @@ def markdown(name: str, r: dict) -> str:
         lines += [f"| {n} | {a:.2f} {_ci(c)} | {_f(PAPER['retry_bound'].get(n), 2)} |"
                   for n, a, c in zip(r["retries"], r["avg_len"], r["avg_len_ci"])]
     elif name == "diagnosis":
-        s = r["success"]
-        lines += [f"Policy `{r['policy']}`, {r['states']} single-task states at step {r['forced_at_step']}, "
-                  f"{r['candidates']} candidates each executed once, then the base policy.", "",
-                  "| chunk executed | task success |", "|---|---|"]
-        lines += [f"| {k.replace('_', ' ')} | {100 * v:.1f} |" for k, v in s.items()]
-        lines += ["", f"States where candidates' outcomes differ: {r['states_with_varied_outcomes']}; mean Spearman "
-                  f"(score vs success) there: {_f(r['spearman_score_vs_success'])}; mean score of candidates that "
-                  f"succeeded {_f(r['mean_score_success'], 4)} vs failed {_f(r['mean_score_failure'], 4)}."]
-        if "kept_fraction" in r:  # absent from records made before these fields
-            lines += ["", f"Score spread: {_f(r['score_std_within_state'], 4)} within a state (std over candidates), "
-                      f"{_f(r['score_std_between_states'], 4)} between states. Kept by a threshold: "
-                      + "; ".join(f"{t}: {100 * v:.1f}% of candidates, none in {100 * r['none_kept'][t]:.1f}% of states"
-                                  for t, v in r["kept_fraction"].items()) + "."]
+        s, vs = r["success"], r["verifiers"]
+        lines += [f"Policy `{r['policy']}`, {r['states']} single-task states at step {r['forced_at_step']}; from each, "
+                  f"every one of the {r['candidates']} candidates (and each verifier's selected chunk) executed once, "
+                  "then the base policy to the end; outcome task success. "
+                  f"{r['states_with_varied_outcomes']} states have candidates with different outcomes.", "",
+                  "| chunk executed | " + " | ".join(f"{v} verifier" for v in vs) + " |", "|---|" + "---|" * len(vs)]
+        for key in ("mean_candidate", "policy_chunks", "posterior_samples", "oracle_best"):
+            if s.get(key) is not None:
+                lines.append(f"| {key.replace('_', ' ')} | " + " | ".join(f"{100 * s[key]:.1f}" for _ in vs) + " |")
+        bv = r["by_verifier"]
+        for key in ("top_scored", "lowest_scored", "selected"):
+            lines.append(f"| {key.replace('_', ' ')} | " + " | ".join(f"{100 * bv[v][key]:.1f}" for v in vs) + " |")
+        lines += ["", "| verifier | threshold | within-state Spearman (score vs success) | score std within / between "
+                  "states | mean score policy / posterior | kept at " + " / ".join(bv[vs[0]]["kept_fraction"])
+                  + " (probe) | none kept (probe) |", "|---|---|---|---|---|---|---|"]
+        for v in vs:
+            b = bv[v]
+            lines.append(f"| {v} | {b['threshold']} | {_f(b['spearman_score_vs_success'])} | "
+                         f"{_f(b['score_std_within_state'], 4)} / {_f(b['score_std_between_states'], 4)} | "
+                         f"{_f(b['mean_score_policy_chunks'], 4)} / {_f(b['mean_score_posterior_samples'], 4)} | "
+                         + " / ".join(f"{100 * x:.0f}%" for x in b["kept_fraction"].values()) + " | "
+                         + " / ".join(f"{100 * x:.0f}%" for x in b["none_kept"].values()) + " |")
+        ac = r["along_chains"]
+        lines += ["", f"Along {ac['chains']} closed-loop `{ac['protocol']}` chains (seen instructions), per threshold: "
+                  "the share of candidates kept at the decisions taken, the share of decisions that kept none (the "
+                  "top-scored one executed), and the average length.", "",
+                  "| verifier | threshold | kept | none kept | decisions | avg len (95% CI) |", "|---|---|---|---|---|---|"]
+        for v in vs:
+            for t, cell in ac[v].items():
+                lines.append(f"| {v} | {t} | {100 * cell['kept_fraction']:.1f}% | {100 * cell['none_kept']:.1f}% | "
+                             f"{cell['decisions']} | {cell['avg_len']:.2f} {_ci(cell['avg_len_ci'])} |")
+    elif name == "label_ranking":
+        lines += [f"Open loop: {r['states']} held-out states of {r['of_states']} in `{r['file']}` (the base policy's own "
+                  f"states), {r['candidates']} candidates each, labelled by their simulated effect on the expert's "
+                  "remaining steps ((T_rem(s) - T_rem(s')) / T; an expert-like chunk of 10 steps scores about 10 / T).", "",
+                  "| candidates from | mean label | median | below 0 | below -0.5 |", "|---|---|---|---|---|"]
+        for name, b in r["by_source"].items():
+            lines.append(f"| {name} | {b['mean']:+.4f} | {b['median']:+.4f} | {100 * b['below_zero']:.1f}% | "
+                         f"{100 * b['below_minus_half']:.1f}% |")
+        pl = r["pool"]
+        lines += ["", f"TapSampling's pool (policy draws + posterior samples): mean candidate {pl['mean_candidate']:+.4f}, "
+                  f"first policy draw {pl['first_policy_draw']:+.4f}, best {pl['oracle_best']:+.4f}, worst "
+                  f"{pl['oracle_worst']:+.4f}.", "",
+                  "| verifier | within-state Spearman (score vs label) | label of top-scored | of lowest-scored | "
+                  "threshold | kept | mean label kept / dropped | mean score by source |", "|---|---|---|---|---|---|---|---|"]
+        for v, b in r["by_verifier"].items():
+            lines.append(f"| {v} | {_f(b['within_state_spearman'])} | {b['top_scored']:+.4f} | {b['lowest_scored']:+.4f} | "
+                         f"{b['threshold']} | {100 * b['kept_fraction']:.0f}% | {_f(b['mean_label_kept'], 4)} / "
+                         f"{_f(b['mean_label_dropped'], 4)} | "
+                         + ", ".join(f"{k} {x:+.4f}" for k, x in b["mean_score_by_source"].items()) + " |")
     elif name == "soak":
         lines += [f"{r['chains']} chains with TapSampling in the loop ({len(r['batches'])} batches): "
                   f"{r['nonfinite_steps']} control steps with a non-finite state, action or score; "
@@ -164,15 +217,18 @@ def plot(name: str, r: dict, path: pathlib.Path) -> None:
 
     fig, ax = plt.subplots(figsize=(5.5, 3.5))
     if name == "main_table":
+        fig.set_size_inches(9.0, 4.0)
         keys = list(r["rows"])
+        arms = list(next(iter(r["rows"].values()))["arms"])
         x = np.arange(len(keys))
-        for j, arm in enumerate(("base", "tap_0.08", "tap_tuned")):
-            v = [r["rows"][k][arm]["avg_len"] for k in keys]
-            lo = [r["rows"][k][arm]["avg_len"] - r["rows"][k][arm]["avg_len_ci"][0] for k in keys]
-            hi = [r["rows"][k][arm]["avg_len_ci"][1] - r["rows"][k][arm]["avg_len"] for k in keys]
-            ax.bar(x + (j - 1) * 0.27, v, 0.27, yerr=[lo, hi], capsize=2, label=arm.replace("_", " "))
-        ax.set_xticks(x, [k.replace("/", "\n") for k in keys], fontsize=6)
-        ax.set(ylabel="average length (of 5)", title="Base policy vs + TapSampling")
+        w = 0.85 / len(arms)
+        for j, arm in enumerate(arms):
+            cells = [r["rows"][k]["arms"][arm] for k in keys]
+            v = [a["avg_len"] for a in cells]
+            err = [[a["avg_len"] - a["avg_len_ci"][0] for a in cells], [a["avg_len_ci"][1] - a["avg_len"] for a in cells]]
+            ax.bar(x + (j - (len(arms) - 1) / 2) * w, v, w, yerr=err, capsize=1.5, label=arm.replace("_", " "))
+        ax.set_xticks(x, [k.replace("/", " ") for k in keys], fontsize=7)
+        ax.set(ylabel="average length (of 5)", title="What each part adds (95% CIs)")
     elif name == "single_task":
         keys = list(r["rows"])
         x = np.arange(len(keys))
@@ -213,10 +269,24 @@ def plot(name: str, r: dict, path: pathlib.Path) -> None:
         ax.set(xlabel={"candidate_count": "candidates n", "latent_dim": "latent size", "retry_bound": "retries"}[name],
                ylabel="average length", title=name.replace("_", " "))
     elif name == "diagnosis":
-        s = r["success"]
-        ax.bar([k.replace("_", "\n") for k in s], [100 * v for v in s.values()])
-        ax.tick_params(axis="x", labelsize=6)
+        s, vs = r["success"], r["verifiers"]
+        names = [k for k in ("mean_candidate", "oracle_best") if s.get(k) is not None]
+        vals = [100 * s[k] for k in names]
+        for v in vs:
+            for key in ("top_scored", "lowest_scored", "selected"):
+                names.append(f"{key} [{v}]")
+                vals.append(100 * r["by_verifier"][v][key])
+        ax.bar([n.replace("_", "\n") for n in names], vals)
+        ax.tick_params(axis="x", labelsize=5)
         ax.set(ylabel="task success (%)", title="Chunk executed at the probe")
+    elif name == "label_ranking":
+        vs = list(r["by_verifier"])
+        names = ["first policy draw", "mean candidate", "best (oracle)"] + [f"top-scored [{v}]" for v in vs]
+        vals = [r["pool"]["first_policy_draw"], r["pool"]["mean_candidate"], r["pool"]["oracle_best"]]
+        vals += [r["by_verifier"][v]["top_scored"] for v in vs]
+        ax.bar([x.replace(" ", "\n", 1) for x in names], vals)
+        ax.tick_params(axis="x", labelsize=6)
+        ax.set(ylabel="measured progress label", title="What a choice from the pool is worth")
     elif name == "soak":
         ax.plot([b["bytes_in_use"] / 2**20 for b in r["batches"]], marker="o")
         ax.set(xlabel="batch", ylabel="device MiB in use", title="Soak")
@@ -248,7 +318,7 @@ def write_experiment(out: pathlib.Path, name: str, r: dict) -> None:
 
 
 ORDER = ("main_table", "single_task", "sampling_ablation", "mmd", "ood_verification", "step_count", "candidate_count", "latent_dim",
-         "retry_bound", "diagnosis", "soak")
+         "retry_bound", "diagnosis", "label_ranking", "soak")
 
 
 @dataclasses.dataclass(frozen=True)

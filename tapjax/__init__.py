@@ -11,7 +11,7 @@ The public API, flat:
   metrics    mmd
 """
 
-from tapjax import backbones, checkpoint, language, policies, vae, verifier
+from tapjax import backbones, language, policies, vae, verifier
 from tapjax.config import (
     PolicyConfig,
     QwenBackboneConfig,
@@ -29,6 +29,19 @@ from tapjax.selection import Selection, select
 from tapjax.training.state import TrainState, ema_update, init_train_state, make_update
 
 __version__ = "0.1.0"
+
+# Heavier parts load on first use, so `import tapjax` stays light: tapjax.pretrained (the shipped
+# models), tapjax.checkpoint (Orbax), tapjax.envs (the MJX suite), tapjax.rollout, tapjax.data,
+# tapjax.training, tapjax.serve.
+_LAZY = ("checkpoint", "pretrained", "envs", "rollout", "data", "training", "serve", "adapters", "wire")
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        return importlib.import_module(f"tapjax.{name}")
+    raise AttributeError(f"module 'tapjax' has no attribute {name!r}")
 
 __all__ = [
     "Knobs",

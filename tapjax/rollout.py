@@ -47,7 +47,7 @@ from tapjax import policies
 from tapjax.config import SamplerConfig
 from tapjax.envs import chains, wrappers
 from tapjax.inference import Knobs, make_sample_and_select
-from tapjax.selection import binarize
+from tapjax.selection import binarize, select
 
 PROTOCOLS = ("hi3", "chunk")
 LOOPS = ("auto", "device", "host")
@@ -102,7 +102,8 @@ class Record(NamedTuple):
     success: jax.Array  # (B,) the episode ended in success (chain: all five done; a chain still waiting
     # for its next cycle when the cycles ran out has not)
     nonfinite: jax.Array  # (B,) control steps where the physics, an action or a decider's aux was NaN / inf
-    aux: Any  # the decider's aux, stacked over decisions: leaves (D, B, ...)
+    aux: Any  # the decider's aux, stacked over decisions: leaves (D, B, ...); aux["live"] (D, B) marks the
+    # decisions taken while the environment was not done (decisions never reached keep zeros / False)
     trace: Any = None  # with RolloutConfig.trace: {"qpos", "led", "light", "done", "subtask"}, leaves (T, B, ...)
 
 
@@ -240,6 +241,7 @@ def _device_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
                     j = jnp.asarray(decision_of)[t]
                     i = n * q + j
                     chunks, made, aux = _decide_now(decide, params, s.obs, chunks, made, j, keys[i], _at(knobs, i))
+                    aux = dict(aux, live=~s.done)
                     aux_buf = jax.tree.map(lambda buf, x: jax.lax.dynamic_update_index_in_dim(buf, x, i, 0), aux_buf, aux)
                     return s, chunks, made, aux_buf
 
@@ -263,7 +265,7 @@ def _device_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
             n, s, steps_at = c[0], c[1], c[2]
             return (n < config.num_cycles) & ~jnp.all(s.done | _stopped(steps_at, stop_at))
 
-        aux_shapes = dict(aux0, _ok=jax.ShapeDtypeStruct((b,), jnp.bool_))
+        aux_shapes = dict(aux0, _ok=jax.ShapeDtypeStruct((b,), jnp.bool_), live=jax.ShapeDtypeStruct((b,), jnp.bool_))
         aux_buf = jax.tree.map(lambda x: jnp.zeros((config.num_decisions,) + x.shape, x.dtype), aux_shapes)
         steps_at = jnp.zeros((b, chains.CHAIN_LENGTH), jnp.int32)
         tr = _empty_trace(config, s0) if config.trace else None
@@ -359,6 +361,7 @@ def _host_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
         b = s.done.shape[0]
         chunk0, aux0 = decide_jit.eval_shape(params, s.obs["state"], s.obs["instruction"], key, jnp.int32(0), knobs)
         aux0.pop("_ok")
+        aux0["live"] = jax.ShapeDtypeStruct((b,), jnp.bool_)
         _check_fits(config, chunk0.shape[1])
         dkeys = jax.random.split(key, config.num_decisions)
         aux_buf = jax.tree.map(lambda x: np.zeros((config.num_decisions,) + x.shape, x.dtype), aux0)
@@ -380,7 +383,7 @@ def _host_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
                                             jnp.int32(n * q + j), knobs)
                     chunks, made = place(chunks, made, chunk, jnp.int32(j))
                     last_ok = aux.pop("_ok")
-                    taken.append((n * q + j, aux))
+                    taken.append((n * q + j, dict(aux, live=~s.done)))
                 s, steps_at, bad, row = act(s, chunks, made, jnp.int32(t), steps_at, bad, last_ok, sub0, stop_at)
                 if config.trace:
                     rows.append((n * cycle + t, row))
@@ -550,21 +553,23 @@ def decision_aux(out, knobs: Knobs) -> dict:
             "spread": jnp.mean(jnp.std(out.candidates, axis=1, where=live[..., None, None]), axis=(1, 2))}
 
 
-def probe_decider(tap: Callable, policy_config) -> Callable:
+def probe_decider(tap: Callable, policy_config, num_extra: int = 0) -> Callable:
     """For the verifier diagnosis: the base policy, except at decision knobs["force_at"] where
     environment r of a group executes candidate knobs["replica"] of `tap`'s pool (replica K: the
-    chunk `tap` selects). params = (policy Model, TapModels); knobs = a dict with the `Knobs` fields
-    and "group", "replica", "force_at".
+    chunk `tap` selects; replica K + 1 + v: the chunk the threshold rule selects by the scores of
+    extra verifier v). params = (policy Model, TapModels, tuple of `num_extra` verifier Models);
+    knobs = a dict with the `Knobs` fields and "group", "replica", "force_at".
 
     Environments of one group (knobs["group"]) start from the same state and draw the same policy
     noise (keys fold in the group), so they are identical until the forced decision; the scores
-    of that decision are returned in aux["forced_scores"] (zeros at the other decisions).
+    of that decision, by the TapModels' verifier then each extra one, are returned in
+    aux["forced_scores"] (B, 1 + num_extra, K) (zeros at the other decisions).
     """
     fn = policies.policy_fn(policy_config)
     k = tap.num_candidates
 
     def decide(params, obs, instruction, key, knobs):
-        policy_model, models = params
+        policy_model, models, extra = params
         keys = jax.vmap(lambda g: jax.random.fold_in(key, g))(knobs["group"])
         one = lambda o, t, kk: fn(policy_model, o[None], t[None], kk)[0]  # noqa: E731
         base = jax.vmap(one)(obs, instruction, keys)
@@ -577,16 +582,22 @@ def probe_decider(tap: Callable, policy_config) -> Callable:
             def pool(o, t, kk, knob):
                 out = tap.sample_and_select(models, o[None], t[None], kk, policy_params=policy_model,
                                             knobs=jax.tree.map(lambda v: v[None], knob))
-                return out.candidates[0], out.scores[0], out.action[0]
+                cands, scores = out.candidates, [out.scores[0]]
+                picks = [out.action[0]]
+                for ver in extra:
+                    sc = ver.module()(o[None], t[None], cands)
+                    scores.append(sc[0])
+                    picks.append(select(cands, sc, knob.threshold[None]).action[0])
+                return cands[0], jnp.stack(scores), jnp.stack(picks)
 
-            cands, scores, selected = jax.vmap(pool)(
+            cands, scores, picks = jax.vmap(pool)(
                 obs, instruction, jax.vmap(lambda g: jax.random.fold_in(pool_key, g))(knobs["group"]), kn)
-            choice = jnp.concatenate([cands, selected[:, None]], axis=1)  # (B, K + 1, H, A)
+            choice = jnp.concatenate([cands, picks], axis=1)  # (B, K + 1 + num_extra, H, A)
             forced = jnp.take_along_axis(choice, knobs["replica"][:, None, None, None], axis=1)[:, 0]
-            return jnp.where(now[:, None, None], forced, base), jnp.where(now[:, None], scores, 0.0)
+            return jnp.where(now[:, None, None], forced, base), jnp.where(now[:, None, None], scores, 0.0)
 
         def base_chunk(_):
-            return base, jnp.zeros((obs.shape[0], k), base.dtype)
+            return base, jnp.zeros((obs.shape[0], 1 + num_extra, k), base.dtype)
 
         # The K-candidate pool is drawn only at the forced decision, not at every one.
         chunk, scores = jax.lax.cond(jnp.any(now), forced_chunk, base_chunk, None)

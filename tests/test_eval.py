@@ -74,7 +74,8 @@ def test_separate_policy_batches_keep_each_environments_inputs():
                                  policies=("flow", "token"))
     calls = []
 
-    def tap(p, chains_idx, knobs, seed, protocol=None, batch=None, splits=None, reset_ids=None, env="chain"):
+    def tap(p, chains_idx, knobs, seed, protocol=None, batch=None, splits=None, reset_ids=None, env="chain",
+            labels="demo"):
         calls.append((p, batch, env))
         c = np.asarray(chains_idx, float)
         return tapjax.rollout.Record(completed=c, steps_at=np.stack([np.asarray(reset_ids, float)] * 5, 1),
@@ -125,6 +126,19 @@ def tiny_models(tmp_path_factory):
                    actions=np.tanh(rng.normal(size=(40, 7))).astype(np.float32),
                    instruction="open the drawer", task_index=i % 3) for i in range(12)]
     write_lerobot(root / "demos", eps, fps=50.0)
+    # A small sim-label file (label_ranking reads it): 6 states x 7 candidates (4 policy, 2 posterior,
+    # the expert's), labels made up; its header names the suite as train.sim_labels writes it.
+    from tapjax.training import sim_labels as SL
+
+    s, c = 6, 7
+    d = {"obs": rng.normal(size=(s, env.obs_dim)).astype(np.float32),
+         "instruction": np.repeat(tapjax.language.embed(["open the drawer"]), s, 0).astype(np.float32),
+         "candidates": np.tanh(rng.normal(size=(s, c, 10, 7))).astype(np.float32),
+         "labels": rng.normal(0.05, 0.1, size=(s, c)).astype(np.float32), "t_rem": np.full(s, 50),
+         "t_after": np.full((s, c), 40), "t_task": np.full(s, 100), "demo_scores": np.zeros((s, c), np.float32),
+         "task": np.zeros(s, np.int32), "from_chain": np.zeros(s, bool)}
+    SL.save(root / "sim_labels.npz", d, {"suite": SL.SUITE, "encoder": "all-MiniLM-L6-v2",
+                                         "sources": ["policy"] * 4 + ["posterior"] * 2 + ["expert"]})
     return root
 
 
@@ -133,7 +147,7 @@ def tiny_models(tmp_path_factory):
 # several of the same rollouts). The checks come in three themes that together name every experiment.
 GROUPS = {"tables": ("main_table", "single_task", "mmd", "ood_verification"),
           "ablations": ("sampling_ablation", "step_count", "candidate_count"),
-          "studies": ("latent_dim", "retry_bound", "diagnosis", "soak")}
+          "studies": ("latent_dim", "retry_bound", "diagnosis", "label_ranking", "soak")}
 
 
 def test_the_groups_are_every_experiment():
@@ -143,16 +157,21 @@ def test_the_groups_are_every_experiment():
 
 def _check_tables(d):
     mt = json.loads((d / "main_table.json").read_text())
-    # Both policies x seen / held-out (headline protocol) + seen (second protocol).
-    assert set(mt["rows"]) == {f"{p}/{proto}/{i}" for p in ("flow", "token") for proto, i in
-                               (("hi3", "seen"), ("hi3", "held-out"), ("chunk", "seen"))}
+    # Both policies x seen / held-out instructions, every attribution arm.
+    assert set(mt["rows"]) == {f"{p}/hi3/{i}" for p in ("flow", "token") for i in ("seen", "held-out")}
+    arms = ["base", "policy_ensemble", "posterior_ensemble", "top_scored[demo]", "tap_m0[demo]", "tap_0.08[demo]",
+            "tap_tuned[demo]"]
     for row in mt["rows"].values():
-        for arm in ("base", "tap_0.08", "tap_tuned"):
-            a = row[arm]
+        assert list(row["arms"]) == arms
+        for a in row["arms"].values():
             assert set(a) >= {"avg_len", "avg_len_ci", "success_at", "episodes"} and a["episodes"] == 4
             assert a["avg_len_ci"][0] <= a["avg_len"] <= a["avg_len_ci"][1] and len(a["success_at"]) == 5
-        g = row["gain_tap_tuned"]
-        assert g["gain"] == pytest.approx(row["tap_tuned"]["avg_len"] - row["base"]["avg_len"])
+        for arm, g in row["gain_vs_base"].items():
+            assert g["gain"] == pytest.approx(row["arms"][arm]["avg_len"] - row["arms"]["base"]["avg_len"])
+        g = row["gain_vs_policy_ensemble"]["tap_tuned[demo]"]
+        assert g["gain"] == pytest.approx(row["arms"]["tap_tuned[demo]"]["avg_len"]
+                                          - row["arms"]["policy_ensemble"]["avg_len"])
+        assert set(row["gain_vs_policy_ensemble"]) == {a for a in arms if "[" in a}
     st = json.loads((d / "single_task.json").read_text())
     assert set(st["rows"]) == {f"{p}/{i}" for p in ("flow", "token") for i in ("seen", "held-out")}
     for row in st["rows"].values():
@@ -183,10 +202,18 @@ def _check_studies(d):
     soak = json.loads((d / "soak.json").read_text())
     assert soak["chains"] == 4 and soak["nonfinite_steps"] == 0
     dg = json.loads((d / "diagnosis.json").read_text())
-    kept, none = ([dg[f][str(t)] for t in X.DIAGNOSIS_THRESHOLDS] for f in ("kept_fraction", "none_kept"))
+    bv = dg["by_verifier"]["demo"]
+    kept, none = ([bv[f][str(t)] for t in X.DIAGNOSIS_THRESHOLDS] for f in ("kept_fraction", "none_kept"))
     assert all(0 <= v <= 1 for v in kept + none)
     assert kept == sorted(kept, reverse=True) and none == sorted(none)  # a higher threshold keeps no more
-    assert dg["score_std_within_state"] >= 0 and dg["score_std_between_states"] >= 0
+    assert bv["score_std_within_state"] >= 0 and bv["score_std_between_states"] >= 0
+    lr = json.loads((d / "label_ranking.json").read_text())
+    assert lr["states"] == 3 and set(lr["by_source"]) == {"policy", "posterior", "expert"}
+    b = lr["by_verifier"]["demo"]
+    assert lr["pool"]["oracle_worst"] <= b["lowest_scored"] <= lr["pool"]["oracle_best"]
+    assert lr["pool"]["oracle_worst"] <= b["top_scored"] <= lr["pool"]["oracle_best"]
+    chains = [dg["along_chains"]["demo"][str(t)] for t in X.DIAGNOSIS_THRESHOLDS]
+    assert all(0 <= c["kept_fraction"] <= 1 and 0 <= c["none_kept"] <= 1 and c["decisions"] > 0 for c in chains)
 
 
 @pytest.mark.timeout(2400)  # a handful of rollout compilations on two CPU cores
@@ -195,7 +222,7 @@ def test_every_experiment_writes_well_formed_output(tiny_models, tmp_path):
     cfg = X.ExperimentConfig("tiny", models=tiny_models, out=tmp_path, max_steps=3, chains=4, ablation_chains=2,
                              tune_chains=2, soak_chains=4, batch=4, mmd_states=2, mmd_samples=8, diagnosis_states=2,
                              latents=(8,), latent_steps=4, retries=2, sample_counts=(4, 10, 12), step_count_k=2,
-                             only=names)
+                             sim_labels=tiny_models / "sim_labels.npz", sim_val_fraction=0.5, only=names)
     out = X.run(cfg)
     assert set(out) == set(names)
     for name in names:

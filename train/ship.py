@@ -74,10 +74,10 @@ def card(cfg: ShipConfig, meta: dict[str, dict], sizes: dict[str, int]) -> str:
              "run time); 8 training paraphrases per task, 1 held out.",
              *([f"- Note: {cfg.note}"] if cfg.note else []),
              f"- Size: {sum(sizes.values()) / 2**20:.2f} MiB in all, weights stored as {cfg.store} (" + ", ".join(
-                 f"{pretrained.FILES[s]} {sizes[s] / 2**20:.2f} MiB" for s in STAGES) + ")", "",
+                 f"{pretrained.FILES[s]} {sizes[s] / 2**20:.2f} MiB" for s in STAGES if s in sizes) + ")", "",
              "## Training and held-out metrics", "",
              "| model | steps | batch | train loss | held-out metrics | wall s | steps/s |", "|---|---|---|---|---|---|---|"]
-    for s in STAGES:
+    for s in (s for s in STAGES if s in meta):
         st, m = stages.get(s, {}), meta[s]
         optim = m.get("optim", {})
         held = {k: v for k, v in st.items() if k.startswith("val_") and isinstance(v, float)
@@ -100,14 +100,17 @@ def card(cfg: ShipConfig, meta: dict[str, dict], sizes: dict[str, int]) -> str:
     if "main_table" in res:
         r = res["main_table"]
         lines += [f"Five-task chains ({r['chains']} chains, average length of 5, protocol `{r['protocol']}`, "
-                  f"{r.get('device', '?')}):", "",
-                  "| policy | protocol | instructions | base | + TapSampling (tuned thr) | gain (95% CI) |",
-                  "|---|---|---|---|---|---|"]
+                  f"{r.get('device', '?')}; gains paired, 95% CI):", "",
+                  "| policy | instructions | verifier | base | policy ensemble | + TapSampling (tuned thr) | gain vs base "
+                  "| gain vs policy ensemble |", "|---|---|---|---|---|---|---|---|"]
         for row in r["rows"].values():
-            g = row["gain_tap_tuned"]
-            lines.append(f"| {row['policy']} | {row['protocol']} | {row['instructions']} | "
-                         f"{row['base']['avg_len']:.2f} | {row['tap_tuned']['avg_len']:.2f} ({row['threshold_tuned']}) "
-                         f"| {g['gain']:+.2f} [{g['gain_ci'][0]:+.2f}, {g['gain_ci'][1]:+.2f}] |")
+            for v, thr in row["threshold_tuned"].items():
+                tap = f"tap_tuned[{v}]"
+                g, ge = row["gain_vs_base"][tap], row["gain_vs_policy_ensemble"][tap]
+                lines.append(f"| {row['policy']} | {row['instructions']} | {v} | {row['arms']['base']['avg_len']:.2f} | "
+                             f"{row['arms']['policy_ensemble']['avg_len']:.2f} | {row['arms'][tap]['avg_len']:.2f} "
+                             f"({thr}) | {g['gain']:+.2f} [{g['gain_ci'][0]:+.2f}, {g['gain_ci'][1]:+.2f}] | "
+                             f"{ge['gain']:+.2f} [{ge['gain_ci'][0]:+.2f}, {ge['gain_ci'][1]:+.2f}] |")
         lines.append("")
     if not res:
         lines += ["Not measured for this set (no --results given).", ""]
@@ -130,17 +133,22 @@ def main(cfg: ShipConfig) -> pathlib.Path:
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     mt = (cfg.results / "main_table.json") if cfg.results else None
-    tuned = ({p: t["threshold"] for p, t in json.loads(mt.read_text()).get("tuning", {}).items()}
-             if mt is not None and mt.is_file() else {})
+    tuning = json.loads(mt.read_text()).get("tuning", {}) if mt is not None and mt.is_file() else {}
+    # eval.demo's default threshold of each verifier: the one the main table tuned for it
+    tuned = {stage: {p: t["by_verifier"][lab]["threshold"] for p, t in tuning.items()
+                     if lab in t.get("by_verifier", {})} for lab, stage in pretrained.VERIFIER_STAGES.items()}
+    tuned["verifier"] = tuned["verifier"] or {p: t["threshold"] for p, t in tuning.items() if "threshold" in t}
     meta, sizes = {}, {}
     for s in STAGES:
         try:
             model, m = pretrained.model_dir_or_file(pathlib.Path(cfg.source), s)
         except FileNotFoundError as e:
+            if s in pretrained.OPTIONAL:  # e.g. no verifier of simulated labels in this run
+                continue
             shutil.rmtree(tmp)
             raise SystemExit(f"ship: {e}") from None
-        if s == "verifier" and tuned:  # eval.demo's default threshold: the one the main table tuned
-            m = {**m, "extra": {**m.get("extra", {}), "tuned_threshold": tuned}}
+        if tuned.get(s):
+            m = {**m, "extra": {**m.get("extra", {}), "tuned_threshold": tuned[s]}}
         path = pretrained.export(tmp / pretrained.FILES[s], model, m, dtype=cfg.store)
         sizes[s] = path.stat().st_size
         c = model.config

@@ -6,10 +6,17 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 
-from tapjax.envs.tabletop import State, Tabletop, TabletopChain, TabletopConfig
-from tapjax.envs.tasks import TASKS
+# MJX prints "Failed to import warp" twice on import when the optional Warp backend is absent;
+# physics "warp" says so itself when it is asked for (tapjax.envs.physics), so import it quietly.
+with contextlib.redirect_stdout(io.StringIO()):
+    from mujoco import mjx  # noqa: F401
+
+from tapjax.envs.tabletop import State, Tabletop, TabletopChain, TabletopConfig  # noqa: E402
+from tapjax.envs.tasks import TASKS  # noqa: E402
 
 ENVS = ("tabletop", "tabletop-chain")
 

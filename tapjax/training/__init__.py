@@ -13,9 +13,16 @@
 `train/` holds the command lines over these (`python -m train.policy <preset>`).
 """
 
-from tapjax.training.loop import FitSpec, OptimConfig, fit
 from tapjax.training.state import TrainState, ema_update, init_train_state, make_update
 
-# The trainers are submodules, imported by name (`from tapjax.training import policy`), so that
-# `import tapjax` stays light.
+# The trainers are submodules, imported by name (`from tapjax.training import policy`), and the fit
+# loop (Orbax, tqdm) loads on first use, so that `import tapjax` stays light.
 __all__ = ["FitSpec", "OptimConfig", "TrainState", "ema_update", "fit", "init_train_state", "make_update"]
+
+
+def __getattr__(name):
+    if name in ("FitSpec", "OptimConfig", "fit"):
+        from tapjax.training import loop
+
+        return getattr(loop, name)
+    raise AttributeError(f"module 'tapjax.training' has no attribute {name!r}")

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -55,6 +56,12 @@ class VerifierTrainConfig:
     sim_labels: str | None = None  # labels "sim": the label file (`python -m train.sim_labels`)
     sim_fraction: float = 0.5  # labels "sim": the share of every batch drawn from the label file
     sim_label_clip: float = 1.0  # labels "sim": labels clipped to [-c, c] (a broken state is far below -1)
+    # labels "sim": weight of a pairwise ranking term over each state's candidates (0: L1 alone, the
+    # paper's loss): softplus(-(score_i - score_j) / temperature) for every pair of one state whose
+    # labels differ by more than the margin (i the better one).
+    sim_rank_weight: float = 0.0
+    sim_rank_margin: float = 0.02
+    sim_rank_temperature: float = 0.02
     sim_val_fraction: float = 0.1  # labels "sim": held-out labelled states (seeded by split_seed)
     resume: bool = False
     overwrite: bool = False  # replace a run already in `out` (otherwise refused unless --resume)
@@ -73,6 +80,9 @@ class VerifierTrainConfig:
             raise ValueError(f"{n}.sim_fraction: expected a fraction in (0, 1], got {self.sim_fraction!r}")
         if not self.sim_label_clip > 0:
             raise ValueError(f"{n}.sim_label_clip: expected > 0, got {self.sim_label_clip!r}")
+        if not (self.sim_rank_weight >= 0 and self.sim_rank_margin >= 0 and self.sim_rank_temperature > 0):
+            raise ValueError(f"{n}: sim_rank_weight and sim_rank_margin must be >= 0 and sim_rank_temperature > 0, "
+                             f"got {self.sim_rank_weight}, {self.sim_rank_margin}, {self.sim_rank_temperature}")
         if not 0.0 <= self.sim_val_fraction < 1.0:
             raise ValueError(f"{n}.sim_val_fraction: expected a fraction in [0, 1), got {self.sim_val_fraction!r}")
 
@@ -110,33 +120,50 @@ def make_batcher(cfg: VerifierTrainConfig, horizon: int):
     def make_batch(data, key, batch_size):
         if cfg.labels == "demo":
             return demo_batch(data, key, batch_size // 2)
-        n_sim = sim_rows(cfg, batch_size)
+        g, pairs = sim_split(cfg, batch_size, data["sim"]["labels"].shape[1])
         k_demo, k_sim = jax.random.split(key)
-        sim = sim_batch(data["sim"], k_sim, n_sim, cfg.sim_label_clip)
-        if n_sim == batch_size:
-            return sim
-        demo = demo_batch(data["demo"], k_demo, (batch_size - n_sim) // 2)
-        return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), demo, sim)
+        i = jax.random.randint(k_sim, (g,), 0, data["sim"]["labels"].shape[0])
+        sim = {f: data["sim"][f][i] for f in ("obs", "instruction", "candidates", "labels")}
+        return {"demo": demo_batch(data["demo"], k_demo, pairs), "sim": sim}
 
     return make_batch
 
 
-def sim_rows(cfg: VerifierTrainConfig, batch_size: int) -> int:
-    """Rows of a batch from the label file: sim_fraction of it, leaving an even number for the
-    demonstration pairs."""
-    n = int(round(batch_size * cfg.sim_fraction))
-    return batch_size if n >= batch_size else max(1, n + (batch_size - n) % 2)
+def sim_split(cfg: VerifierTrainConfig, batch_size: int, candidates: int) -> tuple[int, int]:
+    """(G labelled states, P demonstration pairs) of a batch: about sim_fraction of its rows are
+    the G states' C candidates each, the rest P (forward, reversed) pairs; at least one state."""
+    g = max(1, int(round(batch_size * cfg.sim_fraction / candidates)))
+    return g, max(0, (batch_size - g * candidates) // 2)
 
 
-def sim_batch(sim: dict, key, n: int, clip: float) -> ProgressBatch:
-    """n (state, candidate) rows drawn uniformly from a label file's arrays (obs (S, O), instruction
-    (S, E), candidates (S, C, H, A), labels (S, C)); labels clipped to [-clip, clip]."""
-    s, c = sim["labels"].shape
-    k_s, k_c = jax.random.split(key)
-    i = jax.random.randint(k_s, (n,), 0, s)
-    j = jax.random.randint(k_c, (n,), 0, c)
-    return ProgressBatch(obs=sim["obs"][i], instruction=sim["instruction"][i], actions=sim["candidates"][i, j],
-                         target=jnp.clip(sim["labels"][i, j], -clip, clip))
+def make_loss(graphdef: nnx.GraphDef, cfg: VerifierTrainConfig) -> Callable:
+    """The trainer's loss. labels "demo": `tapjax.verifier.make_loss` (L1). labels "sim": L1 over the
+    demonstration rows and every candidate of the batch's labelled states (labels clipped), scored
+    with the shared backbone (one pass per state), plus sim_rank_weight times the pairwise ranking
+    term within each state. Returns (loss, (demo predictions, sim predictions (G, C)))."""
+    if cfg.labels == "demo":
+        return verifier_lib.make_loss(graphdef)
+    clip, margin, tau, w = cfg.sim_label_clip, cfg.sim_rank_margin, cfg.sim_rank_temperature, cfg.sim_rank_weight
+
+    def loss(params, batch, key=None):
+        del key
+        model = nnx.merge(graphdef, params)
+        d, s = batch["demo"], batch["sim"]
+        target = jnp.clip(s["labels"], -clip, clip)
+        pred_s = model(s["obs"], s["instruction"], s["candidates"])  # (G, C)
+        err = [jnp.abs(pred_s - target).ravel()]
+        pred_d = jnp.zeros((0,), pred_s.dtype)
+        if d.target.shape[0]:
+            pred_d = model(d.obs, d.instruction, d.actions[:, None])[:, 0]
+            err.append(jnp.abs(pred_d - d.target))
+        total = jnp.mean(jnp.concatenate(err))
+        if w > 0:
+            better = (target[:, :, None] - target[:, None, :]) > margin  # (G, C, C): i better than j
+            gap = (pred_s[:, :, None] - pred_s[:, None, :]) / tau
+            total = total + w * jnp.sum(jnp.where(better, jax.nn.softplus(-gap), 0.0)) / jnp.maximum(jnp.sum(better), 1)
+        return total, (pred_d, pred_s)
+
+    return loss
 
 
 def within_state_rank(scores: np.ndarray, labels: np.ndarray) -> float:
@@ -202,7 +229,7 @@ def train(cfg: VerifierTrainConfig) -> dict:
         meta["extra"].update(sim_states=int(sim_tr["labels"].shape[0]), sim_val_states=int(sim_val["labels"].shape[0]),
                              sim_candidates=int(sim_tr["labels"].shape[1]), sim_sources=header.get("sources"),
                              sim_fraction=cfg.sim_fraction)
-    spec = FitSpec("verifier", model, verifier_lib.make_loss(model.graphdef), tr, make_batcher(cfg, c.horizon),
+    spec = FitSpec("verifier", model, make_loss(model.graphdef, cfg), tr, make_batcher(cfg, c.horizon),
                    _evaluator(model.graphdef, val, sim_val, cfg.sim_label_clip), meta)
     hist = fit(spec, cfg.optim, cfg.out, resume=cfg.resume, stop_at=cfg.stop_at, overwrite=cfg.overwrite)
     summary = {"model": "verifier", "train_loss": hist["train_loss"][-1][1], **hist["final"],
