@@ -123,6 +123,7 @@ def test_a_libero_suite_folder_reads_as_one_dataset(tmp_path):
                 g["actions"] = e.actions
                 g["obs/joint_states"] = e.states
     got = read_episodes(f"hdf5:{suite}")
+    assert detect_format(suite) == "hdf5" and len(read_episodes(suite)) == len(got)  # no prefix needed
     assert len(got) == 2 * len(eps)
     assert {e.instruction for e in got[: len(eps)]} == {"turn on the stove"}
     assert {e.instruction for e in got[len(eps):]} == {"put the soup in the basket"}  # from the file name
@@ -182,6 +183,9 @@ def test_bad_datasets_name_the_file_and_field(tmp_path):
     info = json.loads((tmp_path / "v" / "meta" / "info.json").read_text())
     (tmp_path / "v" / "meta" / "info.json").write_text(json.dumps(dict(info, codebase_version="v1.6")))
     with pytest.raises(ValueError, match=r"codebase_version 'v1.6'"):
+        read_episodes(f"lerobot:{tmp_path / 'v'}")
+    (tmp_path / "v" / "meta" / "info.json").write_text(json.dumps(info)[:40])  # truncated mid-write
+    with pytest.raises(ValueError, match=r"v/meta/info.json: not valid JSON"):
         read_episodes(f"lerobot:{tmp_path / 'v'}")
     write_lerobot(tmp_path / "t", eps, fps=10.0)
     (f,) = (tmp_path / "t" / "data").glob("chunk-*/file-*.parquet")

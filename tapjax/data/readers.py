@@ -166,7 +166,7 @@ def read_lerobot_any(path: pathlib.Path, keys: KeyMap = KeyMap()) -> list[Episod
         files = sorted((path / "data").glob("chunk-*/episode_*.parquet"))
         meta = {r["episode_index"]: r for r in _jsonl(path / "meta" / "episodes.jsonl")}
     else:
-        raise ValueError(f"{info_file}: codebase_version {version!r}; supported: v2.x, v3.x")
+        raise ValueError(f"{path / 'meta' / 'info.json'}: codebase_version {version!r}; supported: v2.x, v3.x")
     if not files:
         raise ValueError(f"{path / 'data'}: no parquet files (an empty dataset)")
     actions, states, ep_index, task_index, frame = _frames([_read_parquet(f) for f in files], keys, path)

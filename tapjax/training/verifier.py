@@ -63,6 +63,10 @@ class VerifierTrainConfig:
     sim_rank_margin: float = 0.02
     sim_rank_temperature: float = 0.02
     sim_val_fraction: float = 0.1  # labels "sim": held-out labelled states (seeded by split_seed)
+    # Start from a trained verifier's weights and configuration (its input normalisation included):
+    # a model file (.npz, `tapjax.pretrained`), a checkpoint folder, or a shipped set's name (its
+    # demonstration verifier); None: a fresh initialisation of `model`.
+    init_from: str | None = None
     resume: bool = False
     overwrite: bool = False  # replace a run already in `out` (otherwise refused unless --resume)
     stop_at: int | None = None  # end early at this step (a checkpoint is written); --resume continues
@@ -218,6 +222,9 @@ def train(cfg: VerifierTrainConfig) -> dict:
     va_arrays = jax.tree.map(jnp.asarray, episode_arrays(val_eps or train_eps, c.backbone.encoder))
     val = _samples(va_arrays, jax.random.key(12345), cfg.val_samples_per_episode, cfg, c.horizon)
     model = verifier_lib.init_model(c, jax.random.key(cfg.optim.seed))
+    if cfg.init_from is not None:
+        model = _initial_weights(cfg.init_from, c)
+        c = model.config
     meta = {"model_config": checkpoint.config_to_dict(c), "train_config": common.run_dict(cfg),
             "data": common.fingerprint(cfg.data),
             "extra": {"action_stats": action_stats(train_eps), "episodes": len(episodes), "labels": cfg.labels}}
@@ -237,6 +244,31 @@ def train(cfg: VerifierTrainConfig) -> dict:
                "val_episodes": len(val_eps)}
     common.write_summary(cfg.out, summary)
     return summary
+
+
+def _initial_weights(source: str, c: VerifierConfig):
+    """The verifier of `source` (see VerifierTrainConfig.init_from), checked to have the
+    architecture of `c` (everything but the input normalisation, which it brings)."""
+    from tapjax import pretrained
+
+    path = pathlib.Path(source)
+    if source in pretrained.SETS:
+        model = pretrained.load(source).tap.verifier
+    elif path.is_file():
+        model, _ = pretrained.load_file(path)
+    elif checkpoint.latest_step(path) is not None:
+        model, _ = checkpoint.load_model(path)
+    else:
+        raise FileNotFoundError(f"init_from: {source} is neither a shipped set ({sorted(pretrained.SETS)}), a model "
+                                f"file nor a checkpoint folder")
+    def strip(x):
+        if not hasattr(getattr(x, "backbone", None), "obs_mean"):
+            return x
+        return dataclasses.replace(x, backbone=dataclasses.replace(x.backbone, obs_mean=None, obs_std=None))
+
+    if not isinstance(model.config, VerifierConfig) or strip(model.config) != strip(c):
+        raise ValueError(f"init_from: {source} holds {model.config}, not the configured verifier {strip(c)}")
+    return model
 
 
 def _sim_split(cfg: VerifierTrainConfig, c: VerifierConfig):
