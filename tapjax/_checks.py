@@ -91,3 +91,45 @@ def check_dims(name: str, dims: Sequence[int], size: int) -> tuple[int, ...]:
             raise ValueError(f"{name}: expected indices in [-{size}, {size}), got {tuple(dims)!r}")
         out.append(int(d) % size)
     return tuple(out)
+
+
+def check_key(name: str, key, shape: tuple[int, ...] = ()) -> None:
+    """A PRNG key: one `jax.random.key(...)` (or a legacy `PRNGKey`, uint32 (2,)) for shape (), or a
+    batch of them of `shape` (e.g. (B,) from `jax.random.split`). Works on tracers (shapes only)."""
+    want = "one jax.random.key(...)" if shape == () else f"a batch of {shape[0]} keys (jax.random.split(key, {shape[0]}))"
+    dtype = getattr(key, "dtype", None)
+    if dtype is None:
+        raise ValueError(f"{name}: expected {want}, got {type(key).__name__} {key!r}")
+    if jnp.issubdtype(dtype, jax.dtypes.prng_key):
+        got = tuple(key.shape)
+    elif dtype == jnp.uint32 and key.ndim >= 1 and key.shape[-1] == 2:  # legacy raw keys
+        got = tuple(key.shape[:-1])
+    else:
+        raise ValueError(f"{name}: expected {want}, got an array of dtype {dtype} and shape {tuple(key.shape)}")
+    if got != tuple(shape):
+        what = "one key" if got == () else f"keys of shape {got}"
+        raise ValueError(f"{name}: expected {want}, got {what}")
+
+
+def device_memory_bytes() -> int | None:
+    """The default device's memory: the allocator's limit on an accelerator, the machine's RAM on
+    a CPU; None when unknown."""
+    dev = jax.devices()[0]
+    stats = dev.memory_stats() if hasattr(dev, "memory_stats") else None
+    if stats and stats.get("bytes_limit"):
+        return int(stats["bytes_limit"])
+    try:
+        import os
+
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(what: str, nbytes: float, sizes: str) -> None:
+    """Refuses, before allocating, work whose estimated `nbytes` exceed the device's memory,
+    naming the sizes that ask for it (a raw out-of-memory error names neither)."""
+    limit = device_memory_bytes()
+    if limit is not None and nbytes > limit:
+        raise ValueError(f"{what}: {sizes} needs about {nbytes / 2**30:.1f} GiB, more than the device's "
+                         f"{limit / 2**30:.1f} GiB; use smaller counts or split the work")

@@ -131,6 +131,10 @@ def _pipeline(models: TapModels, obs, instruction, key, policy_chunks, policy_pa
     # 1. Sampling: N chunks from the policy, M more from the sampler of each environment.
     if policy_chunks is None:
         chunks = sample_policy(policy, policy_params, obs, instruction, k_policy, config.num_policy)
+        vc = models.verifier.config
+        if chunks.shape[2:] != (vc.horizon, vc.action_dim) or chunks.shape[0] != obs.shape[0]:
+            raise ValueError(f"policy: returned chunks of shape {(chunks.shape[0],) + tuple(chunks.shape[2:])}; "
+                             f"expected (B, H, A) = {(obs.shape[0], vc.horizon, vc.action_dim)} (the verifier's H, A)")
     else:
         chunks = policy_chunks
     draw = _Draw(models, policy, policy_params, obs, instruction, chunks, config)
@@ -198,9 +202,7 @@ def _validate(models, obs, instruction, key, config, policy_chunks, policy, knob
     b = obs.shape[0]
     if b < 1:
         raise ValueError(f"obs: expected at least one environment (B >= 1), got shape {tuple(obs.shape)}")
-    if not (hasattr(key, "dtype") and (jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
-                                        or (key.dtype == jnp.uint32 and key.shape == (2,)))):
-        raise ValueError(f"key: expected a PRNG key (jax.random.key or PRNGKey), got {getattr(key, 'dtype', key)!r}")
+    _checks.check_key("key", key)
     needs_policy = policy_chunks is None or ("policy" in config.strategies and config.num_samples > 0)
     if needs_policy and policy is None:
         why = "policy_chunks is None" if policy_chunks is None else "the 'policy' strategy draws M more chunks"
@@ -217,6 +219,10 @@ def _validate(models, obs, instruction, key, config, policy_chunks, policy, knob
     _checks.check_dims("config.gripper_dims", config.gripper_dims, vc.action_dim)
     if knobs is not None:
         check_knobs(knobs, config, b)
+    # The head's activations dominate: B x K candidates x (H + queries) tokens x width, a few per layer.
+    tokens = vc.horizon + vc.num_queries
+    _checks.check_memory("sample_and_select", 4.0 * b * config.num_candidates * tokens * vc.head_width
+                         * (4 * vc.head_layers + 4), f"B = {b} environments x K = {config.num_candidates} candidates")
 
 
 def sample_and_select(
@@ -259,8 +265,9 @@ def sample_and_select(
 def make_sample_and_select(config: SamplerConfig = SamplerConfig(), policy: PolicyFn | None = None):
     """A jitted `fn(models, obs, instruction, key, policy_chunks=None, policy_params=None, knobs=None)`.
 
-    No boundary checks on the call (use `sample_and_select` once to validate shapes); the closure
-    can be vmapped, scanned or jitted further inside a rollout. knobs=None: `default_knobs`.
+    Shapes, ranks, dtypes, the key and the configs are checked when it is traced (free at run time);
+    values (NaN, knob ranges) are not: inside jit the NaN rules of `tapjax.select` hold instead.
+    The closure can be vmapped, scanned or jitted further inside a rollout. knobs=None: `default_knobs`.
     """
     if not isinstance(config, SamplerConfig):
         raise ValueError(f"config: expected a SamplerConfig, got {type(config).__name__}")
@@ -270,6 +277,7 @@ def make_sample_and_select(config: SamplerConfig = SamplerConfig(), policy: Poli
 
     @jax.jit
     def sample_and_select_fn(models, obs, instruction, key, policy_chunks=None, policy_params=None, knobs=None):
+        _validate(models, obs, instruction, key, config, policy_chunks, policy, knobs, check_values=False)
         if knobs is None:
             knobs = jax.tree.map(jnp.asarray, default_knobs(config, obs.shape[0]))
         return fn(models, obs, instruction, key, policy_chunks, policy_params, knobs)

@@ -18,6 +18,8 @@ def mmd(x: jax.Array, y: jax.Array, gamma: float) -> jax.Array:
     """Maximum mean discrepancy with the RBF kernel k(u, v) = exp(-gamma |u - v|^2).
 
     The square root of the biased estimate mean K_xx + mean K_yy - 2 mean K_xy, clipped at 0.
+    Inside jit too: rows with a non-finite entry are left out (NaN when one side has none left),
+    and a non-finite or non-positive (traced) gamma gives NaN.
 
     Args:
       x: (n, d) samples.
@@ -32,5 +34,15 @@ def mmd(x: jax.Array, y: jax.Array, gamma: float) -> jax.Array:
         raise ValueError(f"x, y: expected at least one sample each, got shapes {tuple(x.shape)} and {tuple(y.shape)}")
     if _checks.is_concrete(gamma) and not (float(gamma) > 0 and np.isfinite(float(gamma))):
         raise ValueError(f"gamma: expected a finite number > 0, got {gamma!r}")
-    k = lambda u, v: jnp.mean(jnp.exp(-gamma * _sq_dists(u, v)))  # noqa: E731
-    return jnp.sqrt(jnp.maximum(k(x, x) + k(y, y) - 2.0 * k(x, y), 0.0))
+    n, m, d = x.shape[0], y.shape[0], x.shape[1]
+    _checks.check_memory("mmd", 4.0 * max(n, m) ** 2 * d, f"{n} x {m} samples of {d} dims")
+    wx, wy = jnp.all(jnp.isfinite(x), axis=1), jnp.all(jnp.isfinite(y), axis=1)
+    x, y = jnp.where(wx[:, None], x, 0.0), jnp.where(wy[:, None], y, 0.0)
+
+    def k(u, wu, v, wv):
+        w = wu[:, None] & wv[None, :]
+        return jnp.sum(jnp.where(w, jnp.exp(-gamma * _sq_dists(u, v)), 0.0)) / jnp.sum(w)
+
+    out = jnp.sqrt(jnp.maximum(k(x, wx, x, wx) + k(y, wy, y, wy) - 2.0 * k(x, wx, y, wy), 0.0))
+    gamma_ok = jnp.isfinite(gamma) & (jnp.asarray(gamma) > 0)
+    return jnp.where(gamma_ok & jnp.any(wx) & jnp.any(wy), out, jnp.nan)

@@ -96,12 +96,14 @@ def progress_samples(
       k_range: (k_min, k_max), k drawn uniformly in [k_min, min(k_max, length // 2)].
       action_type: "delta" or "absolute".
       gripper_dims: dims never negated and resampled by nearest step.
-      length: the trajectory's true length (<= T), for padded batches under vmap; default T.
+      length: the trajectory's true length (<= T), for padded batches under vmap; default T. A
+        traced length is clamped into [2 * k_min, T].
     Returns:
       ProgressSamples(start (S,), positive (S, horizon, A), negative (S, horizon, A),
       positive_target (S,), negative_target (S,)); start i lies in [k, length - k].
     """
     dims = _check_common(actions, horizon, action_type, gripper_dims)
+    _checks.check_key("key", key)
     t, a = actions.shape
     if (not isinstance(k_range, (tuple, list)) or len(k_range) != 2
             or any(isinstance(v, bool) or not isinstance(v, int) for v in k_range)
@@ -120,7 +122,8 @@ def progress_samples(
     s = t if num_pairs is None else num_pairs
     _checks.check_int("num_pairs", s, minimum=1)
 
-    length = jnp.asarray(length, jnp.int32)
+    # A traced length outside [2 k_min, T] is clamped into it (start indices stay inside the episode).
+    length = jnp.clip(jnp.asarray(length, jnp.int32), 2 * k_lo, t)
     k_key, i_key = jax.random.split(key)
     k_max = jnp.minimum(k_hi, length // 2)
     k = jax.random.randint(k_key, (s,), k_lo, k_max + 1)

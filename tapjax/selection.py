@@ -2,7 +2,9 @@
 
 NaN rules (they hold inside jit too): a candidate with any non-finite entry, or a non-finite score,
 is invalid; it is never kept, never chosen and never enters an average. If no candidate is valid
-the first candidate is returned with `valid = False`.
+the first candidate is returned with `valid = False`. A non-finite threshold (traced; a concrete
+one is refused) keeps nothing: the "threshold" rule then returns the best valid candidate with
+`valid = False`.
 
 Rules:
   "threshold" (the paper): kept = valid & (score > threshold). With any kept, the action is the
@@ -51,7 +53,10 @@ def _select_one(candidates, scores, threshold, rule, temperature, key):
     safe = jnp.where(valid[:, None, None], candidates, 0.0)
     one_hot = (jnp.arange(scores.shape[0]) == best) & valid
     if rule == "threshold":
-        kept = valid & (scores > threshold)
+        # A non-finite (traced) threshold keeps nothing and flags the selection invalid.
+        thr_ok = jnp.isfinite(threshold)
+        any_valid = any_valid & thr_ok
+        kept = valid & (scores > threshold) & thr_ok
         # Weights are the scores; a (traced) negative threshold could keep negative scores, so they are
         # clamped at 0 and the action stays a convex combination of the kept candidates.
         w = jnp.where(kept, jnp.maximum(scores, 0.0), 0.0)
@@ -109,6 +114,8 @@ def select(
     if candidates.shape[-3] < 1:
         raise ValueError(f"candidates: expected K >= 1 candidates, got shape {tuple(candidates.shape)}")
     _checks.check_threshold("threshold", threshold, shape=tuple(candidates.shape[:-3]))
+    if key is not None:
+        _checks.check_key("key", key)
     dims = _checks.check_dims("gripper_dims", gripper_dims, candidates.shape[-1])
     if rule not in RULES:
         raise ValueError(f"rule: expected one of {RULES}, got {rule!r}")

@@ -138,8 +138,12 @@ def test_bad_inputs_are_named(models, batch):
         tapjax.SamplerConfig(threshold=-0.1)
     with pytest.raises(ValueError, match="threshold"):
         tapjax.SamplerConfig(threshold=float("inf"))
-    with pytest.raises(ValueError, match="key: expected a PRNG key"):
+    with pytest.raises(ValueError, match=r"key: expected one jax.random.key\(...\), got an array of dtype float32"):
         call(key=jnp.zeros(3))
+    with pytest.raises(ValueError, match=r"key: expected one jax.random.key\(...\), got int 0"):
+        call(key=0)
+    with pytest.raises(ValueError, match=r"key: expected one jax.random.key\(...\), got keys of shape \(3,\)"):
+        call(key=jax.random.split(key, 3))
     with pytest.raises(ValueError, match="gripper_dims"):
         call(config=dataclasses.replace(CFG, gripper_dims=(7,)))
 

@@ -40,11 +40,18 @@ class ShipConfig:
     device: str = "?"
     max_mb: float = 25.0  # refuse a set larger than this
     store: str = "float16"  # the weights' storage dtype (pretrained.STORE_DTYPES): half keeps the set small
-    note: str = ""  # a line of provenance for the card (e.g. a model kept from an earlier run)
+    note: tuple[str, ...] = ()  # lines of provenance for the card (e.g. a model kept from an earlier run)
 
 
 def _fmt(x, spec=".4f") -> str:
     return "n/a" if x is None else format(x, spec)
+
+
+def _run_summary(source: pathlib.Path, stage: str) -> dict:
+    """A stage trained on its own (not by train.all): the summary.json its trainer wrote beside
+    its checkpoints (<source>/<stage>/summary.json), else {}."""
+    f = pathlib.Path(source) / stage / "summary.json"
+    return json.loads(f.read_text()) if f.is_file() else {}
 
 
 def card(cfg: ShipConfig, meta: dict[str, dict], sizes: dict[str, int]) -> str:
@@ -72,13 +79,13 @@ def card(cfg: ShipConfig, meta: dict[str, dict], sizes: dict[str, int]) -> str:
                    "not trained on)" if col.get("dart_on") else "") if col else "") + "; generated, never downloaded (`python -m train.collect`).",
              f"- Instructions: embedded by {meta['policy-flow']['config_encoder']} (shipped table, no model needed at "
              "run time); 8 training paraphrases per task, 1 held out.",
-             *([f"- Note: {cfg.note}"] if cfg.note else []),
+             *(f"- Note: {n}" for n in cfg.note),
              f"- Size: {sum(sizes.values()) / 2**20:.2f} MiB in all, weights stored as {cfg.store} (" + ", ".join(
                  f"{pretrained.FILES[s]} {sizes[s] / 2**20:.2f} MiB" for s in STAGES if s in sizes) + ")", "",
              "## Training and held-out metrics", "",
              "| model | steps | batch | train loss | held-out metrics | wall s | steps/s |", "|---|---|---|---|---|---|---|"]
     for s in (s for s in STAGES if s in meta):
-        st, m = stages.get(s, {}), meta[s]
+        st, m = stages.get(s) or _run_summary(cfg.source, s), meta[s]
         optim = m.get("optim", {})
         held = {k: v for k, v in st.items() if k.startswith("val_") and isinstance(v, float)
                 and not k.endswith(("_episodes", "_chunks"))}
