@@ -22,6 +22,7 @@ import numpy as np
 import tyro
 
 import configs
+from tapjax import cli
 from tapjax import envs, files, language, policies, sampling, timing, vae as vae_lib, verifier as verifier_lib
 from tapjax import rollout as R
 from tapjax.config import QwenBackboneConfig, SamplerConfig, VerifierConfig
@@ -379,4 +380,4 @@ def plot(r: dict, path: pathlib.Path) -> None:
 
 
 if __name__ == "__main__":
-    run(tyro.cli(BenchConfig))
+    cli.main(run, BenchConfig)

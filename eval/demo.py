@@ -31,7 +31,7 @@ import tyro
 from tqdm import tqdm
 
 from eval import stats
-from tapjax import envs, files, pretrained, rollout as R
+from tapjax import cli, envs, files, pretrained, rollout as R
 from tapjax.config import SamplerConfig
 
 
@@ -251,4 +251,4 @@ def finish_video(r: Render, timeout: float = 900.0) -> str | None:
 
 
 if __name__ == "__main__":
-    run(tyro.cli(DemoConfig))
+    cli.main(run, DemoConfig)

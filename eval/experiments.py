@@ -24,7 +24,7 @@ import json
 import math
 import pathlib
 import time
-from typing import Any
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -33,7 +33,7 @@ import tyro
 
 import configs
 from eval import stats
-from tapjax import checkpoint, envs, metrics, policies as pol_lib, pretrained, progress, timing
+from tapjax import checkpoint, cli, envs, metrics, policies as pol_lib, pretrained, progress, timing
 from tapjax import rollout as R
 from tapjax.config import STRATEGIES, SamplerConfig
 from tapjax.data.chunks import episode_arrays, split_episodes
@@ -44,6 +44,7 @@ from tapjax.training import data as train_data
 EXPERIMENTS = ("main_table", "single_task", "sampling_ablation", "mmd", "ood_verification", "step_count", "candidate_count",
                "latent_dim", "retry_bound", "diagnosis", "label_ranking", "soak")
 POLICIES = ("flow", "token")
+PRESETS = configs.NAMES
 SPLITS = ("train", "eval")  # seen and held-out instruction paraphrases
 OOD_BINS = [-0.20, -0.16, -0.12, -0.08, -0.04, 0.0, 0.04, 0.08, 0.12, 0.16, 0.20]
 NUM_HELD_OUT = 1024  # chains 1000 .. 2023 of the seeded set: threshold tuning only
@@ -58,46 +59,44 @@ DIAGNOSIS_THRESHOLDS = (0.0, 0.04, PAPER_THRESHOLD)  # the diagnosis reports wha
 
 @dataclasses.dataclass(frozen=True)
 class ExperimentConfig:
-    preset: tyro.conf.Positional[str] = "tiny"  # a name of configs.NAMES: the counts below when None
-    models: pathlib.Path | None = None  # a train.all root or a folder of exported models (default runs/<preset>)
+    """The paper's experiments on the tabletop suite; counts left at None come from the preset."""
+
+    preset: tyro.conf.Positional[Literal[PRESETS]] = "tiny"  # counts and sizes: tiny (CPU) or default (GPU)
+    models: pathlib.Path | None = None  # a shipped set's name, a train.all root or a folder of exports (default runs/<preset>)
     data: str | None = None  # the demonstrations (OOD, MMD states, latent sweep); default <models>/demos
-    out: pathlib.Path = pathlib.Path("results")
-    only: tuple[str, ...] = ()  # experiments to run (default all)
-    policies: tuple[str, ...] = POLICIES
-    protocol: str = "hi3"  # the headline execution protocol (tapjax.rollout.PROTOCOLS)
-    second_protocol: str | None = None  # the main table's second protocol, seen instructions (None: none)
-    verifiers: tuple[str, ...] = ("demo",)  # label sources of the verifiers compared ("demo", "sim")
-    # main_table: a main_table.json whose threshold tuning is reused (no tuning run) and whose rows
-    # are kept where this run does not recompute them (a table built over several processes)
-    tuning_from: pathlib.Path | None = None
-    # label_ranking: a sim-label file (`python -m train.sim_labels`); its held-out states are the
-    # verifier trainer's (split_seed, sim_val_fraction)
-    sim_labels: pathlib.Path | None = None
-    sim_split_seed: int = 0
-    sim_val_fraction: float = 0.1
-    main_splits: tuple[str, ...] = SPLITS  # the main table's instruction splits (headline protocol)
+    out: pathlib.Path = pathlib.Path("results")  # where <experiment>.{json,md,png} are written
+    only: tuple[Literal[EXPERIMENTS], ...] = ()  # experiments to run (default: all)
+    policies: tuple[Literal[POLICIES], ...] = POLICIES  # base policies evaluated
+    protocol: Literal[R.PROTOCOLS] = "hi3"  # the headline execution protocol
+    second_protocol: Literal[R.PROTOCOLS] | None = None  # main_table: a second protocol, seen instructions only
+    verifiers: tuple[Literal[VERIFIERS], ...] = ("demo",)  # verifiers compared, by label source (demo: the paper's)
+    tuning_from: pathlib.Path | None = None  # main_table: reuse this main_table.json's tuning and keep its other rows
+    sim_labels: pathlib.Path | None = None  # label_ranking: a sim-label file (`python -m train.sim_labels`)
+    sim_split_seed: int = 0  # label_ranking: the verifier trainer's split_seed (its held-out states)
+    sim_val_fraction: float = 0.1  # label_ranking: the verifier trainer's sim_val_fraction
+    main_splits: tuple[Literal[SPLITS], ...] = SPLITS  # main_table: instruction splits (train: seen, eval: held-out)
     task_episodes: int | None = None  # single_task: episodes per task and split
     execute: int = 5  # the "chunk" protocol's actions per decision
-    chains: int | None = None
-    ablation_chains: int | None = None
-    tune_chains: int | None = None
-    thresholds: tuple[float, ...] | None = None
-    num_policy: int = 4  # N
+    chains: int | None = None  # main_table and soak: evaluation chains per arm
+    ablation_chains: int | None = None  # chains per arm of the ablations and the diagnosis's chain part
+    tune_chains: int | None = None  # held-out chains (indices >= 1000) for threshold tuning
+    thresholds: tuple[float, ...] | None = None  # the tuning grid (one value: no tuning run)
+    num_policy: int = 4  # N: policy draws per decision
     num_samples: int | None = None  # M of the main arm (default: the preset's sampler)
-    sample_counts: tuple[int, ...] | None = None
-    latents: tuple[int, ...] | None = None
-    latent_steps: int | None = None
-    mmd_states: int | None = None
-    mmd_samples: int | None = None
-    step_count_k: int = 8
-    retries: int = 4
-    diagnosis_states: int | None = None
-    diagnosis_at: int = 4  # the forced decision
-    soak_chains: int | None = None
-    max_steps: int | None = None
+    sample_counts: tuple[int, ...] | None = None  # candidate_count: the candidate counts n = N + M swept
+    latents: tuple[int, ...] | None = None  # latent_dim: the latent sizes of the VAEs trained
+    latent_steps: int | None = None  # latent_dim: training steps of each VAE
+    mmd_states: int | None = None  # mmd: states
+    mmd_samples: int | None = None  # mmd: samples per state and sampler
+    step_count_k: int = 8  # step_count: policy chunks scored per decision
+    retries: int = 4  # retry_bound: retries per chain
+    diagnosis_states: int | None = None  # diagnosis: probe states (a multiple of the 21 tasks)
+    diagnosis_at: int = 4  # diagnosis: the forced decision of the probe
+    soak_chains: int | None = None  # soak: chains in all
+    max_steps: int | None = None  # control steps per subtask (default: the suite's 240)
     batch: int | None = None  # environments per rollout call (main-table arms run in one batch of their own)
-    policy_batches: str | None = None  # "separate" or "shared" (configs.ExperimentCounts; default: the preset's)
-    seed: int = 0
+    policy_batches: Literal["separate", "shared"] | None = None  # arms of several policies: own batches or one (default: the preset's)
+    seed: int = 0  # the experiments' base seed
 
 
 def resolved(cfg: ExperimentConfig) -> ExperimentConfig:
@@ -862,6 +861,8 @@ def run(cfg: ExperimentConfig) -> dict:
     names = cfg.only or EXPERIMENTS
     env = envs.make("tabletop")
     models = load_models(cfg.models, cfg.policies, env)
+    for v in cfg.verifiers:  # before any rollout: a missing verifier is named at once
+        models.with_verifier(v)
     cfg.out.mkdir(parents=True, exist_ok=True)
     rn = Runner(cfg, models)
     res: dict = {}
@@ -892,4 +893,4 @@ def run(cfg: ExperimentConfig) -> dict:
 
 
 if __name__ == "__main__":
-    run(tyro.cli(ExperimentConfig))
+    cli.main(run, ExperimentConfig)

@@ -32,7 +32,7 @@ import time
 import numpy as np
 import tyro
 
-from tapjax import files, wire
+from tapjax import cli, files, wire
 
 
 @dataclasses.dataclass(frozen=True)
@@ -248,4 +248,4 @@ def markdown(r: dict) -> str:
 
 
 if __name__ == "__main__":
-    run(tyro.cli(LoadConfig))
+    cli.main(run, LoadConfig)

@@ -258,11 +258,21 @@ def load_model(directory, step: int | None = None, use_ema: bool = True) -> tupl
     """The trained model of a checkpoint as a `tapjax.Model` (EMA weights when saved), and its meta.
 
     The model type follows the saved config: VAEConfig -> Action-VAE, VerifierConfig -> verifier,
-    PolicyConfig -> policy.
+    PolicyConfig -> policy. With step None: the newest intact step, as `--resume` picks it (a
+    damaged or unfinished newer step, e.g. a trainer killed before its digest was written, is
+    skipped with a warning that names it and the step used); meta["loaded_step"] says which.
     """
     from tapjax import policies, vae, verifier  # the model modules import this one's config only
 
-    step = _step(directory, step)
+    if step is None:
+        newest = _step(directory, None)
+        step = latest_intact_step(directory)
+        if step is None:
+            raise CheckpointError(f"checkpoint {directory}: no intact step to load (steps {steps(directory)} are all "
+                                  f"damaged or incomplete)")
+        if step != newest:
+            warnings.warn(f"checkpoint {directory}: loading step {step}, the newest intact one (newer: "
+                          f"{[s for s in steps(directory) if s > step]})", stacklevel=2)
     _checked(directory, step)
     meta = read_meta(directory, step)
     cfg = config_from_dict(meta["model_config"])
@@ -291,7 +301,7 @@ def load_model(directory, step: int | None = None, use_ema: bool = True) -> tupl
              config_lib.PolicyConfig: policies.check}[type(cfg)]
     model = model.replace(params=jax.tree.map(jax.numpy.asarray, params))
     check(f"checkpoint {directory}", model)
-    return model, meta
+    return model, dict(meta, loaded_step=int(step))
 
 
 def _unwrap_values(tree):

@@ -142,6 +142,17 @@ class TapServer:
         if warmup:
             for b in self.batch_sizes:
                 self._run(*self._padded([self._dummy()] * 1, b))
+            self.metadata["free_text"] = self._warm_encoder()
+
+    def _warm_encoder(self) -> bool:
+        """Compiles the sentence encoder for short instructions (a sentence outside the shipped
+        table), so the first free-text request is not a compile; False when the encoder's weights
+        are not installed (then only the suite's own sentences, or embeddings, are accepted)."""
+        try:
+            language.embed(["warm up the sentence encoder of the tapjax server"], self.encoder)
+        except (ImportError, FileNotFoundError, ValueError):
+            return False
+        return True
 
     # ---- parsing ----
 

@@ -74,8 +74,11 @@ def test_overwritten_bytes_keep_the_size_and_are_still_refused(run):
     raw[len(raw) // 2: len(raw) // 2 + 64] = b"\xff" * 64
     f.write_bytes(bytes(raw))
     with pytest.raises(checkpoint.CheckpointError, match=r"step 100: .* does not match its SHA-256.*intact step is 50"):
-        checkpoint.load_model(run)
-    model, _ = checkpoint.load_model(run, step=50)  # the previous step is untouched
+        checkpoint.load_model(run, step=100)
+    # Every loader (the server, export, the experiments) falls back as --resume does, and says so.
+    with pytest.warns(UserWarning, match=r"step 100: .*trying an older step"):
+        model, meta = checkpoint.load_model(run)
+    assert meta["loaded_step"] == 50  # the previous step is untouched
     assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(model.params))
 
 
@@ -95,7 +98,9 @@ def test_other_damage_is_named_and_resume_falls_back(run, dataset, damage):
     else:
         (d / checkpoint.INTEGRITY).unlink()
     with pytest.raises(checkpoint.CheckpointError, match=r"step 100: .*(missing|bytes|SHA-256|INTEGRITY)"):
-        checkpoint.load_model(run)
+        checkpoint.load_model(run, step=100)
+    with pytest.warns(UserWarning, match="loading step 50, the newest intact one"):
+        assert checkpoint.load_model(run)[1]["loaded_step"] == 50
     # --resume skips the damaged step, says so, trains on from step 50, and leaves two intact steps.
     with pytest.warns(UserWarning, match="step 100"):
         vae.train(_cfg(dataset, run.parent, resume=True))

@@ -24,7 +24,7 @@ import jax
 import tyro
 
 import configs
-from tapjax import checkpoint, files
+from tapjax import checkpoint, cli, files
 from tapjax.envs import demonstrations
 from tapjax.training import policy, vae, verifier
 
@@ -176,4 +176,4 @@ def report(r: dict) -> str:
 
 
 if __name__ == "__main__":
-    run(tyro.cli(AllConfig))
+    cli.main(run, AllConfig)

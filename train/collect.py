@@ -11,7 +11,8 @@ The library side is `tapjax.envs.demonstrations` (`CollectConfig`, `collect`, `w
 
 import tyro
 
+from tapjax import cli
 from tapjax.envs.demonstrations import CollectConfig, write
 
 if __name__ == "__main__":
-    write(tyro.cli(CollectConfig))
+    cli.main(write, CollectConfig)

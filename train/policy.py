@@ -8,7 +8,8 @@ The library side is `tapjax.training.policy` (its TrainConfig and `train`).
 import tyro
 
 from configs import training_presets
+from tapjax import cli
 from tapjax.training.policy import train
 
 if __name__ == "__main__":
-    print(train(tyro.extras.overridable_config_cli(training_presets("policy"))))
+    print(cli.main(train, lambda: tyro.extras.overridable_config_cli(training_presets("policy"))))

@@ -23,7 +23,7 @@ import shutil
 
 import tyro
 
-from tapjax import pretrained
+from tapjax import cli, pretrained
 
 STAGES = tuple(pretrained.FILES)
 
@@ -179,4 +179,4 @@ def main(cfg: ShipConfig) -> pathlib.Path:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(ShipConfig))
+    cli.main(main, ShipConfig)

@@ -8,7 +8,8 @@ The library side is `tapjax.training.verifier` (its TrainConfig and `train`).
 import tyro
 
 from configs import training_presets
+from tapjax import cli
 from tapjax.training.verifier import train
 
 if __name__ == "__main__":
-    print(train(tyro.extras.overridable_config_cli(training_presets("verifier"))))
+    print(cli.main(train, lambda: tyro.extras.overridable_config_cli(training_presets("verifier"))))

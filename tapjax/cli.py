@@ -1,0 +1,34 @@
+"""The command lines' shared entry: parse a config with tyro, run, and turn bad input into one line.
+
+    if __name__ == "__main__":
+        cli.main(run, ExperimentConfig)                      # tyro.cli(ExperimentConfig), then run(cfg)
+        cli.main(train, lambda: tyro.extras.overridable_config_cli(presets))
+
+A ValueError or FileNotFoundError (the library's checks: a bad value, a missing file, a damaged
+checkpoint) ends the program with `<program>: error: <message>` and exit status 2 instead of a
+traceback; TAPJAX_TRACEBACK=1 shows the traceback too.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from typing import Any, Callable
+
+
+def main(run: Callable[[Any], Any], config: Any) -> Any:
+    """Parses `config` (a dataclass type for tyro.cli, or a zero-argument callable returning the
+    parsed config) and returns `run(cfg)`; input errors exit with one line (see the module docstring)."""
+    import tyro
+
+    prog = os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "tapjax"
+    if prog in ("__main__.py", "-c"):
+        prog = "tapjax"
+    try:
+        cfg = tyro.cli(config) if isinstance(config, type) else config()
+        return run(cfg)
+    except (ValueError, FileNotFoundError) as e:
+        if os.environ.get("TAPJAX_TRACEBACK"):
+            raise
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
