@@ -24,7 +24,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import tyro
@@ -37,49 +37,63 @@ from tapjax.config import SamplerConfig
 
 @dataclasses.dataclass(frozen=True)
 class DemoConfig:
+    """The main job: base policy vs + TapSampling on the same evaluation chains."""
+
     models: str = "tabletop"  # a shipped set (tapjax.pretrained.SETS) or a folder: a train.all root or exports
-    from_scratch: bool = False  # train the tiny preset first (runs/tiny) and use those models
-    policy: str = "flow"  # "flow" or "token"
-    chains: int = 32
+    from_scratch: bool = False  # train the tiny preset first (runs/tiny, `python -m train.all tiny`) and use it
+    policy: Literal["flow", "token"] = "flow"  # the base policy
+    labels: Literal["demo", "sim"] = "demo"  # the verifier: demonstration labels (the paper's) or simulated ones
+    chains: int = 32  # five-task evaluation chains per arm
     batch: int | None = None  # environments per compiled rollout call (None: all chains in one batch)
-    instructions: str = "eval"  # "eval": held-out paraphrases; "train": the seen ones
-    protocol: str = "hi3"
-    num_policy: int = 4  # N
-    num_samples: int = 20  # M
-    threshold: float | None = None  # None: the tuned threshold recorded with the models, else 0.08
-    sign: float = 1.0  # score sign: -1 with --threshold 1e9 picks the lowest-scored candidate (a control arm)
-    out: pathlib.Path = pathlib.Path("runs/demo")
-    video: bool = True
-    seed: int = 0
+    instructions: Literal["eval", "train"] = "eval"  # "eval": held-out paraphrases; "train": the seen ones
+    protocol: Literal["hi3", "chunk"] = "hi3"  # the execution protocol (hi3: the authors')
+    num_policy: int = 4  # N: policy draws per decision
+    num_samples: int = 20  # M: Action-VAE posterior samples per decision
+    rule: Literal["threshold", "greedy", "mean"] = "threshold"  # TapSampling's selection rule (greedy: the top-scored)
+    threshold: float | None = None  # None: the threshold tuned for this policy and verifier (the model card's), else 0.08
+    sign: float = 1.0  # score sign: -1 with --rule greedy executes the lowest-scored candidate (a control arm)
+    out: pathlib.Path = pathlib.Path("runs/demo")  # demo.{md,json,png}, demo.gif
+    video: bool = True  # render one chain as a GIF (needs an offscreen OpenGL)
+    seed: int = 0  # the decision keys' seed
     scratch_root: pathlib.Path = pathlib.Path("runs/tiny")  # --from-scratch trains here
     scratch_episodes_per_task: int | None = None  # --from-scratch: demonstrations per task (tiny preset's when None)
     max_steps: int | None = None  # control steps per subtask (None: the suite's)
 
 
 def _load(cfg: DemoConfig) -> tuple[pretrained.Pretrained, float]:
-    from eval import experiments as X
-
-    if cfg.from_scratch:
-        from train import all as train_all
-
+    source = cfg.models
+    if cfg.from_scratch:  # the trainers' own CLI (eval does not import train)
         other = "policy-token" if cfg.policy == "flow" else "policy-flow"  # trains only what the job runs
-        train_all.run(train_all.AllConfig(preset="tiny", root=cfg.scratch_root, closed_loop=False, overwrite=True,
-                                          episodes_per_task=cfg.scratch_episodes_per_task, skip=(other,)))
-        models = X.load_models(cfg.scratch_root, (cfg.policy,), envs.make("tabletop"))
-    elif cfg.models in pretrained.SETS:
-        models = pretrained.load(cfg.models)
-    else:
-        models = X.load_models(pathlib.Path(cfg.models), (cfg.policy,), envs.make("tabletop"))
+        cmd = [sys.executable, "-m", "train.all", "tiny", "--root", str(cfg.scratch_root), "--closed-loop", "False",
+               "--overwrite", "--skip", other]
+        if cfg.scratch_episodes_per_task is not None:
+            cmd += ["--episodes-per-task", str(cfg.scratch_episodes_per_task)]
+        subprocess.run(cmd, check=True)
+        source = str(cfg.scratch_root)
+    models = pretrained.load_models(source, (cfg.policy,), envs.make("tabletop"))
+    models.with_verifier(cfg.labels)  # a missing verifier is named before anything runs
     thr = cfg.threshold
     if thr is None:
-        thr = models.meta.get("verifier", {}).get("extra", {}).get("tuned_threshold", {}).get(cfg.policy, 0.08)
+        stage = pretrained.VERIFIER_STAGES[cfg.labels]
+        thr = models.meta.get(stage, {}).get("extra", {}).get("tuned_threshold", {}).get(cfg.policy, 0.08)
     return models, float(thr)
+
+
+def shipped_table(models: pretrained.Pretrained) -> str:
+    """The closed-loop section of the set's model card (what 1000 chains measured), or ''."""
+    card = models.cards.get("verifier", "")
+    if "## Closed loop" not in card:
+        return ""
+    body = card.split("## Closed loop", 1)[1].split("\n## ", 1)[0].strip()
+    return body if "|" in body else ""
 
 
 def run(cfg: DemoConfig) -> dict:
     t_start = time.perf_counter()
     if cfg.policy not in ("flow", "token"):
         raise ValueError(f"policy: expected 'flow' or 'token', got {cfg.policy!r}")
+    if cfg.rule not in ("threshold", "greedy", "mean"):
+        raise ValueError(f"rule: expected 'threshold', 'greedy' or 'mean', got {cfg.rule!r}")
     if cfg.chains < 1:
         raise ValueError(f"chains: expected >= 1, got {cfg.chains}")
     if cfg.sign not in (1.0, -1.0):
@@ -98,12 +112,13 @@ def run(cfg: DemoConfig) -> dict:
           f"physics {env.physics}; N = {cfg.num_policy}, M = {cfg.num_samples}, threshold {thr}, sign {cfg.sign:+g}, "
           f"batch {batch}", flush=True)
     # The TapSampling arm first: its GIF then renders in a subprocess while the base arm runs.
-    sampler = SamplerConfig(num_policy=cfg.num_policy, num_samples=cfg.num_samples, gripper_dims=(-1,))
-    dec = R.tap_decider(sampler, pol.config, record_candidates=cfg.video)
+    sampler = SamplerConfig(num_policy=cfg.num_policy, num_samples=cfg.num_samples, rule=cfg.rule, gripper_dims=(-1,))
+    dec = R.tap_decider(sampler, pol.config, record_candidates=True)  # every decision's scores: the plot, the GIF
     bar = lambda arm: tqdm(total=cfg.chains, desc=arm, unit="chain", disable=batch >= cfg.chains)  # noqa: E731
     t0 = time.perf_counter()
     with bar("tapsampling") as b:  # a tick per batch when the chains run in several
-        tap = R.run_batched(R.make_rollout(env, dec, dataclasses.replace(rc, trace=cfg.video)), (pol, models.tap),
+        tap = R.run_batched(R.make_rollout(env, dec, dataclasses.replace(rc, trace=cfg.video)),
+                            (pol, models.with_verifier(cfg.labels)),
                             idx, seeds, R.knobs_for(cfg.chains, thr, sampler.num_candidates, sign=cfg.sign), batch,
                             reset_ids=idx, progress=b.update)
     t_tap = time.perf_counter() - t0
@@ -118,8 +133,13 @@ def run(cfg: DemoConfig) -> dict:
             render.proc.kill()
         raise
     t_base = time.perf_counter() - t0
+    live = np.asarray(tap.aux["live"])
+    scores, kept = np.asarray(tap.aux["scores"]), np.asarray(tap.aux["kept"])
     result = {"policy": cfg.policy, "chains": cfg.chains, "instructions": cfg.instructions, "protocol": cfg.protocol,
+              "verifier": cfg.labels, "rule": cfg.rule,
               "threshold": thr, "sign": cfg.sign, "num_policy": cfg.num_policy, "num_samples": cfg.num_samples,
+              "scores": {"kept": scores[live][kept[live] & (scores[live] > -1e8)].tolist()[:20000],
+                         "dropped": scores[live][~kept[live] & (scores[live] > -1e8)].tolist()[:20000]},
               "physics": env.physics,
               "base": stats.chain_stats(base.completed), "tapsampling": stats.chain_stats(tap.completed),
               "gain": stats.paired_gain(base.completed, tap.completed), "wall_s": {"base": t_base, "tapsampling": t_tap},
@@ -128,6 +148,10 @@ def run(cfg: DemoConfig) -> dict:
     cfg.out.mkdir(parents=True, exist_ok=True)
     md = markdown(result)
     print(md, flush=True)
+    reference = shipped_table(models) if not cfg.from_scratch else ""
+    if reference:
+        print(f"For comparison, what the model card records for {'these' if cfg.models in pretrained.SETS else 'the shipped'} "
+              f"models (1000 chains per arm):\n\n{reference}\n", flush=True)
     files.write_text(cfg.out / "demo.md", md)
     plot(result, cfg.out / "demo.png")
     if render is not None:
@@ -150,8 +174,11 @@ def markdown(r: dict) -> str:
                                          f"{r['threshold']}{sign})", t)):
         lines.append(f"| {name} | {a['avg_len']:.2f} {ci(a['avg_len_ci'])} | "
                      + " | ".join(f"{100 * x:.0f}%" for x in a["success_at"]) + " |")
+    half = (g["gain_ci"][1] - g["gain_ci"][0]) / 2
     lines += ["", f"Gain (paired: same chains, same reset keys): {g['gain']:+.2f} avg len, 95% CI {ci(g['gain_ci'])}; "
-                  f"{100 * g['improved']:.0f}% of chains longer, {100 * g['worsened']:.0f}% shorter."]
+                  f"{100 * g['improved']:.0f}% of chains longer, {100 * g['worsened']:.0f}% shorter.", "",
+              f"With {r['chains']} chains the paired interval is about +-{half:.2f} wide: a gain of +0.2 to +0.3 (what "
+              f"1000 chains resolve) cannot show here; `--chains` sets more (a GPU runs 1000 in minutes)."]
     return "\n".join(lines) + "\n"
 
 
@@ -161,7 +188,7 @@ def plot(r: dict, path: pathlib.Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.4))
     names = ["base", "+ TapSampling"]
     arms = [r["base"], r["tapsampling"]]
     axes[0].bar(names, [a["avg_len"] for a in arms],
@@ -172,6 +199,19 @@ def plot(r: dict, path: pathlib.Path) -> None:
         axes[1].plot(range(1, 6), [100 * x for x in a["success_at"]], marker="o", label=name)
     axes[1].set(xlabel="subtask", ylabel="chains completing it (%)", title="Success by subtask", xticks=range(1, 6))
     axes[1].legend()
+    sc = r.get("scores", {})
+    if sc.get("kept") or sc.get("dropped"):  # what the verifier does: every candidate's score, kept or dropped
+        allv = np.concatenate([np.asarray(sc.get(k, []), float) for k in ("kept", "dropped")])
+        bins = np.linspace(np.quantile(allv, 0.005), np.quantile(allv, 0.995), 40)
+        for k, color in (("kept", "#3b6fb6"), ("dropped", "#d9822b")):
+            if sc.get(k):
+                axes[2].hist(np.clip(sc[k], bins[0], bins[-1]), bins=bins, alpha=0.7, color=color, label=k)
+        axes[2].axvline(r["threshold"], color="k", lw=1, ls="--")
+        axes[2].set(xlabel=f"predicted progress ({r.get('verifier', 'demo')} verifier)", ylabel="candidates",
+                    title="Every candidate's score")
+        axes[2].legend(fontsize=8)
+    else:
+        axes[2].axis("off")
     fig.tight_layout()
     with files.replacing(path) as tmp:
         fig.savefig(tmp, dpi=110)

@@ -56,7 +56,12 @@ class PolicyServerError(RuntimeError):
 class OpenPIClient:
     """A client of an openpi-protocol policy server: websocket, msgpack + NumPy (`tapjax.wire`);
     the first frame from the server is its metadata; each request is an observation dict and the
-    reply a dict with "actions" (H, A), or a string with the server's error."""
+    reply a dict with "actions" (H, A), or a string with the server's error.
+
+    It is for drawing TapSampling's N policy chunks from a policy served by openpi (`sample`).
+    `tapjax.serve` speaks the same protocol, so `infer` works against it too, but its reply is
+    TapSampling's: "action" (the selected chunk), "scores", "kept", "valid", "batch" (the size of
+    the batch it was served in) and "server_ms"."""
 
     def __init__(self, host: str = "localhost", port: int = 8000, open_timeout: float = 10.0):
         import contextlib
@@ -76,8 +81,16 @@ class OpenPIClient:
         return wire.unpackb(reply)
 
     def sample(self, obs: dict, n: int, key=None) -> np.ndarray:
-        """(n, H, A): n requests (the server samples its own noise; `key` is unused)."""
-        return np.stack([np.asarray(self.infer(obs)["actions"], np.float32) for _ in range(n)])
+        """(n, H, A): n requests to a policy server (it samples its own noise; `key` is unused)."""
+        out = []
+        for _ in range(n):
+            reply = self.infer(obs)
+            if "actions" not in reply:
+                raise PolicyServerError(f"the server's reply has no 'actions' (keys {sorted(reply)}): sample() draws "
+                                        "chunks from an openpi policy server; a tapjax.serve reply holds the selected "
+                                        "chunk under 'action' (use infer())")
+            out.append(np.asarray(reply["actions"], np.float32))
+        return np.stack(out)
 
     def close(self) -> None:
         self._stack.close()
