@@ -1,7 +1,7 @@
 """Latency and throughput: sampling, shared vs per-candidate scoring, sample_and_select, rollouts.
 
     python -m eval.bench                                   # this machine (preset tiny: small sizes)
-    python -m eval.bench --preset default --models runs/default --out results   # the committed GPU numbers
+    python -m eval.bench default --models runs/default --out results   # the committed GPU numbers
 
 Method: every function is jitted and compiled outside the timed region, `block_until_ready`, two
 warm-up calls, then the median (min / max) of `repeats` calls (`tapjax.timing.time_fn`). Models
@@ -15,6 +15,7 @@ import dataclasses
 import json
 import pathlib
 import time
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -33,21 +34,24 @@ ROBOMONKEY7B = QwenBackboneConfig(vocab_size=32_000, width=4096, mlp_dim=11_008,
                                   num_layers=32)  # LLaVA-7B-shaped (Llama-2-7B dims), run once per candidate
 
 
+SECTION_NAMES = ("sampling", "token_cache", "verification", "sample_and_select", "batch", "rollout")
+
+
 @dataclasses.dataclass(frozen=True)
 class BenchConfig:
-    preset: str = "tiny"  # a name of configs.NAMES: "tiny" (minutes on 2 CPU cores) or "default" (a GPU)
+    preset: tyro.conf.Positional[Literal["tiny", "default"]] = "tiny"  # "tiny" (minutes on 2 CPU cores) or "default" (a GPU)
     models: pathlib.Path | None = None  # trained models for the rollout part (a train.all root or an export)
-    out: pathlib.Path = pathlib.Path("results")
+    out: pathlib.Path = pathlib.Path("results")  # output folder of <name>.json, <name>.md and <name>.png
     name: str = "bench"  # output file stem
-    only: tuple[str, ...] = ()  # sections: sampling, token_cache, verification, sample_and_select, batch, rollout
-    repeats: int = 10
+    only: tuple[Literal[SECTION_NAMES], ...] = ()  # sections to run (default: all)
+    repeats: int = 10  # timed calls per measurement after 2 warm-ups (the median is reported)
     dtype: str | None = None  # backbone compute dtype (default: bfloat16 on GPU, float32 on CPU)
     verify_k: tuple[int, ...] | None = None  # override the preset's candidate counts (verification)
     rm_k: tuple[int, ...] | None = None  # ... and the RoboMonkey-shaped verifier's (() skips it)
     render: pathlib.Path | None = None  # only re-write the markdown and plot of an existing bench JSON
 
 
-SECTIONS = ("sampling", "token_cache", "verification", "sample_and_select", "batch", "rollout")
+SECTIONS = SECTION_NAMES
 
 
 def _env_inputs(b: int, config):

@@ -31,13 +31,13 @@ from tapjax.envs.tabletop import expert_rollout
 
 @dataclasses.dataclass(frozen=True)
 class SpeedConfig:
-    batches: tuple[int, ...] = (1, 64, 1024, 4096, 16384)
-    episodes_per_task: int = 48
-    chains: int = 1000
-    joint_episodes_per_task: int = 16
-    repeats: int = 5
+    batches: tuple[int, ...] = (1, 64, 1024, 4096, 16384)  # batch sizes (environments) to time
+    episodes_per_task: int = 48  # expert episodes per task for its success rate (0: skip)
+    chains: int = 1000  # five-task evaluation chains run by the expert (0: skip)
+    joint_episodes_per_task: int = 16  # expert episodes per task in the 8-D joint-target action mode (0: skip)
+    repeats: int = 5  # timed calls per batch size after 2 warm-ups (the median is reported)
     physics: str = "auto"  # "mjx", "mujoco", "warp" or "auto" (tapjax.envs.physics)
-    out: pathlib.Path = pathlib.Path("results/env_speed")
+    out: pathlib.Path = pathlib.Path("results/env_speed")  # output stem: writes <out>.json and <out>.md
 
 
 def _median_time(fn, arg, repeats):

@@ -36,17 +36,17 @@ PROTOCOLS = (("hi3", 5), ("chunk", 10), ("chunk", 5), ("chunk", 2))
 
 @dataclasses.dataclass(frozen=True)
 class OpenLoopConfig:
-    out: pathlib.Path = pathlib.Path("results/open_loop")
+    out: pathlib.Path = pathlib.Path("results/open_loop")  # output stem: writes <out>.json and <out>.md
     models: pathlib.Path | None = pathlib.Path("tapjax/assets/pretrained/tabletop")  # None: skip measurement 3
-    policy: str = "flow"
+    policy: str = "flow"  # which policy of --models measurement 3 runs (flow or token)
     episodes_per_task: int = 4  # measurements 2 and 3
     label_episodes_per_task: int = 2  # measurement 1
-    label_steps: int = 200
-    dart: float = 0.5
-    dart_on: int = 5
-    dart_off: int = 20
-    horizon: int = 10
-    seed: int = 0
+    label_steps: int = 200  # control steps of each DART rollout (measurement 1)
+    dart: float = 0.5  # DART noise scale: U(0, dart) per episode (measurement 1)
+    dart_on: int = 5  # noisy steps per burst (measurement 1; noise on every step is measured too)
+    dart_off: int = 20  # clean steps between bursts (measurement 1)
+    horizon: int = 10  # chunk length H in actions of the labels and plans (measurements 1 and 2)
+    seed: int = 0  # base PRNG seed of every measurement
 
 
 def _plan(env, step, s, horizon: int):

@@ -222,13 +222,16 @@ def plot(name: str, r: dict, path: pathlib.Path) -> None:
         arms = list(next(iter(r["rows"].values()))["arms"])
         x = np.arange(len(keys))
         w = 0.85 / len(arms)
+        colors = plt.get_cmap("tab20").colors
         for j, arm in enumerate(arms):
             cells = [r["rows"][k]["arms"][arm] for k in keys]
             v = [a["avg_len"] for a in cells]
             err = [[a["avg_len"] - a["avg_len_ci"][0] for a in cells], [a["avg_len_ci"][1] - a["avg_len"] for a in cells]]
-            ax.bar(x + (j - (len(arms) - 1) / 2) * w, v, w, yerr=err, capsize=1.5, label=arm.replace("_", " "))
+            ax.bar(x + (j - (len(arms) - 1) / 2) * w, v, w, yerr=err, capsize=1.5, label=arm.replace("_", " "),
+                   color=colors[(2 * j) % 20 if j < 10 else (2 * j + 1) % 20])
         ax.set_xticks(x, [k.replace("/", " ") for k in keys], fontsize=7)
         ax.set(ylabel="average length (of 5)", title="What each part adds (95% CIs)")
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     elif name == "single_task":
         keys = list(r["rows"])
         x = np.arange(len(keys))
@@ -290,7 +293,7 @@ def plot(name: str, r: dict, path: pathlib.Path) -> None:
     elif name == "soak":
         ax.plot([b["bytes_in_use"] / 2**20 for b in r["batches"]], marker="o")
         ax.set(xlabel="batch", ylabel="device MiB in use", title="Soak")
-    if ax.get_legend_handles_labels()[0]:
+    if ax.get_legend_handles_labels()[0] and ax.get_legend() is None:
         ax.legend(fontsize=7)
     fig.tight_layout()
     with files.replacing(path) as tmp:
@@ -323,6 +326,7 @@ ORDER = ("main_table", "single_task", "sampling_ablation", "mmd", "ood_verificat
 
 @dataclasses.dataclass(frozen=True)
 class ReportConfig:
+    # folder of the experiments' JSON (python -m eval.experiments --out)
     results: pathlib.Path = pathlib.Path("results")
     out: pathlib.Path | None = None  # default <results>/REPORT.md
     command: str = ""  # the command that produced the JSON (written into the report)

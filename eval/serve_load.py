@@ -38,13 +38,14 @@ from tapjax import cli, files, wire
 @dataclasses.dataclass(frozen=True)
 class LoadConfig:
     models: str | None = "tabletop"  # a shipped set; or give --vae and --verifier (and --models None)
-    vae: pathlib.Path | None = None
-    verifier: pathlib.Path | None = None
-    clients: tuple[int, ...] = (1, 4, 16)
+    vae: pathlib.Path | None = None  # with --models None: the Action-VAE (checkpoint folder or .npz)
+    verifier: pathlib.Path | None = None  # with --models None: the verifier (checkpoint folder or .npz)
+    clients: tuple[int, ...] = (1, 4, 16)  # concurrent client counts run against the batched server
     requests: int = 500  # per client
     batch_window_ms: float = 1.0  # the batched mode's window (the unbatched mode uses 0)
     unbatched_clients: tuple[int, ...] = (16,)  # client counts also run against the unbatched server
-    instruction: str = "open the drawer"
+    instruction: str = "open the drawer"  # the instruction string of every request
+    # the markdown report (its .json and the server logs beside it)
     out: pathlib.Path = pathlib.Path("results/serve_load.md")
     startup_s: float = 600.0  # the server compiles every batch size before it listens
 

@@ -133,3 +133,15 @@ def check_memory(what: str, nbytes: float, sizes: str) -> None:
     if limit is not None and nbytes > limit:
         raise ValueError(f"{what}: {sizes} needs about {nbytes / 2**30:.1f} GiB, more than the device's "
                          f"{limit / 2**30:.1f} GiB; use smaller counts or split the work")
+
+
+def is_out_of_memory(e: BaseException) -> bool:
+    """An XLA allocation failure (the runtime's RESOURCE_EXHAUSTED / "Out of memory")."""
+    text = str(e)
+    return "RESOURCE_EXHAUSTED" in text or "Out of memory" in text or "out of memory" in text
+
+
+def out_of_memory(what: str, sizes: str, e: BaseException) -> MemoryError:
+    """The error to raise (from e) when XLA ran out of memory: it names the sizes that asked for it."""
+    return MemoryError(f"{what}: out of device memory with {sizes}; use smaller counts or split the work "
+                       f"(XLA: {str(e).splitlines()[0][:200]})")

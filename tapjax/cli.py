@@ -4,9 +4,9 @@
         cli.main(run, ExperimentConfig)                      # tyro.cli(ExperimentConfig), then run(cfg)
         cli.main(train, lambda: tyro.extras.overridable_config_cli(presets))
 
-A ValueError or FileNotFoundError (the library's checks: a bad value, a missing file, a damaged
-checkpoint) ends the program with `<program>: error: <message>` and exit status 2 instead of a
-traceback; TAPJAX_TRACEBACK=1 shows the traceback too.
+A ValueError, FileNotFoundError or MemoryError (the library's checks: a bad value, a missing file,
+a damaged checkpoint, work too large for the device) ends the program with `<program>: error:
+<message>` and exit status 2 instead of a traceback; TAPJAX_TRACEBACK=1 shows the traceback too.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ def main(run: Callable[[Any], Any], config: Any) -> Any:
     try:
         cfg = tyro.cli(config) if isinstance(config, type) else config()
         return run(cfg)
-    except (ValueError, FileNotFoundError) as e:
+    except (ValueError, FileNotFoundError, MemoryError) as e:
         if os.environ.get("TAPJAX_TRACEBACK"):
             raise
         print(f"{prog}: error: {e}", file=sys.stderr)

@@ -265,14 +265,16 @@ class SamplerConfig:
 
     num_policy: int = 4  # N
     num_samples: int = 20  # M
+    # how the M extra candidates are drawn: posterior, gaussian or policy (or a tuple)
     strategy: Strategy | tuple[Strategy, ...] = "posterior"
-    threshold: float = 0.08
+    threshold: float = 0.08  # the "threshold" rule keeps candidates scoring above it (default of Knobs.threshold)
+    # how the action comes from the scored pool: threshold, greedy, softmax, mean (or a tuple)
     rule: Rule | tuple[Rule, ...] = "threshold"
     temperature: float = 0.05  # softmax rule only
-    scoring: Scoring = "shared"
-    gripper_dims: tuple[int, ...] = ()
+    scoring: Scoring = "shared"  # verifier scoring: "shared" backbone pass or "per_candidate" (same scores)
+    gripper_dims: tuple[int, ...] = ()  # action dims of a -1/+1 gripper (empty: none)
     sign_gripper: bool = True  # the selected chunk's gripper_dims set to their sign
-    gaussian_std_floor: float = 1e-3
+    gaussian_std_floor: float = 1e-3  # gaussian strategy: least std per entry of the fitted Gaussian
 
     @property
     def num_candidates(self) -> int:

@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from tapjax import policies
+from tapjax import _checks, policies
 from tapjax.config import SamplerConfig
 from tapjax.envs import chains, wrappers
 from tapjax.inference import Knobs, make_sample_and_select
@@ -452,7 +452,12 @@ def run_batched(run: Callable, params, task_arg: np.ndarray, seeds: np.ndarray, 
         sp = None if splits is None else jnp.asarray(np.asarray(splits)[idx], jnp.int32)
         st = None if stop_at is None else jnp.asarray(np.asarray(stop_at)[idx], jnp.int32)
         args = shard((keys, jnp.asarray(np.asarray(task_arg)[idx], jnp.int32), kn, sp, st), mesh)
-        final, rec = run(params, *args[:2], jax.random.fold_in(jax.random.key(int(seeds[i0])), i0), *args[2:])
+        try:
+            final, rec = run(params, *args[:2], jax.random.fold_in(jax.random.key(int(seeds[i0])), i0), *args[2:])
+        except Exception as e:  # name the batch that did not fit, not only XLA's byte count
+            if _checks.is_out_of_memory(e):
+                raise _checks.out_of_memory("rollout", f"a batch of {batch} environments (run_batched's batch)", e) from e
+            raise
         if last is not None:
             last.append(final)
         take = min(batch, n - i0)

@@ -56,10 +56,10 @@ HARD_LIMIT = 4  # frames over HARD_LIMIT x max_bytes are refused by the websocke
 class RequestKeys:
     """Where each field sits in a request (a client's own naming; "a/b": flat key, then nested)."""
 
-    obs: str = "obs"
-    chunks: str = "chunks"
-    instruction: str = "instruction"
-    embedding: str = "embedding"
+    obs: str = "obs"  # key of the observation, (O,) float
+    chunks: str = "chunks"  # key of the N policy chunks, (N, H, A) float
+    instruction: str = "instruction"  # key of the instruction text (embedded by the verifier's encoder)
+    embedding: str = "embedding"  # key of an instruction embedding, (E,) float, sent instead of the text
 
 
 def _lookup(req: dict, name: str):
@@ -325,15 +325,18 @@ def load(vae_dir, verifier_dir) -> TapModels:
 class ServeConfig:
     models: str | None = None  # a shipped set (tapjax.pretrained.SETS), instead of --vae / --verifier
     labels: str = "demo"  # with --models: the verifier of demonstration ("demo") or simulated ("sim") labels
+    # the Action-VAE: a checkpoint folder or an exported .npz (without --models)
     vae: pathlib.Path = pathlib.Path("runs/default/vae/checkpoints")
+    # the verifier: a checkpoint folder or an exported .npz (without --models)
     verifier: pathlib.Path = pathlib.Path("runs/default/verifier/checkpoints")
-    host: str = "0.0.0.0"
-    port: int = 8000
-    sampler: SamplerConfig = SamplerConfig(gripper_dims=(-1,))
-    keys: RequestKeys = RequestKeys()
-    batch_window_ms: float = 1.0
+    host: str = "0.0.0.0"  # address to listen on (0.0.0.0: every interface)
+    port: int = 8000  # TCP port of the websocket server
+    sampler: SamplerConfig = SamplerConfig(gripper_dims=(-1,))  # TapSampling's settings for every request
+    keys: RequestKeys = RequestKeys()  # where each field sits in a request (a client's own naming)
+    batch_window_ms: float = 1.0  # ms to wait for more requests to batch with the first (0: no batching)
+    # compiled batch sizes, increasing from 1; a batch is padded to the next
     batch_sizes: tuple[int, ...] = (1, 2, 4, 8, 16, 32)
-    max_bytes: int = MAX_BYTES
+    max_bytes: int = MAX_BYTES  # largest request frame answered, in bytes (over 4x: the connection is closed)
     # XLA devices on a CPU host (0: one per core). A batch is split over the devices; it changes
     # nothing on a GPU host, whose devices are its GPUs.
     cpu_devices: int = 0

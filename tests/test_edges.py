@@ -110,3 +110,16 @@ def test_work_too_large_for_the_device_is_refused_with_its_sizes(models, batch):
     cfg = tapjax.SamplerConfig(num_policy=4, num_samples=10**9)
     with pytest.raises(ValueError, match=r"sample_and_select: B = 3 environments x K = 1000000004 candidates"):
         inference.sample_and_select(models, obs, instr, jax.random.key(0), cfg, policy_chunks=chunks)
+
+
+def test_an_allocation_failure_is_named_with_its_sizes(models, batch, monkeypatch):
+    """Where no estimate foresaw it, XLA's out-of-memory error comes back naming the sizes."""
+    obs, instr, chunks = batch
+
+    def oom(*a, **k):
+        raise RuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 280000000000 bytes.")
+
+    monkeypatch.setattr(inference, "_jitted", oom)
+    with pytest.raises(MemoryError, match=r"sample_and_select: out of device memory with B = 3 environments x K = 10"):
+        inference.sample_and_select(models, obs, instr, jax.random.key(0), tapjax.SamplerConfig(num_samples=6),
+                                    policy_chunks=chunks)

@@ -41,6 +41,7 @@ class AllConfig:
     dart_off: int | None = None  # ... and clean steps between bursts (preset default when None)
     chains: int | None = None  # training chains whose subtasks are collected too (preset default when None)
     skip: tuple[str, ...] = ()  # stages to skip (e.g. collect, when the demos exist)
+    # also write the report here (.md, its .json beside it); None: only <root>/training.{md,json}
     report: pathlib.Path | None = None
     closed_loop: bool | None = None  # single-task + chain success of each policy after training (default: not on tiny)
     export: pathlib.Path | None = None  # also write inference-only models to <export>/<stage>.npz

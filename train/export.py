@@ -23,8 +23,8 @@ def name_of(src: pathlib.Path) -> str:
 
 @dataclasses.dataclass(frozen=True)
 class ExportConfig:
-    sources: tyro.conf.Positional[tuple[pathlib.Path, ...]]
-    out: pathlib.Path = pathlib.Path("runs/export")
+    sources: tyro.conf.Positional[tuple[pathlib.Path, ...]]  # checkpoint folders to export, each to <out>/<name>.npz
+    out: pathlib.Path = pathlib.Path("runs/export")  # folder of the exported .npz files
 
 
 def main(cfg: ExportConfig) -> list[pathlib.Path]:

@@ -36,8 +36,8 @@ class ShipConfig:
     training: pathlib.Path | None = None  # train.all's training.json
     results: pathlib.Path | None = None  # eval.experiments' output folder
     command: str = "bash scripts/gpu.sh"  # what trained the set
-    commit: str = "?"
-    device: str = "?"
+    commit: str = "?"  # the git commit that trained the set (for the card)
+    device: str = "?"  # the device that trained the set, e.g. "NVIDIA H200" (for the card)
     max_mb: float = 25.0  # refuse a set larger than this
     store: str = "float16"  # the weights' storage dtype (pretrained.STORE_DTYPES): half keeps the set small
     note: tuple[str, ...] = ()  # lines of provenance for the card (e.g. a model kept from an earlier run)
@@ -109,15 +109,16 @@ def card(cfg: ShipConfig, meta: dict[str, dict], sizes: dict[str, int]) -> str:
         lines += [f"Five-task chains ({r['chains']} chains, average length of 5, protocol `{r['protocol']}`, "
                   f"{r.get('device', '?')}; gains paired, 95% CI):", "",
                   "| policy | instructions | verifier | base | policy ensemble | + TapSampling (tuned thr) | gain vs base "
-                  "| gain vs policy ensemble |", "|---|---|---|---|---|---|---|---|"]
+                  "| gain vs policy ensemble | TapSampling on the N draws alone (M = 0) | its gain vs policy ensemble |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
+        ci = lambda g: f"{g['gain']:+.2f} [{g['gain_ci'][0]:+.2f}, {g['gain_ci'][1]:+.2f}]"  # noqa: E731
         for row in r["rows"].values():
             for v, thr in row["threshold_tuned"].items():
-                tap = f"tap_tuned[{v}]"
-                g, ge = row["gain_vs_base"][tap], row["gain_vs_policy_ensemble"][tap]
+                tap, m0 = f"tap_tuned[{v}]", f"tap_m0[{v}]"
                 lines.append(f"| {row['policy']} | {row['instructions']} | {v} | {row['arms']['base']['avg_len']:.2f} | "
                              f"{row['arms']['policy_ensemble']['avg_len']:.2f} | {row['arms'][tap]['avg_len']:.2f} "
-                             f"({thr}) | {g['gain']:+.2f} [{g['gain_ci'][0]:+.2f}, {g['gain_ci'][1]:+.2f}] | "
-                             f"{ge['gain']:+.2f} [{ge['gain_ci'][0]:+.2f}, {ge['gain_ci'][1]:+.2f}] |")
+                             f"({thr}) | {ci(row['gain_vs_base'][tap])} | {ci(row['gain_vs_policy_ensemble'][tap])} | "
+                             f"{row['arms'][m0]['avg_len']:.2f} | {ci(row['gain_vs_policy_ensemble'][m0])} |")
         lines.append("")
     if not res:
         lines += ["Not measured for this set (no --results given).", ""]

@@ -33,9 +33,9 @@ class KeyMap:
     sorted order), or of `states` when there is no obs group.
     """
 
-    action: str | None = None
-    state: str | None = None
-    obs_keys: tuple[str, ...] = ()
+    action: str | None = None  # the actions' LeRobot column, HDF5 dataset or CALVIN npz key (None: the usual one)
+    state: str | None = None  # LeRobot column of the state (None: observation.state, state or observation/state)
+    obs_keys: tuple[str, ...] = ()  # HDF5 obs keys concatenated into the state (empty: every low-dim one, sorted)
 
 
 def split_spec(spec: str | pathlib.Path) -> tuple[str, pathlib.Path]:

@@ -32,17 +32,17 @@ from tapjax.envs.tabletop import TabletopChain, TabletopConfig, check_dart_burst
 
 @dataclasses.dataclass(frozen=True)
 class CollectConfig:
-    out: pathlib.Path = pathlib.Path("runs/demos")
-    episodes_per_task: int = 8
+    out: pathlib.Path = pathlib.Path("runs/demos")  # the LeRobot v3.0 dataset folder to write
+    episodes_per_task: int = 8  # single-task episodes attempted per task (0: chains only)
     batch: int = 168  # environments per rollout call
-    seed: int = 0
-    expert_noise: float = 0.05
+    seed: int = 0  # PRNG seed of the scenes and of the expert's and DART noise
+    expert_noise: float = 0.05  # std of the Gaussian noise on the expert's motion commands (in the recorded action)
     dart: float = 0.0  # DART: executed motion = expert + correlated noise of scale U(0, dart) per episode
-    dart_rho: float = 0.9
+    dart_rho: float = 0.9  # DART noise's AR(1) correlation from step to step, in [0, 1)
     dart_on: int = 5  # the noise comes in bursts of this many steps (0: on every step) ... (see expert_rollout)
     dart_off: int = 20  # ... separated by this many clean steps; chunks spanning a burst are not policy targets
     max_steps: int = 240  # control steps per (sub)task
-    keep_failures: bool = False
+    keep_failures: bool = False  # also write failed episodes (their success flag recorded); default: successes only
     chains: int = 0  # five-task training chains whose subtasks are recorded too (0: single tasks only)
     min_steps: int = 16  # shorter episodes are dropped (a subtask that the previous one had all but done)
 

@@ -130,10 +130,10 @@ def annotated_frames(trace: dict, every: int = 2, camera: str = "front") -> list
 class RenderConfig:
     task: str = "open_drawer"  # a task name, or a chain index (digits) with --chain
     trace: pathlib.Path | None = None  # render a recorded rollout (eval.demo's trace) instead of the expert
-    chain: bool = False
-    out: pathlib.Path = pathlib.Path("runs/episode.gif")
-    seed: int = 0
-    camera: str = "front"
+    chain: bool = False  # render a five-task evaluation chain (--task its index) instead of one task
+    out: pathlib.Path = pathlib.Path("runs/episode.gif")  # the video: .gif, or .mp4 (needs imageio-ffmpeg)
+    seed: int = 0  # PRNG seed of the scene and the expert's noise
+    camera: str = "front"  # the scene's camera: "front" or "side"
 
 
 def main(cfg: RenderConfig) -> None:

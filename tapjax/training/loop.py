@@ -33,20 +33,20 @@ from tapjax.training.state import init_train_state, make_update
 
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:
-    steps: int = 20_000
-    batch_size: int = 64
-    lr: float = 1e-4
+    steps: int = 20_000  # optimizer steps in all (a multiple of steps_per_call)
+    batch_size: int = 64  # examples per step (split over the devices)
+    lr: float = 1e-4  # AdamW's peak learning rate (reached after the warm-up)
     schedule: Literal["linear", "cosine", "constant"] = "linear"  # decay to end_lr_fraction * lr
-    warmup_steps: int = 0
-    end_lr_fraction: float = 0.0
-    weight_decay: float = 0.01
-    grad_clip: float = 1.0
+    warmup_steps: int = 0  # steps of linear warm-up from 0 to lr (0: none)
+    end_lr_fraction: float = 0.0  # the final learning rate, as a fraction of lr
+    weight_decay: float = 0.01  # AdamW's decoupled weight decay
+    grad_clip: float = 1.0  # clip of the global gradient norm
     ema_decay: float | None = 0.999  # None: no EMA
     steps_per_call: int = 50  # update steps per jitted call (lax.scan)
-    eval_every: int = 1000
-    checkpoint_every: int = 2000
-    keep_checkpoints: int = 2
-    seed: int = 0
+    eval_every: int = 1000  # steps between held-out evaluations (a multiple of steps_per_call)
+    checkpoint_every: int = 2000  # steps between checkpoints (a multiple of steps_per_call)
+    keep_checkpoints: int = 2  # checkpoints kept on disk (the newest; older ones deleted)
+    seed: int = 0  # PRNG seed of the initial weights, the batches and the loss noise
 
     def __post_init__(self):
         n = "OptimConfig"

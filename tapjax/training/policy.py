@@ -33,20 +33,21 @@ from tapjax.training.loop import FitSpec, OptimConfig, fit
 class PolicyTrainConfig:
     data: str = "runs/demos"  # a dataset: "lerobot:PATH", "hdf5:PATH", "calvin:PATH" or a path
     keys: KeyMap = KeyMap()  # column / dataset names of actions and state, for datasets from elsewhere
-    out: pathlib.Path = pathlib.Path("runs/policy")
-    model: PolicyConfig = PolicyConfig()
+    out: pathlib.Path = pathlib.Path("runs/policy")  # run folder: checkpoints/, metrics.jsonl, loss.png, summary.json
+    model: PolicyConfig = PolicyConfig()  # the policy's architecture (its kind: flow or token)
+    # AdamW: steps, batch size, learning-rate schedule, EMA, eval and checkpoint intervals
     optim: OptimConfig = OptimConfig(steps=20_000, batch_size=256, lr=3e-4, schedule="cosine", warmup_steps=500,
                                      weight_decay=0.01, grad_clip=1.0, ema_decay=0.999)
     max_episodes_per_task: int | None = None  # fewer demonstrations: a weaker policy
-    normalize_obs: bool = True
-    val_fraction: float = 0.1
-    split_seed: int = 0
-    max_val_samples: int = 4096
-    eval_episodes_per_task: int = 0
-    eval_chains: int = 0
+    normalize_obs: bool = True  # normalise observations by the training episodes' mean / std
+    val_fraction: float = 0.1  # share of the episodes held out for validation (0: validate on train)
+    split_seed: int = 0  # seed of the train / validation split
+    max_val_samples: int = 4096  # at most this many validation chunks
+    eval_episodes_per_task: int = 0  # after training: closed-loop episodes per task (0: none)
+    eval_chains: int = 0  # after training: five-task evaluation chains (0: none)
     protocol: str = "hi3"  # closed-loop execution protocol (eval.rollout.PROTOCOLS)
     execute: int = 5  # "chunk" protocol: actions run per decision
-    resume: bool = False
+    resume: bool = False  # continue the run in `out` from its newest intact checkpoint
     overwrite: bool = False  # replace a run already in `out` (otherwise refused unless --resume)
     stop_at: int | None = None  # end early at this step (a checkpoint is written); --resume continues
 

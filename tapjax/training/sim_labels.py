@@ -50,7 +50,7 @@ FIELDS = ("obs", "instruction", "candidates", "labels", "t_rem", "t_after", "t_t
 class SimLabelConfig:
     models: str = "tabletop"  # a shipped set (tapjax.pretrained.SETS) or a folder: a train.all root or exports
     policy: str = "flow"  # the base policy whose states are visited and whose chunks are candidates
-    out: pathlib.Path = pathlib.Path("runs/sim_labels.npz")
+    out: pathlib.Path = pathlib.Path("runs/sim_labels.npz")  # the label file (.npz) to write
     task_states: int = 256  # states from single training tasks
     chain_states: int = 256  # states from training chains
     batch: int = 64  # states per generation call (x C candidate copies in the labelling batch); counts round up to it
@@ -60,7 +60,7 @@ class SimLabelConfig:
     max_visit_chain: int = 480  # chain states likewise (a chain's later subtasks start wherever it is)
     cap: int | None = None  # the expert's step budget of each measurement (None: the episode limit)
     max_steps: int | None = None  # control steps per (sub)task (None: the suite's); small for tests
-    seed: int = 0
+    seed: int = 0  # PRNG seed of the visited states (tasks, chains, scenes, stop steps) and the candidates
 
     def __post_init__(self):
         for f in ("task_states", "chain_states", "num_samples", "max_visit", "max_visit_chain"):

@@ -29,15 +29,16 @@ from tapjax.training.loop import FitSpec, OptimConfig, fit, uniform_batch
 class VAETrainConfig:
     data: str = "runs/demos"  # a dataset: "lerobot:PATH", "hdf5:PATH", "calvin:PATH" or a path
     keys: KeyMap = KeyMap()  # column / dataset names of actions and state, for datasets from elsewhere
-    out: pathlib.Path = pathlib.Path("runs/vae")
-    model: VAEConfig = VAEConfig()
+    out: pathlib.Path = pathlib.Path("runs/vae")  # run folder: checkpoints/, metrics.jsonl, loss.png, summary.json
+    model: VAEConfig = VAEConfig()  # the Action-VAE's architecture
+    # AdamW: steps, batch size, learning-rate schedule, EMA, eval and checkpoint intervals
     optim: OptimConfig = OptimConfig(steps=20_000, batch_size=64, lr=1e-4, schedule="linear", grad_clip=1.0,
                                      ema_decay=0.999)
-    val_fraction: float = 0.1
-    split_seed: int = 0
-    max_val_chunks: int = 4096
-    latent_sweep: tuple[int, ...] = ()
-    resume: bool = False
+    val_fraction: float = 0.1  # share of the episodes held out for validation (0: validate on train)
+    split_seed: int = 0  # seed of the train / validation split
+    max_val_chunks: int = 4096  # at most this many validation chunks
+    latent_sweep: tuple[int, ...] = ()  # latent sizes to train one VAE each, under <out>/latent_<D> (empty: `model`)
+    resume: bool = False  # continue the run in `out` from its newest intact checkpoint
     overwrite: bool = False  # replace a run already in `out` (otherwise refused unless --resume)
     stop_at: int | None = None  # end early at this step (a checkpoint is written); --resume continues
 

@@ -41,17 +41,18 @@ from tapjax.training.loop import FitSpec, OptimConfig, fit
 class VerifierTrainConfig:
     data: str = "runs/demos"  # a dataset: "lerobot:PATH", "hdf5:PATH", "calvin:PATH" or a path
     keys: KeyMap = KeyMap()  # column / dataset names of actions and state, for datasets from elsewhere
-    out: pathlib.Path = pathlib.Path("runs/verifier")
-    model: VerifierConfig = VerifierConfig()
+    out: pathlib.Path = pathlib.Path("runs/verifier")  # run folder: checkpoints/, metrics.jsonl, loss.png, summary.json
+    model: VerifierConfig = VerifierConfig()  # the verifier's architecture
+    # AdamW: steps, batch size (even: positive + negative pairs), schedule, eval and checkpoint intervals
     optim: OptimConfig = OptimConfig(steps=20_000, batch_size=256, lr=3e-4, schedule="cosine", warmup_steps=500,
                                      weight_decay=0.01, grad_clip=1.0, ema_decay=None)
-    k_range: tuple[int, int] = (3, 12)
-    action_type: str = "delta"
-    gripper_dims: tuple[int, ...] = (-1,)
-    normalize_obs: bool = True
-    val_fraction: float = 0.1
-    split_seed: int = 0
-    val_samples_per_episode: int = 8
+    k_range: tuple[int, int] = (3, 12)  # (k_min, k_max): demo pairs' chunk length k in steps, uniform in it
+    action_type: str = "delta"  # "delta" (reversal negates the motion dims) or "absolute" (only order flips)
+    gripper_dims: tuple[int, ...] = (-1,)  # action dims of the gripper: never negated, resampled by nearest step
+    normalize_obs: bool = True  # normalise observations by the training episodes' mean / std
+    val_fraction: float = 0.1  # share of the episodes held out for validation (0: validate on train)
+    split_seed: int = 0  # seed of the train / validation split
+    val_samples_per_episode: int = 8  # (positive, negative) pairs per validation episode
     labels: str = "demo"  # "demo": the paper's demonstration pairs; "sim": mixed with simulated progress labels
     sim_labels: str | None = None  # labels "sim": the label file (`python -m train.sim_labels`)
     sim_fraction: float = 0.5  # labels "sim": the share of every batch drawn from the label file
@@ -60,14 +61,14 @@ class VerifierTrainConfig:
     # paper's loss): softplus(-(score_i - score_j) / temperature) for every pair of one state whose
     # labels differ by more than the margin (i the better one).
     sim_rank_weight: float = 0.0
-    sim_rank_margin: float = 0.02
-    sim_rank_temperature: float = 0.02
+    sim_rank_margin: float = 0.02  # labels "sim": least label difference of a ranked pair
+    sim_rank_temperature: float = 0.02  # labels "sim": temperature of the ranking term (> 0)
     sim_val_fraction: float = 0.1  # labels "sim": held-out labelled states (seeded by split_seed)
     # Start from a trained verifier's weights and configuration (its input normalisation included):
     # a model file (.npz, `tapjax.pretrained`), a checkpoint folder, or a shipped set's name (its
     # demonstration verifier); None: a fresh initialisation of `model`.
     init_from: str | None = None
-    resume: bool = False
+    resume: bool = False  # continue the run in `out` from its newest intact checkpoint
     overwrite: bool = False  # replace a run already in `out` (otherwise refused unless --resume)
     stop_at: int | None = None  # end early at this step (a checkpoint is written); --resume continues
 

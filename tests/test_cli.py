@@ -1,0 +1,60 @@
+"""The command lines: every flag of every CLI has help text (tyro takes it from the field's comment)."""
+
+import dataclasses
+
+import tyro
+
+from eval.bench import BenchConfig
+from eval.demo import DemoConfig
+from eval.env_speed import SpeedConfig
+from eval.experiments import ExperimentConfig
+from eval.open_loop import OpenLoopConfig
+from eval.report import ReportConfig
+from eval.serve_load import LoadConfig
+from tapjax.config import SamplerConfig
+from tapjax.data.readers import KeyMap
+from tapjax.envs.demonstrations import CollectConfig
+from tapjax.envs.render import RenderConfig
+from tapjax.serve import RequestKeys, ServeConfig
+from tapjax.training.loop import OptimConfig
+from tapjax.training.policy import PolicyTrainConfig
+from tapjax.training.sim_labels import SimLabelConfig
+from tapjax.training.vae import VAETrainConfig
+from tapjax.training.verifier import VerifierTrainConfig
+from train.all import AllConfig
+from train.export import ExportConfig
+from train.ship import ShipConfig
+
+CONFIGS = [
+    AllConfig,
+    CollectConfig,
+    BenchConfig,
+    ServeConfig,
+    SimLabelConfig,
+    VerifierTrainConfig,
+    PolicyTrainConfig,
+    VAETrainConfig,
+    OptimConfig,
+    SpeedConfig,
+    LoadConfig,
+    OpenLoopConfig,
+    ReportConfig,
+    ExportConfig,
+    ShipConfig,
+    RenderConfig,
+    RequestKeys,
+    KeyMap,
+    SamplerConfig,
+    DemoConfig,
+    ExperimentConfig,
+]
+
+
+def test_every_cli_flag_has_help_text():
+    missing = [
+        f"{cls.__name__}.{field.name}"
+        for cls in CONFIGS
+        for field in dataclasses.fields(cls)
+        if not tyro._docstrings.get_field_docstring(cls, field.name, ())
+    ]
+    assert not missing, f"fields with no help text: {', '.join(missing)}"
