@@ -27,7 +27,6 @@ import time
 from typing import Any, Literal
 
 import numpy as np
-import tyro
 from tqdm import tqdm
 
 from eval import stats
@@ -111,6 +110,8 @@ def run(cfg: DemoConfig) -> dict:
     print(f"{cfg.chains} chains, policy {cfg.policy}, protocol {cfg.protocol}, {cfg.instructions} instructions, "
           f"physics {env.physics}; N = {cfg.num_policy}, M = {cfg.num_samples}, threshold {thr}, sign {cfg.sign:+g}, "
           f"batch {batch}", flush=True)
+    if R.default_loop() == "host":  # said once: the wait before the first progress is a compile
+        print("(on a CPU the first batch of each arm compiles its rollout first: about a minute)", flush=True)
     # The TapSampling arm first: its GIF then renders in a subprocess while the base arm runs.
     sampler = SamplerConfig(num_policy=cfg.num_policy, num_samples=cfg.num_samples, rule=cfg.rule, gripper_dims=(-1,))
     dec = R.tap_decider(sampler, pol.config, record_candidates=True)  # every decision's scores: the plot, the GIF

@@ -135,6 +135,6 @@ def main(cfg: SpeedConfig) -> dict:
 
 
 if __name__ == "__main__":
-    import tyro
+    from tapjax import cli
 
-    main(tyro.cli(SpeedConfig))
+    cli.main(main, SpeedConfig)

@@ -147,7 +147,7 @@ def policy_protocols(cfg: OpenLoopConfig) -> dict:
 def report(res: dict, cfg: OpenLoopConfig) -> str:
     lines = [f"# Open-loop chunk labels ({res['device']}, jax {res['jax']})", "",
              f"    {res['command']}", "",
-             f"## 1. DART chunk labels vs the expert's open-loop plan from the same state",
+             "## 1. DART chunk labels vs the expert's open-loop plan from the same state",
              f"Mean |label - plan| over the six motion dims (action units; 1 = 1 cm or 0.06 rad per step) per chunk "
              f"index, DART scale U(0, {cfg.dart}) per episode, {cfg.label_episodes_per_task} episodes per task, "
              f"first {cfg.label_steps} steps.", "",
@@ -187,6 +187,6 @@ def run(cfg: OpenLoopConfig) -> dict:
 
 
 if __name__ == "__main__":
-    import tyro
+    from tapjax import cli
 
-    run(tyro.cli(OpenLoopConfig))
+    cli.main(run, OpenLoopConfig)

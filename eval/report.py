@@ -13,7 +13,6 @@ import json
 import pathlib
 
 import numpy as np
-import tyro
 
 from tapjax import files
 
@@ -346,8 +345,14 @@ def gather(cfg: ReportConfig) -> str:
     return "\n".join(parts)
 
 
-if __name__ == "__main__":
-    c = tyro.cli(ReportConfig)
+def main(c: ReportConfig) -> str:
     text = gather(c)
     files.write_text(c.out or c.results / "REPORT.md", text)
     print(text)
+    return text
+
+
+if __name__ == "__main__":
+    from tapjax import cli
+
+    cli.main(main, ReportConfig)

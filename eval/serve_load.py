@@ -30,7 +30,6 @@ import threading
 import time
 
 import numpy as np
-import tyro
 
 from tapjax import cli, files, wire
 

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+import tyro
 
 from eval import demo, stats
 from tapjax import pretrained
@@ -61,7 +62,11 @@ def test_from_scratch_trains_the_tiny_preset_then_loads_what_it_trained(tmp_path
             pretrained.export(cfg.root / f"{name}.npz", m, meta(m))
         return {}
 
-    monkeypatch.setattr(train_all, "run", fake_train)
+    def fake_run(cmd, check):  # the demo runs train.all's own CLI (eval does not import train): parse it as it would
+        assert cmd[1:3] == ["-m", "train.all"] and check
+        fake_train(tyro.cli(train_all.AllConfig, args=cmd[3:]))
+
+    monkeypatch.setattr(demo.subprocess, "run", fake_run)
     cfg = demo.DemoConfig(from_scratch=True, scratch_root=tmp_path / "tiny", scratch_episodes_per_task=1)
     models, thr = demo._load(cfg)
     (c,) = calls

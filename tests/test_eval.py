@@ -3,14 +3,9 @@ random-weight models (well-formed output). The rollout itself is tested in test_
 
 import dataclasses
 import json
-import os
 import pathlib
-import subprocess
-import sys
-import textwrap
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

@@ -89,13 +89,15 @@ def tiny_set(tmp_path_factory):
 
 
 def test_a_label_file_from_the_policys_states_trains_the_verifier(tiny_set):
-    cfg = SL.SimLabelConfig(models=str(tiny_set), out=tiny_set / "labels.npz", task_states=2, chain_states=2,
-                            batch=2, num_samples=2, max_visit=6, max_visit_chain=12, max_steps=12, cap=240)
+    # Chain states only (one environment's compiles): a chain's later subtask starts where the last one
+    # ended, which is the harder case of the subtask's start state.
+    cfg = SL.SimLabelConfig(models=str(tiny_set), out=tiny_set / "labels.npz", task_states=0, chain_states=4,
+                            batch=4, num_samples=2, max_visit_chain=12, max_steps=12, cap=240)
     out = SL.generate(cfg)
     d = SL.load(cfg.out, obs_dim=63, action_dim=7, encoder="all-MiniLM-L6-v2")
     s, c = d["labels"].shape
     assert c == 4 + 2 + 1 and d["header"]["sources"] == ["policy"] * 4 + ["posterior"] * 2 + ["expert"]
-    assert s == out["header"]["states_kept"] and 1 <= s <= 4 and d["candidates"].shape == (s, c, 10, 7)
+    assert s == out["header"]["states_kept"] and 1 <= s <= 4 and d["from_chain"].all() and d["candidates"].shape == (s, c, 10, 7)
     # Each label is (T_rem(s) - T_rem(s')) / T with the step counts stored beside it.
     want = (d["t_rem"][:, None] - d["t_after"]) / np.maximum(d["t_task"], 1)[:, None]
     np.testing.assert_allclose(d["labels"], want, rtol=1e-5)

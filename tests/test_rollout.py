@@ -13,6 +13,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.sharding import NamedSharding, PartitionSpec
 import numpy as np
 import pytest
 
@@ -79,13 +80,15 @@ def test_the_host_loop_compiles_each_piece_once(short_env):
         return R._RESETS[env_key]._cache_size() if env_key in R._RESETS else 0, acts
 
     resets0, acts0 = sizes()
+    # jit caches are shared by every wrapper of one function with the same options: count what this adds.
+    places0 = jax.jit(R._place, out_shardings=NamedSharding(mesh, PartitionSpec()))._cache_size()
     for protocol, cycles in (("hi3", 1), ("hi3", 2), ("chunk", 2)):
         run = R.make_rollout(env, decide, R.RolloutConfig(protocol, execute=2, num_cycles=cycles, loop="host"))
         for seed in (1, 2):
             _, rec = run(None, keys, jnp.arange(b), jax.random.key(seed))
             assert np.asarray(rec.aux["u"]).shape[1] == b
     decision, place = R._DECIDES[(decide, mesh)]
-    assert decision._cache_size() == 1 and place._cache_size() == 2  # place: one per cycle length q (3, 1)
+    assert decision._cache_size() == 1 and place._cache_size() - places0 == 2  # place: one per cycle length q (3, 1)
     resets, acts = sizes()
     assert resets - resets0 <= 1 and len(acts) - len(acts0) <= 2
     assert all(n - acts0.get(k, 0) <= 1 for k, n in acts.items())

@@ -187,7 +187,6 @@ def test_the_server_stops_on_sigterm(tmp_path):
     import signal as sig
     import subprocess
     import sys
-    import time
 
     port = _free_port()
     root = __import__("pathlib").Path(__file__).resolve().parents[1]

@@ -19,6 +19,7 @@ import fcntl
 import json
 import pathlib
 import time
+from typing import Literal
 
 import jax
 import tyro
@@ -40,7 +41,7 @@ class AllConfig:
     dart_on: int | None = None  # DART bursts: noisy steps (0: every step) ... (preset default when None)
     dart_off: int | None = None  # ... and clean steps between bursts (preset default when None)
     chains: int | None = None  # training chains whose subtasks are collected too (preset default when None)
-    skip: tuple[str, ...] = ()  # stages to skip (e.g. collect, when the demos exist)
+    skip: tuple[Literal["collect", "policy-flow", "policy-token", "vae", "verifier"], ...] = ()  # stages to skip
     # also write the report here (.md, its .json beside it); None: only <root>/training.{md,json}
     report: pathlib.Path | None = None
     closed_loop: bool | None = None  # single-task + chain success of each policy after training (default: not on tiny)

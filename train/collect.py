@@ -9,7 +9,6 @@ span a burst are recorded as perturbed and skipped by the chunk trainers (`tapja
 The library side is `tapjax.envs.demonstrations` (`CollectConfig`, `collect`, `write`).
 """
 
-import tyro
 
 from tapjax import cli
 from tapjax.envs.demonstrations import CollectConfig, write

@@ -43,5 +43,7 @@ def main(cfg: ExportConfig) -> list[pathlib.Path]:
 
 
 if __name__ == "__main__":
-    for p in main(tyro.cli(ExportConfig)):
+    from tapjax import cli
+
+    for p in cli.main(main, ExportConfig):
         print(p)

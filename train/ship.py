@@ -71,7 +71,7 @@ def card(cfg: ShipConfig, meta: dict[str, dict], sizes: dict[str, int]) -> str:
              f"- Shipped by: `python -m train.ship {cfg.source}"
              + (f" --training {cfg.training}" if cfg.training else "") + (f" --results {cfg.results}" if cfg.results else "")
              + "`",
-             f"- Data: scripted-expert demonstrations of the 21-task MJX tabletop suite"
+             "- Data: scripted-expert demonstrations of the 21-task MJX tabletop suite"
              + (f", {col['episodes']} episodes ({col.get('episodes_per_task')} single-task episodes per task"
                 + (f" + the subtasks of {col['chains']} training chains" if col.get("chains") else "")
                 + f"), DART noise {col.get('dart')}"

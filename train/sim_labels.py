@@ -8,12 +8,11 @@ States come from the base policy's closed-loop rollouts on training tasks and tr
 is `tapjax.envs.progress_labels`. The file feeds `python -m train.verifier <preset> --labels sim`.
 """
 
-import tyro
-
+from tapjax import cli
 from tapjax.training.sim_labels import SimLabelConfig, generate
 
 if __name__ == "__main__":
-    out = generate(tyro.cli(SimLabelConfig))
+    out = cli.main(generate, SimLabelConfig)
     h = out["header"]
     lab = out["labels"]
     print(f"{h['states_kept']} of {h['states_visited']} states kept, {lab.shape[1]} candidates each "

@@ -176,6 +176,6 @@ def main(cfg: RenderConfig) -> None:
 
 
 if __name__ == "__main__":
-    import tyro
+    from tapjax import cli
 
-    main(tyro.cli(RenderConfig))
+    cli.main(main, RenderConfig)
