@@ -99,3 +99,34 @@ def write_text(path: str | os.PathLike, text: str) -> pathlib.Path:
     with replacing(path) as tmp:
         tmp.write_text(text)
     return path
+
+
+def write_npz(path: str | os.PathLike, header: dict, arrays: dict) -> pathlib.Path:
+    """Arrays and a JSON header in one .npz (the header under "__header__"), replaced whole."""
+    import json
+
+    import numpy as np
+
+    path = pathlib.Path(path)
+    with replacing(path) as tmp:
+        np.savez(tmp, __header__=np.frombuffer(json.dumps(header).encode(), np.uint8), **arrays)
+    return path
+
+
+def read_npz(path: str | os.PathLike, what: str, missing_hint: str = "") -> tuple[dict, dict]:
+    """(header, arrays) of a `write_npz` file; a missing or damaged file (a truncated zip, a missing
+    member, bad JSON) is a FileNotFoundError / ValueError that names the path and `what` it is."""
+    import json
+
+    import numpy as np
+
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such {what}{missing_hint}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            header = json.loads(bytes(z["__header__"]).decode())
+            arrays = {k: z[k] for k in z.files if k != "__header__"}
+    except Exception as e:
+        raise ValueError(f"{path}: not a readable {what} ({type(e).__name__}: {e})") from e
+    return header, arrays

@@ -85,10 +85,7 @@ def export(path: str | os.PathLike, model: Model, meta: dict, dtype: str = "floa
             raise ValueError(f"export: {big[0]} holds values beyond float16's range; export it as float32")
         flat = {k: v.astype(np.float16) if np.issubdtype(v.dtype, np.floating) else v for k, v in flat.items()}
     header = {"config": checkpoint.config_to_dict(model.config), "meta": checkpoint.jsonable(meta), "stored": dtype}
-    with files.replacing(path) as tmp:
-        np.savez(tmp, __header__=np.frombuffer(json.dumps(header).encode(), np.uint8),
-                 **{f"params{_SEP}{k}": v for k, v in flat.items()})
-    return path
+    return files.write_npz(path, header, {f"params{_SEP}{k}": v for k, v in flat.items()})
 
 
 def load_file(path: str | os.PathLike) -> tuple[Model, dict]:
@@ -96,14 +93,8 @@ def load_file(path: str | os.PathLike) -> tuple[Model, dict]:
     from tapjax import policies, vae, verifier
 
     path = pathlib.Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such model file")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            header = json.loads(bytes(z["__header__"]).decode())
-            flat = {k[len("params" + _SEP):]: z[k] for k in z.files if k.startswith("params" + _SEP)}
-    except Exception as e:  # zipfile.BadZipFile, a truncated member, bad JSON: the file is damaged
-        raise ValueError(f"{path}: not a readable tapjax model file ({type(e).__name__}: {e})") from e
+    header, arrays = files.read_npz(path, "tapjax model file")
+    flat = {k[len("params" + _SEP):]: v for k, v in arrays.items() if k.startswith("params" + _SEP)}
     cfg = checkpoint.config_from_dict(header["config"])
     init, check = {config_lib.VAEConfig: (vae.init_model, vae.check),
                    config_lib.VerifierConfig: (verifier.init_model, verifier.check),

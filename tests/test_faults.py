@@ -243,7 +243,7 @@ def test_pretrained_files_refuse_damage(tmp_path):
     f.write_bytes(f.read_bytes()[:100])
     with pytest.raises(ValueError, match="vae.npz: not a readable tapjax model file"):
         pretrained.load_file(f)
-    with pytest.raises(FileNotFoundError, match="no such model file"):
+    with pytest.raises(FileNotFoundError, match="no such tapjax model file"):
         pretrained.load_file(tmp_path / "none.npz")
     with warnings.catch_warnings():
         warnings.simplefilter("error")

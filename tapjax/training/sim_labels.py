@@ -165,23 +165,17 @@ def save(path, data: dict, header: dict) -> pathlib.Path:
     if missing:
         raise ValueError(f"sim labels: missing field(s) {missing}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    with files.replacing(path) as tmp:
-        np.savez(tmp, __header__=np.frombuffer(json.dumps(header).encode(), np.uint8), **data)
-    return path
+    return files.write_npz(path, header, {f: data[f] for f in FIELDS})
 
 
 def load(path, obs_dim: int | None = None, action_dim: int | None = None, encoder: str | None = None) -> dict:
     """A label file's arrays and "header", checked (and, where given, against the data the verifier
     trains on: the observation and action sizes and the instruction encoder). Clear errors name the file."""
     path = pathlib.Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such sim-label file; make one with `python -m train.sim_labels --out {path}`")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            header = json.loads(bytes(z["__header__"]).decode())
-            data = {f: z[f] for f in FIELDS}
-    except Exception as e:  # a truncated zip, a missing member, bad JSON
-        raise ValueError(f"{path}: not a readable sim-label file ({type(e).__name__}: {e})") from e
+    header, data = files.read_npz(path, "sim-label file", f"; make one with `python -m train.sim_labels --out {path}`")
+    missing = [f for f in FIELDS if f not in data]
+    if missing:
+        raise ValueError(f"{path}: not a readable sim-label file (no {missing})")
     s, c = data["labels"].shape if data["labels"].ndim == 2 else (None, None)
     if s is None or data["candidates"].shape[:2] != (s, c) or data["obs"].shape[0] != s:
         raise ValueError(f"{path}: inconsistent shapes: obs {data['obs'].shape}, candidates "
