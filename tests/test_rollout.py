@@ -79,19 +79,30 @@ def test_the_host_loop_compiles_each_piece_once(short_env):
         acts = {k: f._cache_size() for k, f in R._ACTS.items() if k[:3] == env_key}
         return R._RESETS[env_key]._cache_size() if env_key in R._RESETS else 0, acts
 
+    def everything():
+        for protocol, cycles in (("hi3", 1), ("hi3", 2), ("chunk", 2)):
+            run = R.make_rollout(env, decide, R.RolloutConfig(protocol, execute=2, num_cycles=cycles, loop="host"))
+            for seed in (1, 2):
+                _, rec = run(None, keys, jnp.arange(b), jax.random.key(seed))
+                assert np.asarray(rec.aux["u"]).shape[1] == b
+
+    # jit caches are shared by every wrapper of one function with the same options, and other tests
+    # in this process may have compiled some of these pieces already: count what each pass adds.
+    place = jax.jit(R._place, out_shardings=NamedSharding(mesh, PartitionSpec()))
     resets0, acts0 = sizes()
-    # jit caches are shared by every wrapper of one function with the same options: count what this adds.
-    places0 = jax.jit(R._place, out_shardings=NamedSharding(mesh, PartitionSpec()))._cache_size()
-    for protocol, cycles in (("hi3", 1), ("hi3", 2), ("chunk", 2)):
-        run = R.make_rollout(env, decide, R.RolloutConfig(protocol, execute=2, num_cycles=cycles, loop="host"))
-        for seed in (1, 2):
-            _, rec = run(None, keys, jnp.arange(b), jax.random.key(seed))
-            assert np.asarray(rec.aux["u"]).shape[1] == b
-    decision, place = R._DECIDES[(decide, mesh)]
-    assert decision._cache_size() == 1 and place._cache_size() - places0 == 2  # place: one per cycle length q (3, 1)
-    resets, acts = sizes()
-    assert resets - resets0 <= 1 and len(acts) - len(acts0) <= 2
-    assert all(n - acts0.get(k, 0) <= 1 for k, n in acts.items())
+    places0 = place._cache_size()
+    everything()
+    decision, _ = R._DECIDES[(decide, mesh)]
+    resets1, acts1 = sizes()
+    places1 = place._cache_size()
+    assert decision._cache_size() == 1  # one decision for both protocols and both episode lengths
+    assert places1 - places0 <= 2  # place: at most one per cycle length q (3, 1)
+    assert resets1 - resets0 <= 1 and len(acts1) - len(acts0) <= 2
+    assert all(n - acts0.get(k, 0) <= 1 for k, n in acts1.items())
+    # A second pass, new keys and all, compiles nothing.
+    everything()
+    assert decision._cache_size() == 1 and place._cache_size() == places1
+    assert sizes() == (resets1, acts1)
 
 
 @pytest.mark.parametrize("protocol", ["chunk", "hi3"])
