@@ -108,17 +108,19 @@ def make_backbone(config: StateBackboneConfig | QwenBackboneConfig, rngs: nnx.Rn
     raise ValueError(f"backbone: unknown config type {type(config).__name__}")
 
 
-def check_instruction(config: StateBackboneConfig | QwenBackboneConfig, instruction, batch: int | None) -> None:
+def check_instruction(config: StateBackboneConfig | QwenBackboneConfig, instruction, batch: int | None,
+                      values: bool = True) -> None:
     """The instruction a backbone reads: (B, E) finite floats (a sentence embedding, state backbone)
-    or (B, L) token ids with L <= max_instruction_len in [0, vocab_size) (Qwen-shaped backbone)."""
+    or (B, L) token ids with L <= max_instruction_len in [0, vocab_size) (Qwen-shaped backbone).
+    values=False: shape, rank and dtype only (no host sync; what a trace-time check can see)."""
     if config.instruction_kind == "float":
-        _checks.check_array("instruction", instruction, shape=(batch, config.instruction_dim), finite=True)
+        _checks.check_array("instruction", instruction, shape=(batch, config.instruction_dim), finite=values)
         return
     _checks.check_array("instruction", instruction, shape=(batch, None), kind="int")
     if instruction.shape[1] > config.max_instruction_len:
         raise ValueError(f"instruction: expected at most max_instruction_len={config.max_instruction_len} token ids, "
                          f"got {instruction.shape[1]}")
-    if _checks.is_concrete(instruction) and instruction.size:
+    if values and _checks.is_concrete(instruction) and instruction.size:
         ids = np.asarray(instruction)
         lo, hi = int(ids.min()), int(ids.max())
         if lo < 0 or hi >= config.vocab_size:

@@ -30,15 +30,15 @@ class VAEConfig:
 
     horizon: int = 10  # H: steps per chunk
     action_dim: int = 7  # A: dims per step
-    latent_dim: int = 24  # D
-    width: int = 256
-    mlp_dim: int = 256
-    num_heads: int = 4
+    latent_dim: int = 24  # D: size of the Gaussian latent of a chunk
+    width: int = 256  # transformer width of the encoder and decoder
+    mlp_dim: int = 256  # feed-forward width of each block
+    num_heads: int = 4  # attention heads (width must be a multiple)
     num_layers: int = 7  # odd: (L - 1) / 2 down, 1 middle, (L - 1) / 2 up
-    dropout: float = 0.1
+    dropout: float = 0.1  # residual dropout while training
     logvar_clamp: float = 10.0  # log-variance clamped to [-c, c]
-    kl_weight: float = 1e-6
-    huber_delta: float = 1.0
+    kl_weight: float = 1e-6  # weight of the KL term against the Huber reconstruction loss
+    huber_delta: float = 1.0  # the Huber loss's delta
 
     def __post_init__(self):
         n = type(self).__name__
@@ -65,12 +65,12 @@ class StateBackboneConfig:
 
     obs_token_sizes: tuple[int, ...] = (15, 10, 10, 10, 18)  # the tabletop suite: proprio, 3 blocks, fixtures
     encoder: str = "all-MiniLM-L6-v2"  # the instruction encoder the model reads (tapjax.language.ENCODERS)
-    instruction_tokens: int = 1
-    width: int = 256
-    mlp_dim: int = 512
-    num_heads: int = 4
-    num_layers: int = 4
-    dtype: DType = "float32"
+    instruction_tokens: int = 1  # tokens the instruction embedding is projected to
+    width: int = 256  # transformer width
+    mlp_dim: int = 512  # feed-forward width of each block
+    num_heads: int = 4  # attention heads (width must be a multiple)
+    num_layers: int = 4  # transformer blocks
+    dtype: DType = "float32"  # compute dtype (parameters stay float32)
     # A fixed input normalisation (obs - mean) / std, set by the trainers from the data's statistics
     # so that it travels with the model in its config; None = the identity.
     obs_mean: tuple[float, ...] | None = None
@@ -120,17 +120,17 @@ class QwenBackboneConfig:
     """
 
     obs_dim: int = 63  # the tabletop suite's flat observation
-    num_obs_tokens: int = 576
-    vocab_size: int = 151_936
-    max_instruction_len: int = 24
-    width: int = 896
-    mlp_dim: int = 4864
-    num_heads: int = 14
-    num_kv_heads: int = 2
-    num_layers: int = 24
-    rope_theta: float = 1_000_000.0
-    pad_id: int = 0
-    dtype: DType = "float32"
+    num_obs_tokens: int = 576  # learned tokens standing in for the image's patches
+    vocab_size: int = 151_936  # token ids of the instruction lie in [0, vocab_size)
+    max_instruction_len: int = 24  # the longest instruction, in token ids
+    width: int = 896  # transformer width
+    mlp_dim: int = 4864  # SwiGLU feed-forward width
+    num_heads: int = 14  # query heads
+    num_kv_heads: int = 2  # key/value heads (grouped-query attention)
+    num_layers: int = 24  # transformer blocks
+    rope_theta: float = 1_000_000.0  # rotary position embedding base
+    pad_id: int = 0  # the token id of padding (masked out)
+    dtype: DType = "float32"  # compute dtype
 
     @property
     def instruction_dim(self) -> int:
@@ -161,14 +161,14 @@ BackboneConfig = StateBackboneConfig | QwenBackboneConfig
 class VerifierConfig:
     """Verifier = backbone (read once per observation) + light action head (run per candidate)."""
 
-    horizon: int = 10
-    action_dim: int = 7
-    backbone: StateBackboneConfig | QwenBackboneConfig = StateBackboneConfig()
-    head_width: int = 256
-    head_mlp_dim: int = 512
-    head_heads: int = 4
-    head_layers: int = 2
-    num_queries: int = 4
+    horizon: int = 10  # H: steps per candidate chunk
+    action_dim: int = 7  # A: dims per step
+    backbone: StateBackboneConfig | QwenBackboneConfig = StateBackboneConfig()  # reads obs + instruction once
+    head_width: int = 256  # width of the light head run per candidate
+    head_mlp_dim: int = 512  # the head's feed-forward width
+    head_heads: int = 4  # the head's attention heads (head_width must be a multiple)
+    head_layers: int = 2  # the head's blocks (cross-attention to the backbone's tokens)
+    num_queries: int = 4  # learned query tokens pooled into the score
 
     @property
     def obs_dim(self) -> int:
@@ -203,19 +203,19 @@ class PolicyConfig:
     `temperature` (the OpenVLA analogue; temperature 0 = greedy).
     """
 
-    kind: PolicyKind = "flow"
-    horizon: int = 10
-    action_dim: int = 7
-    backbone: StateBackboneConfig = StateBackboneConfig()
-    width: int = 256
-    mlp_dim: int = 512
-    num_heads: int = 4
-    num_layers: int = 4
-    flow_steps: int = 10
-    num_bins: int = 256
-    action_low: float = -1.0
-    action_high: float = 1.0
-    temperature: float = 1.0
+    kind: PolicyKind = "flow"  # "flow" (flow matching) or "token" (autoregressive action tokens)
+    horizon: int = 10  # H: steps per chunk
+    action_dim: int = 7  # A: dims per step
+    backbone: StateBackboneConfig = StateBackboneConfig()  # reads obs + instruction once per call
+    width: int = 256  # the action decoder's width
+    mlp_dim: int = 512  # the decoder's feed-forward width
+    num_heads: int = 4  # the decoder's attention heads (width must be a multiple)
+    num_layers: int = 4  # the decoder's blocks
+    flow_steps: int = 10  # flow: Euler steps from noise to a chunk
+    num_bins: int = 256  # token: bins per action dimension
+    action_low: float = -1.0  # token: the bins' range, low end (flow: the clip)
+    action_high: float = 1.0  # token: the bins' range, high end (flow: the clip)
+    temperature: float = 1.0  # token: sampling temperature (0 = greedy)
 
     @property
     def obs_dim(self) -> int:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
 import os
 import pathlib
 import threading
@@ -130,3 +131,29 @@ def read_npz(path: str | os.PathLike, what: str, missing_hint: str = "") -> tupl
     except Exception as e:
         raise ValueError(f"{path}: not a readable {what} ({type(e).__name__}: {e})") from e
     return header, arrays
+
+
+def read_json(path: str | os.PathLike, kind: type = dict):
+    """A JSON file's value; a truncated or invalid file, or a value not of `kind`, is named with its path."""
+    path = pathlib.Path(path)
+    try:
+        value = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as e:  # json.JSONDecodeError is a ValueError
+        raise ValueError(f"{path}: not valid JSON (truncated or damaged?): {e}") from e
+    if not isinstance(value, kind):
+        raise ValueError(f"{path}: expected a JSON {kind.__name__}, got {type(value).__name__}")
+    return value
+
+
+def read_jsonl(path: str | os.PathLike) -> list[dict]:
+    """The rows of a JSON-lines file (blank lines skipped); a bad row is named with its path and line."""
+    path = pathlib.Path(path)
+    rows = []
+    for i, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except ValueError as e:
+            raise ValueError(f"{path}, line {i}: not valid JSON (truncated or damaged?): {e}") from e
+    return rows

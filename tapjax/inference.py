@@ -28,6 +28,7 @@ import numpy as np
 from flax import struct
 
 from tapjax import _checks, vae as vae_lib, verifier as verifier_lib
+from tapjax.backbones import check_instruction
 from tapjax.config import STRATEGIES, SamplerConfig
 from tapjax.model import Model
 from tapjax.sampling import PolicyFn, gaussian_sample, mixture_posterior_sample, sample_policy
@@ -197,8 +198,7 @@ def _validate(models, obs, instruction, key, config, policy_chunks, policy, knob
         verifier_lib.check_inputs(vc, obs, instruction)
     else:
         _checks.check_array("obs", obs, shape=(None, vc.obs_dim))
-        _checks.check_array("instruction", instruction, shape=(obs.shape[0], None),
-                            kind=vc.backbone.instruction_kind)
+        check_instruction(vc.backbone, instruction, obs.shape[0], values=False)
     b = obs.shape[0]
     if b < 1:
         raise ValueError(f"obs: expected at least one environment (B >= 1), got shape {tuple(obs.shape)}")
@@ -219,10 +219,10 @@ def _validate(models, obs, instruction, key, config, policy_chunks, policy, knob
     _checks.check_dims("config.gripper_dims", config.gripper_dims, vc.action_dim)
     if knobs is not None:
         check_knobs(knobs, config, b)
-    # The head's activations dominate: B x K candidates x (H + queries) tokens x width, a few per layer.
-    tokens = vc.horizon + vc.num_queries
-    _checks.check_memory("sample_and_select", 4.0 * b * config.num_candidates * tokens * vc.head_width
-                         * (4 * vc.head_layers + 4), f"B = {b} environments x K = {config.num_candidates} candidates")
+    # Scoring the K candidates dominates (the head's activations; the backbone's too per candidate).
+    _checks.check_memory("sample_and_select",
+                         verifier_lib.activation_bytes(vc, b, config.num_candidates, config.scoring),
+                         f"B = {b} environments x K = {config.num_candidates} candidates")
 
 
 def sample_and_select(

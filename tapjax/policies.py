@@ -221,6 +221,7 @@ def sample(model: Model, obs: jax.Array, instruction: jax.Array, key: jax.Array,
     _checks.check_array("obs", obs, shape=(None, c.obs_dim), finite=True)
     check_instruction(c.backbone, instruction, obs.shape[0])
     _checks.check_int("num_draws", num_draws, minimum=1)
+    _checks.check_key("key", key)
     return _sample(model, obs, instruction, key, num_draws)
 
 

@@ -132,7 +132,7 @@ def verify(folder: str | os.PathLike, names=None) -> dict:
     man_path = folder / "MANIFEST.json"
     if not man_path.is_file():
         raise FileNotFoundError(f"{man_path}: the pretrained set's manifest is missing; regenerate with {REGENERATE}")
-    manifest = json.loads(man_path.read_text())
+    manifest = files.read_json(man_path)
     if names is None:
         names = [n for n in FILES if n not in OPTIONAL or FILES[n] in manifest]
     for name in names:

@@ -214,7 +214,28 @@ def make_rollout(env, decide: Callable, config: RolloutConfig = RolloutConfig())
     the same rollout (tests/test_rollout.py); "auto" picks `default_loop()`.
     """
     loop = default_loop() if config.loop == "auto" else config.loop
-    return (_device_rollout if loop == "device" else _host_rollout)(env, decide, config)
+    inner = (_device_rollout if loop == "device" else _host_rollout)(env, decide, config)
+
+    @functools.wraps(inner)
+    def run(params, keys, task_arg, key, knobs=None, split=None, stop_at=None):
+        _check_run_keys(keys, task_arg, key)
+        try:
+            return inner(params, keys, task_arg, key, knobs, split, stop_at)
+        except Exception as e:  # name the batch that did not fit, not only XLA's byte count
+            if _checks.is_out_of_memory(e):
+                raise _checks.out_of_memory("rollout", f"a batch of {keys.shape[0]} environments", e) from e
+            raise
+
+    return run
+
+
+def _check_run_keys(keys, task_arg, key) -> None:
+    """A rollout's reset keys, one per environment (B,), and its one decision key (works on tracers)."""
+    if jnp.ndim(task_arg) != 1:
+        raise ValueError(f"task_arg: expected one task index (or chain id) per environment, shape (B,), "
+                         f"got shape {jnp.shape(task_arg)}")
+    _checks.check_key("keys", keys, shape=(jnp.shape(task_arg)[0],))
+    _checks.check_key("key", key)
 
 
 def _device_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
@@ -455,7 +476,7 @@ def run_batched(run: Callable, params, task_arg: np.ndarray, seeds: np.ndarray, 
         try:
             final, rec = run(params, *args[:2], jax.random.fold_in(jax.random.key(int(seeds[i0])), i0), *args[2:])
         except Exception as e:  # name the batch that did not fit, not only XLA's byte count
-            if _checks.is_out_of_memory(e):
+            if _checks.is_out_of_memory(e) and not isinstance(e, MemoryError):  # a run not from make_rollout
                 raise _checks.out_of_memory("rollout", f"a batch of {batch} environments (run_batched's batch)", e) from e
             raise
         if last is not None:

@@ -46,8 +46,10 @@ def mixture_posterior_sample(key: jax.Array, mu: jax.Array, logvar: jax.Array, n
     _checks.check_int("num_samples", num_samples, minimum=0)
     if mu.shape[0] < 1:
         raise ValueError(f"mu: expected at least one component (N >= 1), got shape {tuple(mu.shape)}")
-    _checks.check_memory("mixture_posterior_sample", 3.0 * num_samples * mu.shape[1] * mu.dtype.itemsize,
-                         f"M = {num_samples} latents of D = {mu.shape[1]}")
+    # The latents, their noise and the component draw's (M, N) Gumbel noise.
+    _checks.check_memory("mixture_posterior_sample",
+                         (3.0 * mu.shape[1] + 2.0 * mu.shape[0]) * num_samples * mu.dtype.itemsize,
+                         f"M = {num_samples} latents of D = {mu.shape[1]} from N = {mu.shape[0]} components")
     k_idx, k_eps = jax.random.split(key)
     ok = jnp.all(jnp.isfinite(mu), axis=1) & jnp.all(jnp.isfinite(logvar), axis=1)  # (N,)
     idx = jax.random.randint(k_idx, (num_samples,), 0, mu.shape[0])

@@ -152,6 +152,8 @@ def loss(model: Model, actions: jax.Array, key: jax.Array | None) -> tuple[jax.A
     """The VAE loss of `model` on a batch of chunks (B, H, A); see `make_loss`."""
     c = model.config
     _checks.check_array("actions", actions, shape=(None, c.horizon, c.action_dim), finite=True)
+    if key is not None:
+        _checks.check_key("key", key)
     return _loss(model, actions, key)
 
 

@@ -23,7 +23,7 @@ from flax import nnx
 
 from tapjax import _checks
 from tapjax.backbones import check_instruction, make_backbone
-from tapjax.config import VerifierConfig
+from tapjax.config import QwenBackboneConfig, VerifierConfig
 from tapjax.model import Model, check_model
 from tapjax.nn import HeadBlock
 
@@ -124,7 +124,29 @@ def score(model: Model, obs: jax.Array, instruction: jax.Array, candidates: jax.
     _checks.check_array("candidates", candidates, shape=(obs.shape[0], None, c.horizon, c.action_dim))
     if mode not in ("shared", "per_candidate"):
         raise ValueError(f"mode: expected 'shared' or 'per_candidate', got {mode!r}")
-    return _score(model, obs, instruction, candidates, mode)
+    b, k = candidates.shape[:2]
+    sizes = f"B = {b} states x K = {k} candidates ({mode})"
+    _checks.check_memory("verifier.score", activation_bytes(c, b, k, mode), sizes)
+    try:
+        return _score(model, obs, instruction, candidates, mode)
+    except Exception as e:  # an allocation the estimate did not foresee: name the sizes
+        if _checks.is_out_of_memory(e):
+            raise _checks.out_of_memory("verifier.score", sizes, e) from e
+        raise
+
+
+def activation_bytes(config: VerifierConfig, batch: int, num_candidates: int, mode: str = "shared") -> float:
+    """A lower estimate of the float32 activations of scoring `num_candidates` chunks for each of
+    `batch` states: the head's B x K x (H + queries) tokens x width, a few per layer; with mode
+    "per_candidate" the backbone's tokens x width, a few per layer, once per candidate as well."""
+    tokens = config.horizon + config.num_queries
+    head = 4.0 * batch * num_candidates * tokens * config.head_width * (4 * config.head_layers + 4)
+    if mode != "per_candidate":
+        return head
+    bb = config.backbone
+    bb_tokens = (bb.num_obs_tokens + bb.max_instruction_len if isinstance(bb, QwenBackboneConfig)
+                 else len(bb.obs_token_sizes) + bb.instruction_tokens)
+    return head + 4.0 * batch * num_candidates * bb_tokens * bb.width * (4 * bb.num_layers + 4)
 
 
 @functools.partial(jax.jit, static_argnames="mode")

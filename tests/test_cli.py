@@ -4,6 +4,8 @@ import dataclasses
 
 import tyro
 
+import tapjax
+
 from eval.bench import BenchConfig
 from eval.demo import DemoConfig
 from eval.env_speed import SpeedConfig
@@ -50,10 +52,28 @@ CONFIGS = [
 ]
 
 
+def _with_nested(classes) -> list:
+    """The configs and every config nested in them as a field's default (`--model.width`, ...)."""
+    seen, todo = [], list(classes)
+    while todo:
+        cls = todo.pop()
+        if cls in seen:
+            continue
+        seen.append(cls)
+        for f in dataclasses.fields(cls):
+            d = f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
+            if dataclasses.is_dataclass(d):
+                todo.append(type(d))
+    return seen
+
+
 def test_every_cli_flag_has_help_text():
+    classes = _with_nested(CONFIGS + [tapjax.VAEConfig, tapjax.VerifierConfig, tapjax.PolicyConfig,
+                                      tapjax.StateBackboneConfig, tapjax.QwenBackboneConfig])
+    assert tapjax.QwenBackboneConfig in classes and len(classes) > len(CONFIGS) + 3
     missing = [
         f"{cls.__name__}.{field.name}"
-        for cls in CONFIGS
+        for cls in classes
         for field in dataclasses.fields(cls)
         if not tyro._docstrings.get_field_docstring(cls, field.name, ())
     ]

@@ -83,6 +83,8 @@ def test_the_compiled_call_checks_shapes_keys_and_the_policy_when_traced(models,
         fn(models, obs, instr, jax.random.split(jax.random.key(0), 3), chunks)
     with pytest.raises(ValueError, match=r"policy_chunks: expected N = config.num_policy = 4"):
         fn(models, obs, instr, jax.random.key(0), chunks[:, :3])
+    with pytest.raises(ValueError, match=rf"instruction: expected shape \(3, {instr.shape[1]}\)"):
+        fn(models, obs, instr[:, :-1], jax.random.key(0), chunks)  # an embedding one entry short
     long = lambda p, o, t, k: jnp.zeros((o.shape[0], H + 1, A))  # noqa: E731
     with pytest.raises(ValueError, match=r"policy: returned chunks of shape \(3, 11, 7\); expected \(B, H, A\)"):
         tapjax.make_sample_and_select(cfg, long)(models, obs, instr, jax.random.key(0))
@@ -100,16 +102,58 @@ def test_functions_that_take_a_key_say_what_they_got():
     tapjax.gaussian_sample(jax.random.PRNGKey(0), jnp.zeros((2, H, A)), 4)  # a legacy raw key is a key
 
 
+def test_the_policy_the_vae_and_the_rollout_say_what_key_they_got(models):
+    from conftest import TINY_VERIFIER
+
+    from tapjax import policies, rollout
+
+    pol = policies.init_model(tapjax.PolicyConfig(backbone=TINY_VERIFIER.backbone, width=16, mlp_dim=16,
+                                                  num_heads=2, num_layers=1, flow_steps=2), 0)
+    obs = jnp.zeros((2, TINY_VERIFIER.obs_dim))
+    emb = jnp.asarray(tapjax.language.embed(["open the drawer"] * 2))
+    with pytest.raises(ValueError, match=r"key: expected one jax.random.key\(...\), got int 7"):
+        policies.sample(pol, obs, emb, 7)
+    with pytest.raises(ValueError, match=r"key: expected one jax.random.key\(...\), got keys of shape \(2,\)"):
+        tapjax.vae.loss(models.vae, jnp.zeros((2, H, A)), jax.random.split(jax.random.key(0)))
+
+    def never(*a):  # the checks come first: no environment is reset, nothing is decided
+        raise AssertionError("ran")
+
+    def oom(*a):
+        raise RuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 280000000000 bytes.")
+
+    env = type("Env", (), {"reset": staticmethod(never), "step": staticmethod(never), "config": "never"})()
+    run = rollout.make_rollout(env, never, rollout.RolloutConfig("chunk", execute=2, num_cycles=1, loop="host"))
+    with pytest.raises(ValueError, match=r"keys: expected a batch of 3 keys \(jax.random.split\(key, 3\)\), "
+                                         r"got keys of shape \(2,\)"):
+        run(None, jax.random.split(jax.random.key(0), 2), jnp.arange(3), jax.random.key(1))
+    with pytest.raises(ValueError, match=r"key: expected one jax.random.key\(...\), got int 1"):
+        run(None, jax.random.split(jax.random.key(0), 3), jnp.arange(3), 1)
+    with pytest.raises(ValueError, match=r"task_arg: expected one task index"):
+        run(None, jax.random.split(jax.random.key(0), 3), 2, jax.random.key(1))
+    # An allocation that fails inside the rollout is named with its batch.
+    env = type("Env", (), {"reset": staticmethod(oom), "step": staticmethod(never), "config": "oom"})()
+    run = rollout.make_rollout(env, never, rollout.RolloutConfig("chunk", execute=2, num_cycles=1, loop="host"))
+    with pytest.raises(MemoryError, match=r"rollout: out of device memory with a batch of 3 environments"):
+        run(None, jax.random.split(jax.random.key(0), 3), jnp.arange(3), jax.random.key(1))
+
+
 def test_work_too_large_for_the_device_is_refused_with_its_sizes(models, batch):
-    with pytest.raises(ValueError, match=r"M = 1000000000000 latents of D = 24 needs about .* GiB, more than"):
+    with pytest.raises(ValueError, match=r"M = 1000000000000 latents of D = 24 from N = 4 components needs about "
+                                         r".* GiB, more than"):
         tapjax.mixture_posterior_sample(jax.random.key(0), jnp.zeros((4, 24)), jnp.zeros((4, 24)), 10**12)
-    big = jnp.zeros((40_000, 70))
-    with pytest.raises(ValueError, match=r"mmd: 40000 x 40000 samples of 70 dims needs about"):
-        tapjax.mmd(big, big, 2.0)
+    big = jax.ShapeDtypeStruct((10**6, 70), jnp.float32)  # shapes only: nothing of that size is made
+    with pytest.raises(ValueError, match=r"mmd: 1000000 x 1000000 samples of 70 dims needs about"):
+        jax.eval_shape(lambda x: tapjax.mmd(x, x, 2.0), big)
+    with pytest.raises(ValueError, match=r"gaussian_sample: M = 1000000000000 chunks of \(10, 7\) needs about"):
+        tapjax.gaussian_sample(jax.random.key(0), jnp.zeros((4, H, A)), 10**12)
     obs, instr, chunks = batch
     cfg = tapjax.SamplerConfig(num_policy=4, num_samples=10**9)
     with pytest.raises(ValueError, match=r"sample_and_select: B = 3 environments x K = 1000000004 candidates"):
         inference.sample_and_select(models, obs, instr, jax.random.key(0), cfg, policy_chunks=chunks)
+    many = jax.ShapeDtypeStruct((3, 10**9, H, A), jnp.float32)
+    with pytest.raises(ValueError, match=r"verifier.score: B = 3 states x K = 1000000000 candidates \(shared\) needs"):
+        jax.eval_shape(lambda c: tapjax.verifier.score(models.verifier, obs, instr, c), many)
 
 
 def test_an_allocation_failure_is_named_with_its_sizes(models, batch, monkeypatch):

@@ -71,6 +71,9 @@ def test_damaged_shipped_files_are_refused_by_name(tmp_path):
     f.unlink()
     with pytest.raises(FileNotFoundError, match=r"verifier.npz: missing from the pretrained set.*train.ship"):
         pretrained.load(folder=d)
+    (d / "MANIFEST.json").write_text('{"verifier.npz": {"bytes"')  # truncated
+    with pytest.raises(ValueError, match=r"MANIFEST.json: not valid JSON"):
+        pretrained.load(folder=d)
     (d / "MANIFEST.json").unlink()
     with pytest.raises(FileNotFoundError, match="manifest is missing"):
         pretrained.load(folder=d)

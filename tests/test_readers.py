@@ -83,6 +83,10 @@ def test_lerobot_v21_one_file_per_episode(tmp_path):
                                  "task_index": [0 if e.instruction == "open the drawer" else 1] * n}),
                        root / "data" / "chunk-000" / f"episode_{i:06d}.parquet")
     _same(read_episodes(f"lerobot:{root}"), eps)
+    rows = (root / "meta" / "episodes.jsonl").read_text().splitlines()
+    (root / "meta" / "episodes.jsonl").write_text("\n".join(rows[:-1] + [rows[-1][:15]]))  # cut mid-write
+    with pytest.raises(ValueError, match=rf"episodes.jsonl, line {len(rows)}: not valid JSON"):
+        read_episodes(f"lerobot:{root}")
 
 
 def test_robomimic_and_libero_hdf5(tmp_path):

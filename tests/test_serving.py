@@ -110,12 +110,27 @@ def test_the_tapsampling_server_answers_like_sample_and_select(server, models):
         ws.send(wire.packb({"observation/state": obs, "prompt": "open the drawer", "chunks": chunks}))
         reply = wire.unpackb(ws.recv())
         assert reply["action"].shape == (H, A) and reply["scores"].shape == (10,) and reply["server_ms"] > 0
+        assert reply["parse_ms"] >= 0
         direct = tapjax.verifier.score(models.verifier, jnp.asarray(obs[None]), jnp.asarray(emb[None]),
                                        jnp.asarray(chunks[None]))
         np.testing.assert_allclose(reply["scores"][:4], np.asarray(direct[0]), rtol=1e-5, atol=1e-6)
         # The same field nested, and as a precomputed embedding.
         ws.send(wire.packb({"observation": {"state": obs}, "embedding": emb, "chunks": chunks}))
         np.testing.assert_allclose(wire.unpackb(ws.recv())["scores"][:4], np.asarray(direct[0]), rtol=1e-5, atol=1e-6)
+
+
+def test_the_warm_up_compiles_the_encoder_for_every_sentence_up_to_64_tokens(server):
+    """The server warmed the sentence encoder at start (the fixture's server): new sentences of 5,
+    20 and 50 words (length buckets 16, 32, 64) compile nothing more."""
+    from tapjax.language import minilm
+
+    srv, _ = server
+    assert srv.metadata["free_text"]
+    forward = minilm.default_encoder()._forward
+    before = forward._cache_size()
+    for words in (5, 20, 50):
+        tapjax.language.embed([" ".join(["slowly"] * (words - 1) + ["tidy"])])
+    assert forward._cache_size() == before
 
 
 @pytest.mark.parametrize("make, match", [

@@ -34,7 +34,7 @@ STAGES = ("collect",) + configs.STAGES
 
 @dataclasses.dataclass(frozen=True)
 class AllConfig:
-    preset: tyro.conf.Positional[str] = "tiny"  # a name of configs.NAMES
+    preset: tyro.conf.Positional[Literal["tiny", "default"]] = "tiny"  # "tiny" (CPU minutes) or "default" (a GPU)
     root: pathlib.Path | None = None  # default runs/<preset>
     episodes_per_task: int | None = None  # demonstrations to collect (preset default when None)
     dart: float | None = None  # DART noise of the collection (preset default when None)

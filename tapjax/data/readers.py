@@ -16,8 +16,10 @@ import dataclasses
 import json
 import pathlib
 import warnings
+
 import numpy as np
 
+from tapjax import files
 from tapjax.data.episode import Episode
 
 FORMATS = ("lerobot", "hdf5", "calvin")
@@ -102,7 +104,7 @@ def _read_parquet(f: pathlib.Path):
 
 def _jsonl(f: pathlib.Path) -> list[dict]:
     """The rows of a JSON-lines file; none when it does not exist."""
-    return [json.loads(ln) for ln in f.read_text().splitlines() if ln.strip()] if f.exists() else []
+    return files.read_jsonl(f) if f.exists() else []
 
 
 def _note_videos(info: dict, where: pathlib.Path) -> None:
@@ -116,13 +118,7 @@ def read_info(path: pathlib.Path) -> dict:
     info_file = pathlib.Path(path) / "meta" / "info.json"
     if not info_file.exists():
         raise FileNotFoundError(f"{info_file}: missing; not a LeRobot dataset folder")
-    try:
-        info = json.loads(info_file.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ValueError(f"{info_file}: not valid JSON (truncated or damaged?): {e}") from e
-    if not isinstance(info, dict):
-        raise ValueError(f"{info_file}: expected a JSON object, got {type(info).__name__}")
-    return info
+    return files.read_json(info_file)
 
 
 def robot_type(spec: str | pathlib.Path) -> str | None:
