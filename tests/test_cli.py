@@ -1,6 +1,7 @@
 """The command lines: every flag of every CLI has help text (tyro takes it from the field's comment)."""
 
 import dataclasses
+import os
 
 import tyro
 
@@ -78,3 +79,17 @@ def test_every_cli_flag_has_help_text():
         if not tyro._docstrings.get_field_docstring(cls, field.name, ())
     ]
     assert not missing, f"fields with no help text: {', '.join(missing)}"
+
+
+def test_help_runs_quietly_and_lists_the_choices():
+    """`--help` of a CLI that imports the suite: exit 0, the experiments and presets listed, and no
+    message about optional backends the user did not ask for (MJX's Warp import)."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "eval.experiments", "--help"], capture_output=True, text=True,
+                       timeout=300, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = r.stdout + r.stderr
+    assert "warp" not in out.lower(), out[:2000]
+    assert all(name in r.stdout for name in ("main_table", "label_ranking", "tiny", "default"))
