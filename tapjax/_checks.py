@@ -6,6 +6,8 @@ on concrete arrays; inside jit the documented NaN rules apply instead.
 
 from __future__ import annotations
 
+import contextlib
+import functools
 from collections.abc import Sequence
 
 import jax
@@ -111,6 +113,7 @@ def check_key(name: str, key, shape: tuple[int, ...] = ()) -> None:
         raise ValueError(f"{name}: expected {want}, got {what}")
 
 
+@functools.lru_cache(maxsize=None)
 def device_memory_bytes() -> int | None:
     """The default device's memory: the allocator's limit on an accelerator, the machine's RAM on
     a CPU; None when unknown."""
@@ -139,6 +142,18 @@ def is_out_of_memory(e: BaseException) -> bool:
     """An XLA allocation failure (the runtime's RESOURCE_EXHAUSTED / "Out of memory")."""
     text = str(e)
     return "RESOURCE_EXHAUSTED" in text or "Out of memory" in text or "out of memory" in text
+
+
+@contextlib.contextmanager
+def sizes_on_out_of_memory(what: str, sizes: str):
+    """Re-raises XLA's out-of-memory error inside the block as a MemoryError naming `sizes` (one
+    already named passes through unchanged)."""
+    try:
+        yield
+    except Exception as e:
+        if is_out_of_memory(e) and not isinstance(e, MemoryError):
+            raise out_of_memory(what, sizes, e) from e
+        raise
 
 
 def out_of_memory(what: str, sizes: str, e: BaseException) -> MemoryError:

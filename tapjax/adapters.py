@@ -61,7 +61,7 @@ class OpenPIClient:
     It is for drawing TapSampling's N policy chunks from a policy served by openpi (`sample`).
     `tapjax.serve` speaks the same protocol, so `infer` works against it too, but its reply is
     TapSampling's: "action" (the selected chunk), "scores", "kept", "valid", "batch" (the size of
-    the batch it was served in) and "server_ms"."""
+    the batch it was served in), "server_ms" and "parse_ms"."""
 
     def __init__(self, host: str = "localhost", port: int = 8000, open_timeout: float = 10.0):
         import contextlib

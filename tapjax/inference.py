@@ -259,13 +259,10 @@ def sample_and_select(
     _validate(models, obs, instruction, key, config, policy_chunks, policy, knobs, check_values)
     if knobs is None:
         knobs = default_knobs(config, obs.shape[0])
-    try:
+    # An allocation the estimate did not foresee: name the sizes.
+    with _checks.sizes_on_out_of_memory("sample_and_select", f"B = {obs.shape[0]} environments x K = "
+                                        f"{config.num_candidates} candidates"):
         return _jitted(models, obs, instruction, key, policy_chunks, policy_params, knobs, config=config, policy=policy)
-    except Exception as e:  # an allocation the estimate did not foresee: name the sizes
-        if _checks.is_out_of_memory(e):
-            raise _checks.out_of_memory("sample_and_select", f"B = {obs.shape[0]} environments x K = "
-                                        f"{config.num_candidates} candidates", e) from e
-        raise
 
 
 def make_sample_and_select(config: SamplerConfig = SamplerConfig(), policy: PolicyFn | None = None):

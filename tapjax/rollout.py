@@ -219,12 +219,9 @@ def make_rollout(env, decide: Callable, config: RolloutConfig = RolloutConfig())
     @functools.wraps(inner)
     def run(params, keys, task_arg, key, knobs=None, split=None, stop_at=None):
         _check_run_keys(keys, task_arg, key)
-        try:
+        # Name the batch that did not fit, not only XLA's byte count.
+        with _checks.sizes_on_out_of_memory("rollout", f"a batch of {keys.shape[0]} environments"):
             return inner(params, keys, task_arg, key, knobs, split, stop_at)
-        except Exception as e:  # name the batch that did not fit, not only XLA's byte count
-            if _checks.is_out_of_memory(e):
-                raise _checks.out_of_memory("rollout", f"a batch of {keys.shape[0]} environments", e) from e
-            raise
 
     return run
 
@@ -473,12 +470,9 @@ def run_batched(run: Callable, params, task_arg: np.ndarray, seeds: np.ndarray, 
         sp = None if splits is None else jnp.asarray(np.asarray(splits)[idx], jnp.int32)
         st = None if stop_at is None else jnp.asarray(np.asarray(stop_at)[idx], jnp.int32)
         args = shard((keys, jnp.asarray(np.asarray(task_arg)[idx], jnp.int32), kn, sp, st), mesh)
-        try:
+        # make_rollout's runs name their batch; another callable's out-of-memory is named here.
+        with _checks.sizes_on_out_of_memory("rollout", f"a batch of {batch} environments (run_batched's batch)"):
             final, rec = run(params, *args[:2], jax.random.fold_in(jax.random.key(int(seeds[i0])), i0), *args[2:])
-        except Exception as e:  # name the batch that did not fit, not only XLA's byte count
-            if _checks.is_out_of_memory(e) and not isinstance(e, MemoryError):  # a run not from make_rollout
-                raise _checks.out_of_memory("rollout", f"a batch of {batch} environments (run_batched's batch)", e) from e
-            raise
         if last is not None:
             last.append(final)
         take = min(batch, n - i0)

@@ -127,12 +127,8 @@ def score(model: Model, obs: jax.Array, instruction: jax.Array, candidates: jax.
     b, k = candidates.shape[:2]
     sizes = f"B = {b} states x K = {k} candidates ({mode})"
     _checks.check_memory("verifier.score", activation_bytes(c, b, k, mode), sizes)
-    try:
+    with _checks.sizes_on_out_of_memory("verifier.score", sizes):  # what the estimate did not foresee
         return _score(model, obs, instruction, candidates, mode)
-    except Exception as e:  # an allocation the estimate did not foresee: name the sizes
-        if _checks.is_out_of_memory(e):
-            raise _checks.out_of_memory("verifier.score", sizes, e) from e
-        raise
 
 
 def activation_bytes(config: VerifierConfig, batch: int, num_candidates: int, mode: str = "shared") -> float:
