@@ -3,13 +3,13 @@
 # batch sections (preset tiny) run at each commit in turn, ROUNDS times (default 3), so that slow
 # drift of the machine hits both alike; writes <out>/<commit>/r<round>.json and <out>/compare.{md,json}
 # (per measurement: the median over rounds of each run's median, and new / old).
+# It runs on the default JAX device (a GPU where there is one; JAX_PLATFORMS=cpu for the CPU).
 #
 #   bash scripts/bench_commits.sh e759692 HEAD results/bench_edges_cpu_<commit>
 set -euo pipefail
 [ $# -eq 3 ] || { echo "usage: bash scripts/bench_commits.sh OLD NEW OUT" >&2; exit 2; }
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 source "$root/scripts/setup.sh"
-export JAX_PLATFORMS=${JAX_PLATFORMS:-cpu}
 old=$(git -C "$root" rev-parse --short "$1")
 new=$(git -C "$root" rev-parse --short "$2")
 out=$(mkdir -p "$3" && cd "$3" && pwd)
