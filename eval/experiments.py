@@ -460,7 +460,10 @@ def sampling_ablation(rn: Runner, res: dict) -> dict:
     arms = {"none": none, "gaussian": g, "posterior": post, "policy": pol}
     return {"policy": p, "threshold": thr, "candidates": k,
             "arms": {a: dict(stats.chain_stats(v), latency_ms=lat[a]) for a, v in arms.items()},
-            "gains": {a: stats.paired_gain(none, v) for a, v in arms.items() if a != "none"}}
+            "gains": {a: stats.paired_gain(none, v) for a, v in arms.items() if a != "none"},
+            # the paper's ordering, policy >= posterior >= Gaussian, paired on the same chains
+            "pairs": {"posterior_vs_gaussian": stats.paired_gain(g, post),
+                      "policy_vs_posterior": stats.paired_gain(post, pol)}}
 
 
 def decision_latency(rn: Runner, p: str, b: int = 1) -> dict[str, float]:
@@ -509,22 +512,30 @@ def ood_chunks(cfg: ExperimentConfig, vc, per: int = 16):
 
 
 def ood_verification(rn: Runner, res: dict) -> dict:
+    """App. D: each verifier's scores of forward, half-speed, backward, random and corrupted chunks
+    of the held-out demonstrations (one batch of states x chunk types per verifier), their
+    histogram in the paper's bins and the share of bad chunks the paper's threshold filters. The
+    top-level keys are the first verifier's; `by_verifier` holds every one."""
     c = rn.cfg
-    ver = rn.models.tap.verifier
-    obs, ins, s, ood = ood_chunks(c, ver.config)
+    vc = rn.models.tap.verifier.config
+    obs, ins, s, ood = ood_chunks(c, vc)
     score = jax.jit(lambda m, o, t, a: m.module()(o, t, a[:, None], "shared")[:, 0])
     thr = PAPER_THRESHOLD
-    out = {"mean": {}, "histogram": {}, "above_threshold": {}, "samples": int(obs.shape[0])}
     edges = np.array([-np.inf] + OOD_BINS + [np.inf])
-    for name in progress.OODChunks._fields:
-        v = np.asarray(score(ver, obs, ins, getattr(ood, name)))
-        out["mean"][name] = float(v.mean())
-        h, _ = np.histogram(v, edges)
-        out["histogram"][name] = (h / len(v)).tolist()
-        out["above_threshold"][name] = float((v > thr).mean())
     bad = ("backward", "random", "corrupted")
-    out["threshold"] = thr
-    out["filtered_at_threshold"] = float(np.mean([1 - out["above_threshold"][b] for b in bad]))
+    by = {}
+    for v in c.verifiers:
+        ver = rn.models.with_verifier(v).verifier
+        cell = {"mean": {}, "histogram": {}, "above_threshold": {}}
+        for name in progress.OODChunks._fields:
+            x = np.asarray(score(ver, obs, ins, getattr(ood, name)))
+            cell["mean"][name] = float(x.mean())
+            h, _ = np.histogram(x, edges)
+            cell["histogram"][name] = (h / len(x)).tolist()
+            cell["above_threshold"][name] = float((x > thr).mean())
+        cell["filtered_at_threshold"] = float(np.mean([1 - cell["above_threshold"][b] for b in bad]))
+        by[v] = cell
+    out = dict(by[c.verifiers[0]], samples=int(obs.shape[0]), threshold=thr, by_verifier=by)
     out["bins"] = ["< -0.20"] + [f"[{a:.2f}, {b:.2f})" for a, b in zip(OOD_BINS[:-1], OOD_BINS[1:])] + [">= 0.20"]
     out["label_scale"] = {"mean_forward_target": float(np.asarray(s.positive_target).mean())}
     return out
@@ -576,21 +587,29 @@ def mmd_experiment(rn: Runner, res: dict) -> dict:
 
 
 def step_count(rn: Runner, res: dict) -> dict:
+    """Fig. 5: k policy chunks per decision, the highest- or the lowest-scored one executed (both
+    arms in one batch), per verifier; steps per completed subtask and the chains' lengths. The
+    top-level keys are the first verifier's; `by_verifier` holds every one."""
     c = rn.cfg
     p = c.policies[0]
     n = c.ablation_chains
     idx = np.arange(n)
     kn = R.cat_knobs([R.knobs_for(n, 0.0, c.step_count_k, sign=1.0, rule=GREEDY),
                       R.knobs_for(n, 0.0, c.step_count_k, sign=-1.0, rule=GREEDY)])
-    rec = rn.tap(p, np.tile(idx, 2), kn, c.seed, strategy="policy")
-    out = {"policy": p, "k": c.step_count_k, "candidates_compiled": c.num_policy + c.num_samples}
-    for j, arm in enumerate(("high", "low")):
-        sl = slice(j * n, (j + 1) * n)
-        comp, steps = rec.completed[sl], rec.steps_at[sl]
-        done = np.arange(5)[None, :] < comp[:, None]
-        out[arm] = {"mean_steps": float(steps[done].mean()) if done.any() else float("nan"),
-                    "success": float((comp >= 1).mean()), **stats.chain_stats(comp)}
-    return out
+    by = {}
+    for v in c.verifiers:
+        rec = rn.tap(p, np.tile(idx, 2), kn, c.seed, strategy="policy", labels=v)
+        cell = {}
+        for j, arm in enumerate(("high", "low")):
+            sl = slice(j * n, (j + 1) * n)
+            comp, steps = rec.completed[sl], rec.steps_at[sl]
+            done = np.arange(5)[None, :] < comp[:, None]
+            cell[arm] = {"mean_steps": float(steps[done].mean()) if done.any() else float("nan"),
+                         "success": float((comp >= 1).mean()), **stats.chain_stats(comp)}
+        cell["high_vs_low"] = stats.paired_gain(rec.completed[n:], rec.completed[:n])
+        by[v] = cell
+    return dict(by[c.verifiers[0]], policy=p, k=c.step_count_k, candidates_compiled=c.num_policy + c.num_samples,
+                by_verifier=by)
 
 
 def candidate_count(rn: Runner, res: dict) -> dict:

@@ -99,6 +99,8 @@ def markdown(name: str, r: dict) -> str:
             pp = PAPER["sampling_ablation"][arm]
             lines.append(f"| {arm} | {a['avg_len']:.2f} {_ci(a['avg_len_ci'])} | {100 * a['success_at'][4]:.1f} | "
                          f"{a['latency_ms']:.2f} | {pp[0]:.2f} | {pp[1]} |")
+        for k, g in r.get("pairs", {}).items():
+            lines.append(f"| {k.replace('_', ' ')} (paired) | {g['gain']:+.2f} {_ci(g['gain_ci'])} | | | | |")
     elif name == "mmd":
         lines += ["| strategy | " + " | ".join(f"gamma {g:g}" for g in r["gamma"]) + " |",
                   "|---|" + "---|" * len(r["gamma"])]
@@ -110,21 +112,31 @@ def markdown(name: str, r: dict) -> str:
                   "policy_vs_policy: a second set of policy samples (the estimator's floor)."]
     elif name == "ood_verification":
         types = list(r["mean"])
-        lines += ["| progress | " + " | ".join(types) + " |", "|---|" + "---|" * len(types)]
-        for i, b in enumerate(r["bins"]):
-            lines.append(f"| {b} | " + " | ".join(f"{100 * r['histogram'][t][i]:.1f}" for t in types) + " |")
-        lines.append("| mean | " + " | ".join(f"{r['mean'][t]:.4f}" for t in types) + " |")
-        lines.append("| paper mean | " + " | ".join(f"{PAPER['ood_verification'][t]:.4f}" for t in types) + " |")
-        lines += ["", f"Filtered at threshold {r['threshold']}: {100 * r['filtered_at_threshold']:.1f}% of bad "
-                  f"(backward, random, corrupted) chunks (paper: about 80% at 0.08). Mean forward label "
-                  f"{r['label_scale']['mean_forward_target']:.4f}; {r['samples']} chunks per type."]
+        bv = r.get("by_verifier") or {"demo": r}
+        for v, cell in bv.items():
+            lines += [f"Verifier `{v}`: % of chunks per score bin.", "",
+                      "| progress | " + " | ".join(types) + " |", "|---|" + "---|" * len(types)]
+            for i, b in enumerate(r["bins"]):
+                lines.append(f"| {b} | " + " | ".join(f"{100 * cell['histogram'][t][i]:.1f}" for t in types) + " |")
+            lines.append("| mean | " + " | ".join(f"{cell['mean'][t]:.4f}" for t in types) + " |")
+            lines.append("| paper mean | " + " | ".join(f"{PAPER['ood_verification'][t]:.4f}" for t in types) + " |")
+            lines += ["", f"Filtered at threshold {r['threshold']}: {100 * cell['filtered_at_threshold']:.1f}% of bad "
+                      "(backward, random, corrupted) chunks (paper: about 80% at 0.08).", ""]
+        lines += [f"Mean forward label {r['label_scale']['mean_forward_target']:.4f}; {r['samples']} chunks per type."]
     elif name == "step_count":
-        lines += [f"Policy `{r['policy']}`, k = {r['k']} policy chunks per decision.", "",
-                  "| execute | mean steps per completed subtask | task 1 success | avg len (95% CI) |", "|---|---|---|---|"]
-        for arm in ("high", "low"):
-            a = r[arm]
-            lines.append(f"| {arm}est-scoring | {_f(a['mean_steps'], 1)} | {100 * a['success']:.1f} | "
-                         f"{a['avg_len']:.2f} {_ci(a['avg_len_ci'])} |")
+        bv = r.get("by_verifier") or {"demo": r}
+        lines += [f"Policy `{r['policy']}`, k = {r['k']} policy chunks per decision, the highest- or the lowest-scored "
+                  "executed (same chains).", "",
+                  "| verifier | execute | mean steps per completed subtask | task 1 success | avg len (95% CI) |",
+                  "|---|---|---|---|---|"]
+        for v, cell in bv.items():
+            for arm in ("high", "low"):
+                a = cell[arm]
+                lines.append(f"| {v} | {arm}est-scoring | {_f(a['mean_steps'], 1)} | {100 * a['success']:.1f} | "
+                             f"{a['avg_len']:.2f} {_ci(a['avg_len_ci'])} |")
+            if "high_vs_low" in cell:
+                g = cell["high_vs_low"]
+                lines.append(f"| {v} | highest - lowest | | | {g['gain']:+.2f} {_ci(g['gain_ci'])} |")
     elif name == "candidate_count":
         bv = r.get("by_verifier") or {"demo": {k: r[k] for k in ("threshold", "n", "avg_len", "avg_len_ci")}}
         lines += [f"Policy `{r['policy']}` (base avg len {r['base_avg_len']:.2f}); n = N policy draws + n - N "
@@ -319,6 +331,123 @@ def write_experiment(out: pathlib.Path, name: str, r: dict) -> None:
     plot(name, clean, out / f"{name}.png")
 
 
+def _verdict(gain: dict | None, sign: float = 1.0) -> str:
+    """A paired gain's direction against the paper's (sign +1: the paper's arm is better)."""
+    if gain is None:
+        return "not run"
+    lo, hi = (sign * x for x in gain["gain_ci"])
+    lo, hi = min(lo, hi), max(lo, hi)
+    return "yes" if lo > 0 else "opposite" if hi < 0 else "not resolved (CI spans 0)"
+
+
+def _g(gain: dict) -> str:
+    return f"{gain['gain']:+.2f} {_ci(gain['gain_ci'])}"
+
+
+def claims(results: pathlib.Path) -> list[tuple[str, str, str, str]]:
+    """Every claim of the paper that the suite's experiments test, as (claim, paper, ours, reproduced
+    in direction), read from the experiments' JSON under `results`; a claim whose experiment has not
+    run there says so. "yes" needs a paired 95% CI on the paper's side of zero where ours has one."""
+    results = pathlib.Path(results)
+
+    def load(name):
+        f = results / f"{name}.json"
+        return json.loads(f.read_text()) if f.exists() else None
+
+    rows = []
+    mt = load("main_table")
+    for pol, (pname, pb, pt) in PAPER["main_table"].items():
+        for split in ("seen", "held-out"):
+            row = next((v for v in (mt or {}).get("rows", {}).values()
+                        if v["policy"] == pol and v["instructions"] == split), None)
+            claim = f"TapSampling beats the base policy ({pol} policy, {split} instructions)"
+            g = None if row is None else row["gain_vs_base"].get("tap_tuned[demo]")
+            ours = "not run" if g is None else f"{row['arms']['base']['avg_len']:.2f} -> " \
+                f"{row['arms']['tap_tuned[demo]']['avg_len']:.2f}, {_g(g)}"
+            rows.append((claim, f"{pname}: {pb:.2f} -> {pt:.2f}", ours, _verdict(g)))
+    sa = load("sampling_ablation")
+    pa = PAPER["sampling_ablation"]
+    for key, (hi, lo) in (("posterior_vs_gaussian", ("posterior", "gaussian")), ("policy_vs_posterior", ("policy", "posterior"))):
+        g = None if sa is None else sa.get("pairs", {}).get(key)
+        ours = "not run" if g is None else f"{sa['arms'][hi]['avg_len']:.2f} vs {sa['arms'][lo]['avg_len']:.2f}, {_g(g)}"
+        rows.append((f"sampling: {hi} candidates >= {lo} candidates (avg len)", f"{pa[hi][0]:.2f} vs {pa[lo][0]:.2f}",
+                     ours, _verdict(g)))
+    if sa is None:
+        rows.append(("latency per decision: Gaussian < posterior < policy sampling", "465 < 488 < 2638 ms", "not run",
+                     "not run"))
+    else:
+        lat = [sa["arms"][a]["latency_ms"] for a in ("gaussian", "posterior", "policy")]
+        rows.append(("latency per decision: Gaussian < posterior < policy sampling", "465 < 488 < 2638 ms",
+                     " < ".join(f"{x:.2f}" for x in lat) + " ms", "yes" if lat[0] <= lat[1] < lat[2] else "no"))
+    mm = load("mmd")
+    ours = "not run" if mm is None else ", ".join(f"{a:.3f} vs {b:.3f}" for a, b in zip(mm["posterior"], mm["gaussian"]))
+    rows.append(("MMD to the policy's samples: posterior < Gaussian at every bandwidth",
+                 ", ".join(f"{a:.3f} vs {b:.3f}" for a, b in zip(PAPER["mmd"]["posterior"], PAPER["mmd"]["gaussian"])),
+                 ours, "not run" if mm is None else
+                 "yes" if all(a < b for a, b in zip(mm["posterior"], mm["gaussian"])) else "no"))
+    ood = load("ood_verification")
+    po = PAPER["ood_verification"]
+    order = ("forward", "half_speed", "random", "corrupted", "backward")
+    for v, cell in ((ood or {}).get("by_verifier") or ({"demo": ood} if ood else {"demo": None})).items():
+        if cell is None:
+            rows.append(("verification: forward > half-speed > random ~ corrupted > backward (mean score)",
+                         " > ".join(f"{po[t]:.3f}" for t in order), "not run", "not run"))
+            rows.append(("verification: about 80% of bad chunks filtered at 0.08", "80%", "not run", "not run"))
+            continue
+        m = cell["mean"]
+        ok = m["forward"] > m["half_speed"] > max(m["random"], m["corrupted"]) and \
+            min(m["random"], m["corrupted"]) > m["backward"]
+        rows.append((f"verification ({v} verifier): forward > half-speed > random ~ corrupted > backward (mean score)",
+                     " > ".join(f"{po[t]:.3f}" for t in order), " / ".join(f"{m[t]:.3f}" for t in order),
+                     "yes" if ok else "no"))
+        f = cell["filtered_at_threshold"]
+        rows.append((f"verification ({v} verifier): about 80% of bad chunks filtered at 0.08", "80%", f"{100 * f:.0f}%",
+                     "yes" if abs(f - po["filtered"]) <= 0.1 else "no"))
+    sc = load("step_count")
+    for v, cell in ((sc or {}).get("by_verifier") or ({"demo": sc} if sc else {"demo": None})).items():
+        claim = f"executing the highest-scored chunk takes fewer steps than the lowest-scored ({v} verifier)"
+        if cell is None:
+            rows.append((claim, "Fig. 5: fewer", "not run", "not run"))
+            continue
+        hs, ls = cell["high"]["mean_steps"], cell["low"]["mean_steps"]
+        g = cell.get("high_vs_low")
+        ours = f"{_f(hs, 1)} vs {_f(ls, 1)} steps; avg len {cell['high']['avg_len']:.2f} vs {cell['low']['avg_len']:.2f}" \
+            + (f", {_g(g)}" if g else "")
+        steps = "no subtask completed" if hs is None or ls is None else "yes" if hs < ls else "no"
+        rows.append((claim, "Fig. 5: fewer", ours, steps + (f"; avg len {_verdict(g)}" if g else "")))
+    cc = load("candidate_count")
+    for v, cell in ((cc or {}).get("by_verifier") or {"demo": None}).items():
+        claim = f"more candidates do not hurt (n = 24 vs n = N, {v} verifier)"
+        g = None
+        if cell is not None and 24 in cell["n"] and cell.get("gain_vs_m0"):
+            g = cell["gain_vs_m0"][cell["n"].index(24)]
+        rows.append((claim, "App. G: flat to rising", "not run" if g is None else _g(g),
+                     "not run" if g is None else "yes" if g["gain_ci"][0] > 0 else
+                     "opposite" if g["gain_ci"][1] < 0 else "flat (CI spans 0)"))
+    ld = load("latent_dim")
+    if ld is None or 8 not in ld["latent"]:
+        rows.append(("latent 8 reconstructs worse than 16-32; 16-32 comparable", "App. A: 8 markedly higher loss",
+                     "not run", "not run"))
+    else:
+        rec = dict(zip(ld["latent"], ld["val_recon"]))
+        larger = [rec[d] for d in rec if d > 8]
+        rows.append(("latent 8 reconstructs worse than 16-32; 16-32 comparable", "App. A: 8 markedly higher loss",
+                     ", ".join(f"{d}: {x:.4f}" for d, x in rec.items()),
+                     "yes" if larger and rec[8] > max(larger) else "no"))
+    rb = load("retry_bound")
+    ours = "not run" if rb is None else ", ".join(f"{n}: {a:.2f}" for n, a in zip(rb["retries"], rb["avg_len"]))
+    rows.append(("retries raise the average length (oracle pass@k; non-decreasing by construction, the size is the claim)",
+                 "0: 4.39, 1: 4.61, 4: 4.72", ours, "not run" if rb is None else
+                 "yes" if rb["avg_len"][-1] > rb["avg_len"][0] else "no"))
+    return rows
+
+
+def claims_markdown(results: pathlib.Path) -> str:
+    lines = ["| claim of the paper | paper | ours | reproduced in direction |", "|---|---|---|---|"]
+    lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in claims(results)]
+    return "\n".join(lines) + "\n"
+
+
 ORDER = ("main_table", "single_task", "sampling_ablation", "mmd", "ood_verification", "step_count", "candidate_count", "latent_dim",
          "retry_bound", "diagnosis", "label_ranking", "soak")
 
@@ -339,6 +468,7 @@ def gather(cfg: ReportConfig) -> str:
     parts = ["# TapSampling on the MJX tabletop suite: the paper's experiments", ""]
     if cfg.command:
         parts += ["Produced by:", "", "    " + cfg.command, ""]
+    parts += ["## The paper's claims, side by side", "", claims_markdown(cfg.results)]
     for n in found:
         r = json.loads((cfg.results / f"{n}.json").read_text())
         parts += [markdown(n, r), f"![{n}]({n}.png)", ""]

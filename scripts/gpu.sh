@@ -6,6 +6,8 @@
 #   bash scripts/gpu.sh main report           # some stages (the earlier ones' outputs must exist under ROOT)
 #   MODELS=shipped bash scripts/gpu.sh main   # the main table of exported models (a folder of <stage>.npz)
 #   PRESET=tiny ROOT=/tmp/smoke bash scripts/gpu.sh   # a CPU smoke test of this script
+#   bash scripts/gpu.sh paper                 # the paper's other experiments with the shipped models (below)
+#   PAPER="mmd latent_dim" bash scripts/gpu.sh paper   # some of them (re-run by experiment)
 #
 # ROOT (default runs/$PRESET) holds the run; OUT (default results/gpu; the device tool sets its own)
 # receives, the moment each exists: log.txt, training.{md,json}, models.tgz (the inference-only
@@ -13,6 +15,13 @@
 # Wheels under .whl (../shared/tools/device-wheels.sh: MuJoCo, tyro, websockets) are installed when
 # MuJoCo or tyro is missing. Extra flags for every train.all call go in TRAIN_FLAGS, for the
 # experiments in EVAL_FLAGS; the experiments of stage main in ONLY (default: main_table single_task). Re-running a trainer stage replaces that stage's run (--overwrite).
+# Stage paper: the paper's experiments beyond the main table (PAPER, default: ood_verification mmd
+# step_count sampling_ablation retry_bound candidate_count latent_dim), one process each in that
+# order (the verification and step-count ablations with both verifiers, the others with the paper's),
+# on MODELS (default: the shipped set) with the thresholds that the committed main table tuned
+# (TUNING, default results/main_table.json). It collects PAPER_EPISODES demonstrations
+# per task (default 64) into ROOT/demos when none are there (OOD chunks, MMD states, the latent
+# sweep's VAEs); counts are the preset's (EVAL_FLAGS overrides them, e.g. --ablation-chains 1000).
 # Trainer stages named one after another run side by side, one process each, sharing the GPU's memory
 # (PARALLEL=0: one after another); each merges its own row into training.json.
 set -euo pipefail
@@ -29,8 +38,8 @@ PARALLEL=${PARALLEL:-1}
 case $PARALLEL in 0|1) ;; *) echo "gpu.sh: PARALLEL must be 0 or 1, got '$PARALLEL'"; exit 2 ;; esac
 read -r -a list <<< "$stages"
 for stage in "${list[@]}"; do
-  case $stage in collect|policy-flow|policy-token|vae|verifier|main|report) ;;
-    *) echo "gpu.sh: unknown stage $stage (stages: ${all[*]} main report)"; exit 2 ;;
+  case $stage in collect|policy-flow|policy-token|vae|verifier|main|paper|report) ;;
+    *) echo "gpu.sh: unknown stage $stage (stages: ${all[*]} main paper report)"; exit 2 ;;
   esac
 done
 if [ "$(printf '%s\n' "${list[@]}" | sort | uniq -d)" ]; then  # two trainers would share one folder
@@ -110,6 +119,25 @@ while [ $i -lt ${#list[@]} ]; do
             python3 -m eval.experiments "$PRESET" --models "${MODELS:-$ROOT}" --only "$exp" --out "$ROOT/results" ${EVAL_FLAGS:-}
             pack results results
           done ;;
+    paper) models=$ROOT/paper-models  # a folder of exports: the latent sweep writes its VAEs beside them
+           src=${MODELS:-tapjax/assets/pretrained/tabletop}
+           mkdir -p "$models" "$ROOT/results"
+           for f in "$src"/*.npz; do ln -sf "$(realpath "$f")" "$models/"; done
+           tuning=${TUNING:-results/main_table.json}
+           if [ ! -e "$ROOT/results/main_table.json" ] && [ -e "$tuning" ]; then cp "$tuning" "$ROOT/results/main_table.json"; fi
+           if [ ! -d "$ROOT/demos" ]; then
+             python3 -m train.all "$PRESET" --root "$ROOT" --skip "${all[@]:1}" --episodes-per-task "${PAPER_EPISODES:-64}" \
+               --chains 0 --closed-loop False --report "$OUT/training.md"
+           fi
+           for exp in ${PAPER:-ood_verification mmd step_count sampling_ablation retry_bound candidate_count latent_dim}; do
+             t1=$SECONDS
+             case $exp in ood_verification|step_count) vs="demo sim" ;; *) vs=demo ;; esac  # both verifiers where cheap
+             python3 -m eval.experiments "$PRESET" --models "$models" --data "$ROOT/demos" --only "$exp" \
+               --policies flow --verifiers $vs --out "$ROOT/results" ${EVAL_FLAGS:-} \
+               || echo "gpu.sh: experiment $exp failed (rc $?); the next one runs"
+             echo "gpu.sh: experiment $exp done in $((SECONDS - t1)) s (total $SECONDS s)"
+             pack results results
+           done ;;
     report) python3 -m eval.report --results "$ROOT/results" \
               --command "bash scripts/gpu.sh (commit ${COMMIT:-$(git rev-parse --short HEAD 2>/dev/null || echo '?')})" ;;
   esac
