@@ -198,9 +198,15 @@ class PolicyConfig:
     decoder of action tokens attends to it.
 
     kind "flow": flow matching (rectified flow) on the (H, A) chunk, `flow_steps` Euler steps from
-    Gaussian noise (the Diffusion Policy analogue). kind "token": each action dimension quantised into
-    `num_bins` bins over [action_low, action_high], the H * A tokens sampled autoregressively with
-    `temperature` (the OpenVLA analogue; temperature 0 = greedy).
+    Gaussian noise (the Diffusion Policy analogue). kind "token": the chunk as `num_tokens` discrete
+    tokens of `num_bins` values, sampled autoregressively with `temperature` (the OpenVLA analogue;
+    temperature 0 = greedy). Its `tokenizer`:
+      "bins"  each action value quantised into num_bins bins over [action_low, action_high]; the
+              H * A tokens step-major (OpenVLA's);
+      "dct"   the chunk's orthonormal DCT-II along time, per action dimension (pi0-FAST's transform),
+              each coefficient rounded at resolution 1 / dct_scale; the first dct_keep frequencies
+              of every dimension, frequency-major (the chunk's coarse shape first), dct_keep * A
+              tokens; decoding sets the dropped frequencies to zero and clips to the action range.
     """
 
     kind: PolicyKind = "flow"  # "flow" (flow matching) or "token" (autoregressive action tokens)
@@ -216,10 +222,20 @@ class PolicyConfig:
     action_low: float = -1.0  # token: the bins' range, low end (flow: the clip)
     action_high: float = 1.0  # token: the bins' range, high end (flow: the clip)
     temperature: float = 1.0  # token: sampling temperature (0 = greedy)
+    tokenizer: Literal["bins", "dct"] = "bins"  # token: "bins" (a token per action value) or "dct" (DCT coefficients)
+    dct_scale: float = 10.0  # token "dct": coefficients rounded to multiples of 1 / dct_scale
+    dct_keep: int | None = None  # token "dct": frequencies kept per action dimension (None: all H)
 
     @property
     def obs_dim(self) -> int:
         return self.backbone.obs_dim
+
+    @property
+    def num_tokens(self) -> int:
+        """Tokens per chunk of the token policy: H * A ("bins") or dct_keep * A ("dct")."""
+        if self.tokenizer == "dct":
+            return (self.horizon if self.dct_keep is None else self.dct_keep) * self.action_dim
+        return self.horizon * self.action_dim
 
     def __post_init__(self):
         n = type(self).__name__
@@ -234,6 +250,19 @@ class PolicyConfig:
                self.action_high)
         _check(self.temperature >= 0 and math.isfinite(self.temperature), n, "temperature", "a finite number >= 0",
                self.temperature)
+        _check(self.tokenizer in ("bins", "dct"), n, "tokenizer", "'bins' or 'dct'", self.tokenizer)
+        if self.tokenizer == "dct":
+            _check(self.dct_scale > 0 and math.isfinite(self.dct_scale), n, "dct_scale", "a finite number > 0",
+                   self.dct_scale)
+            _check(self.dct_keep is None or (isinstance(self.dct_keep, int) and 1 <= self.dct_keep <= self.horizon),
+                   n, "dct_keep", f"None or an int in [1, horizon={self.horizon}]", self.dct_keep)
+            # Every chunk in the action range must tokenize without clipping: an orthonormal DCT-II
+            # coefficient of H values in [-a, a] is at most sqrt(2 H) * a in size.
+            bound = math.sqrt(2 * self.horizon) * max(abs(self.action_low), abs(self.action_high)) * self.dct_scale
+            _check(bound < self.num_bins // 2, n, "num_bins",
+                   f"> 2 * sqrt(2 H) * max|action| * dct_scale = {2 * bound:.1f} for the DCT tokenizer to cover the "
+                   f"action range [{self.action_low}, {self.action_high}] (H = {self.horizon}, dct_scale = "
+                   f"{self.dct_scale}); raise num_bins or lower dct_scale", self.num_bins)
 
 
 STRATEGIES = ("posterior", "gaussian", "policy")  # the samplers of `tapjax.inference.SAMPLERS`

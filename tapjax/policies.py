@@ -6,8 +6,9 @@ one backbone pass:
 
   "flow"   x_0 ~ N(0, I) (H, A); x_{t + 1/S} = x_t + v(x_t, t) / S for S = flow_steps Euler steps;
            trained by flow matching: x_t = (1 - t) x_0 + t x_1, v* = x_1 - x_0, t ~ U(0, 1).
-  "token"  every action dimension quantised into num_bins bins; the H * A tokens (step-major)
-           sampled one at a time with temperature; trained by next-token cross-entropy.
+  "token"  the chunk as discrete tokens (`tokenize`: a bin per action value, or the chunk's DCT
+           coefficients, pi0-FAST's transform), sampled one at a time with temperature and a
+           key/value cache; trained by next-token cross-entropy.
 
     model = policies.init_model(PolicyConfig(kind="flow"), key)
     chunks = policies.sample(model, obs, instruction, key, num_draws=4)      # (B, 4, H, A)
@@ -109,13 +110,38 @@ def from_bins(bins: jax.Array, c: PolicyConfig) -> jax.Array:
     return c.action_low + (bins.astype(jnp.float32) + 0.5) * (c.action_high - c.action_low) / c.num_bins
 
 
+def tokenize(actions: jax.Array, c: PolicyConfig) -> jax.Array:
+    """Chunks (..., H, A) -> tokens (..., c.num_tokens) int32 in [0, num_bins), as `c.tokenizer` says:
+    "bins" step-major bin ids; "dct" the first dct_keep DCT-II coefficients (orthonormal, along
+    time) of every action dimension, frequency-major, rounded at 1 / dct_scale and offset by
+    num_bins // 2 (the config guarantees that no chunk in the action range is clipped)."""
+    if c.tokenizer == "bins":
+        return to_bins(actions, c).reshape(actions.shape[:-2] + (c.num_tokens,))
+    x = jnp.clip(actions, c.action_low, c.action_high)
+    coef = jax.scipy.fft.dct(x, type=2, axis=-2, norm="ortho")[..., : c.num_tokens // c.action_dim, :]
+    tok = jnp.round(coef * c.dct_scale).astype(jnp.int32) + c.num_bins // 2
+    return jnp.clip(tok, 0, c.num_bins - 1).reshape(actions.shape[:-2] + (c.num_tokens,))
+
+
+def detokenize(tokens: jax.Array, c: PolicyConfig) -> jax.Array:
+    """Tokens (..., c.num_tokens) -> chunks (..., H, A) in [action_low, action_high] (`tokenize`'s inverse
+    up to its rounding: half a bin per value, or 1 / (2 dct_scale) per coefficient)."""
+    lead = tokens.shape[:-1]
+    if c.tokenizer == "bins":
+        return from_bins(tokens.reshape(lead + (c.horizon, c.action_dim)), c)
+    keep = c.num_tokens // c.action_dim
+    coef = (tokens.reshape(lead + (keep, c.action_dim)) - c.num_bins // 2).astype(jnp.float32) / c.dct_scale
+    coef = jnp.pad(coef, [(0, 0)] * len(lead) + [(0, c.horizon - keep), (0, 0)])  # the dropped frequencies: zero
+    return jnp.clip(jax.scipy.fft.idct(coef, type=2, axis=-2, norm="ortho"), c.action_low, c.action_high)
+
+
 class TokenPolicy(nnx.Module):
     def __init__(self, config: PolicyConfig, rngs: nnx.Rngs):
         c = self.config = config
         d = c.width
         self.encoder = _Encoder(c, rngs)
         self.embed = nnx.Embed(c.num_bins + 1, d, rngs=rngs)  # id num_bins = begin-of-chunk
-        self.pos = nnx.Param(nnx.initializers.normal(0.02)(rngs.params(), (c.horizon * c.action_dim, d)))
+        self.pos = nnx.Param(nnx.initializers.normal(0.02)(rngs.params(), (c.num_tokens, d)))
         self.blocks = nnx.List([HeadBlock(d, c.mlp_dim, c.num_heads, rngs) for _ in range(c.num_layers)])
         self.out_norm = nnx.LayerNorm(d, rngs=rngs)
         self.out = nnx.Linear(d, c.num_bins, rngs=rngs)
@@ -128,11 +154,11 @@ class TokenPolicy(nnx.Module):
         return self.out(self.out_norm(h))
 
     def sample(self, obs, instruction, key, num_draws: int):
-        """The H * A tokens one at a time with a key/value cache per block (one token's work per
+        """The chunk's tokens one at a time with a key/value cache per block (one token's work per
         step, not a full pass); the memory's keys and values are computed once."""
         c = self.config
         mem, mask = self.encoder(obs, instruction)
-        b, s = obs.shape[0], c.horizon * c.action_dim
+        b, s = obs.shape[0], c.num_tokens
         kv_mem = [blk.memory_kv(mem) for blk in self.blocks]
         nh = c.num_heads
         empty = jnp.zeros((b, num_draws, s, nh, c.width // nh), mem.dtype)
@@ -156,14 +182,14 @@ class TokenPolicy(nnx.Module):
         start = jnp.full((b, num_draws), c.num_bins, jnp.int32)
         out = jnp.zeros((b, num_draws, s), jnp.int32)
         _, _, out = jax.lax.fori_loop(0, s, step, (start, caches, out))
-        return from_bins(out.reshape(b, num_draws, c.horizon, c.action_dim), c)
+        return detokenize(out, c)
 
     def sample_full_passes(self, obs, instruction, key, num_draws: int):
-        """The same draw without a cache: a full causal pass per token (H * A passes; kept as the
-        reference the cached sampler is tested and benchmarked against)."""
+        """The same draw without a cache: a full causal pass per token (num_tokens passes; kept as
+        the reference the cached sampler is tested and benchmarked against)."""
         c = self.config
         mem, mask = self.encoder(obs, instruction)
-        b, s = obs.shape[0], c.horizon * c.action_dim
+        b, s = obs.shape[0], c.num_tokens
         seq = jnp.full((b, num_draws, s + 1), c.num_bins, jnp.int32)
 
         def step(i, seq):
@@ -175,13 +201,13 @@ class TokenPolicy(nnx.Module):
             return seq.at[:, :, i + 1].set(tok)
 
         out = jax.lax.fori_loop(0, s, step, seq)[:, :, 1:]
-        return from_bins(out.reshape(b, num_draws, c.horizon, c.action_dim), c)
+        return detokenize(out, c)
 
     def loss(self, obs, instruction, actions, key):
         del key
         c = self.config
         mem, mask = self.encoder(obs, instruction)
-        target = to_bins(actions, c).reshape(actions.shape[0], 1, -1)  # (B, 1, S)
+        target = tokenize(actions, c)[:, None]  # (B, 1, S)
         inputs = jnp.concatenate([jnp.full(target.shape[:2] + (1,), c.num_bins), target[..., :-1]], axis=-1)
         logp = jax.nn.log_softmax(self.logits(mem, mask, inputs), axis=-1)
         return -jnp.mean(jnp.take_along_axis(logp, target[..., None], axis=-1))

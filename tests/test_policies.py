@@ -1,4 +1,4 @@
-"""The two base policies: shapes, stochasticity, the bin code, and use inside sample_and_select."""
+"""The two base policies: shapes, stochasticity, the token codes (bins, DCT), and use inside sample_and_select."""
 
 import dataclasses
 
@@ -16,8 +16,9 @@ O = BB.obs_dim
 
 
 def _cfg(kind, **kw):
+    kw = {"num_bins": 32, **kw}
     return PolicyConfig(kind=kind, horizon=10, action_dim=7, backbone=BB, width=32, mlp_dim=64, num_heads=2,
-                        num_layers=2, num_bins=32, flow_steps=4, **kw)
+                        num_layers=2, flow_steps=4, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -104,3 +105,64 @@ def test_the_token_policy_kv_cache_draws_what_full_passes_draw(inputs):
         a = jax.jit(lambda mm, o, t, k: mm.module().sample(o, t, k, 3))(m, obs, instr, jax.random.key(3))
         b = jax.jit(lambda mm, o, t, k: mm.module().sample_full_passes(o, t, k, 3))(m, obs, instr, jax.random.key(3))
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def _dct(**kw):
+    return _cfg("token", **{"tokenizer": "dct", "num_bins": 256, "dct_scale": 10.0, **kw})
+
+
+def test_dct_tokens_of_a_constant_chunk_by_hand():
+    c = _dct()
+    a = jnp.zeros((10, 7)).at[:, 0].set(0.3)  # dim 0 held at 0.3: only its zero frequency is non-zero
+    tok = np.asarray(policies.tokenize(a, c))
+    # orthonormal DCT-II: coefficient 0 = 0.3 * sqrt(10) = 0.949 -> round(9.49) = 9, offset by 256 // 2
+    assert tok.shape == (70,) and tok[0] == 128 + 9 and np.all(tok[1:] == 128)
+    back = np.asarray(policies.detokenize(jnp.asarray(tok), c))
+    np.testing.assert_allclose(back[:, 0], 0.9 / np.sqrt(10), atol=1e-6)  # 9 / 10 / sqrt(10)
+    np.testing.assert_allclose(back[:, 1:], 0.0, atol=1e-6)
+
+
+def test_dct_round_trip_error_is_the_rounding_and_low_frequencies_come_first():
+    c = _dct()
+    a = jax.random.uniform(jax.random.key(0), (64, 10, 7), minval=-1, maxval=1)
+    back = policies.detokenize(policies.tokenize(a, c), c)
+    err = np.asarray(back - a)
+    # per coefficient at most 1 / (2 dct_scale); the orthonormal inverse keeps the L2 norm per dimension
+    assert np.sqrt((err ** 2).sum(axis=1)).max() <= np.sqrt(10) * 0.5 / c.dct_scale + 1e-5
+    assert np.sqrt((err ** 2).mean()) < 0.5 / c.dct_scale
+    # a smooth chunk (a ramp) is kept by its first 3 frequencies; tokens are frequency-major
+    k3 = _dct(dct_keep=3)
+    ramp = jnp.broadcast_to(jnp.linspace(-0.5, 0.5, 10)[:, None], (10, 7))
+    assert k3.num_tokens == 21 and policies.tokenize(ramp, k3).shape == (21,)
+    assert float(jnp.max(jnp.abs(policies.detokenize(policies.tokenize(ramp, k3), k3) - ramp))) < 0.06
+    full = np.asarray(policies.tokenize(ramp, c)).reshape(10, 7)  # row f: frequency f of the 7 dims
+    assert np.all(full[0] == 128) and np.all(full[1] != 128) and np.all(np.abs(full[3:] - 128) <= 1)
+
+
+def test_a_dct_token_policy_samples_chunks_with_the_cache_and_without():
+    obs = jax.random.normal(jax.random.key(0), (2, O))
+    instr = jnp.asarray(tapjax.language.embed(["lift the red block", "open the drawer"]))
+    m = policies.init_model(_dct(dct_keep=4), 1)
+    x = policies.sample(m, obs, instr, jax.random.key(2), num_draws=3)
+    assert x.shape == (2, 3, 10, 7) and float(jnp.abs(x).max()) <= 1.0
+    ref = m.module().sample_full_passes(obs, instr, jax.random.key(2), 3)
+    np.testing.assert_allclose(np.asarray(x), np.asarray(ref), atol=1e-5)
+    assert np.isfinite(float(m.module().loss(obs, instr, x[:, 0], jax.random.key(3))))
+
+
+@pytest.mark.parametrize("kw, field", [({"dct_scale": 40.0}, "num_bins"), ({"dct_keep": 11}, "dct_keep"),
+                                       ({"dct_scale": 0.0}, "dct_scale"), ({"tokenizer": "fast"}, "tokenizer")])
+def test_a_tokenizer_that_does_not_fit_the_action_space_is_refused(kw, field):
+    with pytest.raises(ValueError, match=field):
+        _dct(**kw)
+
+
+def test_a_checkpoint_of_another_tokenizer_is_named(tmp_path):
+    from tapjax import checkpoint, pretrained
+
+    bins, dct = _cfg("token", num_bins=256), _dct()
+    diff = checkpoint.config_diff({"model_config": dataclasses.asdict(bins)}, {"model_config": dataclasses.asdict(dct)})
+    assert any(d.startswith("model_config.tokenizer") for d in diff)  # what `--resume` refuses with
+    path = pretrained.export(tmp_path / "policy-token.npz", policies.init_model(dct, 0), {})
+    back, _ = pretrained.load_file(path)
+    assert back.config.tokenizer == "dct" and back.config.num_tokens == 70
