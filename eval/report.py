@@ -344,15 +344,16 @@ def _g(gain: dict) -> str:
     return f"{gain['gain']:+.2f} {_ci(gain['gain_ci'])}"
 
 
-def claims(results: pathlib.Path) -> list[tuple[str, str, str, str]]:
+def claims(*folders: pathlib.Path) -> list[tuple[str, str, str, str]]:
     """Every claim of the paper that the suite's experiments test, as (claim, paper, ours, reproduced
-    in direction), read from the experiments' JSON under `results`; a claim whose experiment has not
-    run there says so. "yes" needs a paired 95% CI on the paper's side of zero where ours has one."""
-    results = pathlib.Path(results)
+    in direction), read from the experiments' JSON in `folders` (an experiment's file from the first
+    folder that has one); a claim whose experiment has not run says so. "yes" needs a paired 95% CI
+    on the paper's side of zero where ours has one."""
+    folders = [pathlib.Path(f) for f in folders]
 
     def load(name):
-        f = results / f"{name}.json"
-        return json.loads(f.read_text()) if f.exists() else None
+        found = [f / f"{name}.json" for f in folders if (f / f"{name}.json").exists()]
+        return json.loads(found[0].read_text()) if found else None
 
     rows = []
     mt = load("main_table")
@@ -442,9 +443,9 @@ def claims(results: pathlib.Path) -> list[tuple[str, str, str, str]]:
     return rows
 
 
-def claims_markdown(results: pathlib.Path) -> str:
+def claims_markdown(*folders: pathlib.Path) -> str:
     lines = ["| claim of the paper | paper | ours | reproduced in direction |", "|---|---|---|---|"]
-    lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in claims(results)]
+    lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in claims(*folders)]
     return "\n".join(lines) + "\n"
 
 
@@ -458,6 +459,8 @@ class ReportConfig:
     results: pathlib.Path = pathlib.Path("results")
     out: pathlib.Path | None = None  # default <results>/REPORT.md
     command: str = ""  # the command that produced the JSON (written into the report)
+    # only print the claims table, read from these folders (the first with an experiment's JSON wins)
+    claims_from: tuple[pathlib.Path, ...] = ()
 
 
 def gather(cfg: ReportConfig) -> str:
@@ -476,6 +479,10 @@ def gather(cfg: ReportConfig) -> str:
 
 
 def main(c: ReportConfig) -> str:
+    if c.claims_from:
+        text = claims_markdown(*c.claims_from)
+        print(text)
+        return text
     text = gather(c)
     files.write_text(c.out or c.results / "REPORT.md", text)
     print(text)

@@ -264,3 +264,28 @@ def test_score_summary_on_a_hand_case():
     assert out["none_kept"] == pytest.approx({"0.0": 0.0, "0.08": 0.5})  # the second state keeps none at 0.08
     assert out["score_std_within_state"] == pytest.approx(0.025)  # (0.05 + 0) / 2
     assert out["score_std_between_states"] == pytest.approx(0.0)  # both states' means are 0.05
+
+
+def test_the_claims_table_reads_directions_from_paired_intervals(tmp_path):
+    from eval import report
+
+    def gain(lo, hi):
+        return {"gain": (lo + hi) / 2, "gain_ci": [lo, hi]}
+
+    arm = {"avg_len": 3.0, "avg_len_ci": [2.9, 3.1], "latency_ms": 1.0}
+    (tmp_path / "sampling_ablation.json").write_text(json.dumps({
+        "arms": {"none": arm, "gaussian": dict(arm, latency_ms=2.0), "posterior": dict(arm, latency_ms=3.0),
+                 "policy": dict(arm, latency_ms=9.0)},
+        "pairs": {"posterior_vs_gaussian": gain(0.05, 0.25), "policy_vs_posterior": gain(-0.3, -0.1)}}))
+    (tmp_path / "mmd.json").write_text(json.dumps({"posterior": [0.1, 0.2], "gaussian": [0.2, 0.1]}))
+    cell = {"high": {"mean_steps": None, "avg_len": 0.0}, "low": {"mean_steps": None, "avg_len": 0.0},
+            "high_vs_low": gain(0.0, 0.0)}
+    (tmp_path / "step_count.json").write_text(json.dumps({"by_verifier": {"demo": cell}}))
+    rows = {c: v for c, _, _, v in report.claims(tmp_path)}
+    assert rows["sampling: posterior candidates >= gaussian candidates (avg len)"] == "yes"
+    assert rows["sampling: policy candidates >= posterior candidates (avg len)"] == "opposite"
+    assert rows["latency per decision: Gaussian < posterior < policy sampling"] == "yes"
+    assert rows["MMD to the policy's samples: posterior < Gaussian at every bandwidth"] == "no"  # not at the second
+    step = [v for c, v in rows.items() if c.startswith("executing the highest-scored")]
+    assert step == ["no subtask completed; avg len not resolved (CI spans 0)"]
+    assert rows["TapSampling beats the base policy (flow policy, seen instructions)"] == "not run"
