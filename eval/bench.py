@@ -23,11 +23,22 @@ import numpy as np
 import tyro
 
 import configs
-from tapjax import cli
-from tapjax import envs, files, language, policies, sampling, timing, vae as vae_lib, verifier as verifier_lib
-from tapjax import rollout as R
+from tapjax import (
+    cli,
+    envs,
+    files,
+    language,
+    policies,
+    pretrained,
+    rollout,
+    sampling,
+    timing,
+    vae as vae_lib,
+    verifier as verifier_lib,
+)
 from tapjax.config import QwenBackboneConfig, SamplerConfig, VerifierConfig
-from tapjax.inference import TapModels, make_sample_and_select
+from tapjax.envs import chains
+from tapjax.inference import TapModels, make_sample_and_select, sample_more
 
 QWEN05 = QwenBackboneConfig()  # 24 x 896, 14 / 2 heads, SwiGLU 4864, 576 + 24 tokens
 ROBOMONKEY7B = QwenBackboneConfig(vocab_size=32_000, width=4096, mlp_dim=11_008, num_heads=32, num_kv_heads=32,
@@ -39,7 +50,8 @@ SECTION_NAMES = ("sampling", "token_cache", "verification", "sample_and_select",
 
 @dataclasses.dataclass(frozen=True)
 class BenchConfig:
-    preset: tyro.conf.Positional[Literal["tiny", "default"]] = "tiny"  # "tiny" (minutes on 2 CPU cores) or "default" (a GPU)
+    # "tiny" (minutes on 2 CPU cores) or "default" (a GPU)
+    preset: tyro.conf.Positional[Literal["tiny", "default"]] = "tiny"
     models: pathlib.Path | None = None  # trained models for the rollout part (a train.all root or an export)
     out: pathlib.Path = pathlib.Path("results")  # output folder of <name>.json, <name>.md and <name>.png
     name: str = "bench"  # output file stem
@@ -76,26 +88,29 @@ def sampling_latency(cfg, sizes) -> dict:
     vae = vae_lib.init_model(configs.get("default").vae, 0)
     pols = {k: _default_policy(k) for k in ("flow", "token")}
     obs, tok = _env_inputs(1, pols["flow"].config)
-    n = 4
+    n = SamplerConfig.num_policy
     for kind, pm in pols.items():
         fn = policies.policy_fn(pm.config)
         for k in sizes.sample_k:
             f = jax.jit(lambda p, o, t, key, k=k: sampling.sample_policy(fn, p, o, t, key, k))
-            out[f"policy_{kind}"][k] = timing.time_fn(f, pm, obs, tok, jax.random.key(1), repeats=cfg.repeats)["median_ms"]
+            out[f"policy_{kind}"][k] = timing.time_fn(f, pm, obs, tok, jax.random.key(1),
+                                                      repeats=cfg.repeats)["median_ms"]
     fn = policies.policy_fn(pols["flow"].config)
     four = jax.jit(lambda p, o, t, key: sampling.sample_policy(fn, p, o, t, key, n))
-    out["policy_4_draws"] = timing.time_fn(four, pols["flow"], obs, tok, jax.random.key(1), repeats=cfg.repeats)["median_ms"]
+    out["policy_4_draws"] = timing.time_fn(four, pols["flow"], obs, tok, jax.random.key(1),
+                                           repeats=cfg.repeats)["median_ms"]
     for k in sizes.sample_k:
-        m = max(k - n, 0)
+        # The samplers sample_and_select calls (tapjax.inference.SAMPLERS), with its config's
+        # Gaussian std floor and gripper vote.
+        sampler = SamplerConfig(num_policy=n, num_samples=max(k - n, 0), gripper_dims=(-1,))
 
-        def gauss(p, o, t, key, m=m):
+        def gauss(p, o, t, key, sampler=sampler):
             c = sampling.sample_policy(fn, p, o, t, key, n)
-            return jnp.concatenate([c, sampling.gaussian_sample(key, c[0], m)[None]], 1)
+            return jnp.concatenate([c, sample_more(sampler, "gaussian", None, c, key)], 1)
 
-        def post(p, v, o, t, key, m=m):
+        def post(p, v, o, t, key, sampler=sampler):
             c = sampling.sample_policy(fn, p, o, t, key, n)
-            mu, lv = v.module().encode(c[0])
-            return jnp.concatenate([c, v.module().decode(sampling.mixture_posterior_sample(key, mu, lv, m))[None]], 1)
+            return jnp.concatenate([c, sample_more(sampler, "posterior", TapModels(verifier=None, vae=v), c, key)], 1)
 
         out["gaussian"][k] = timing.time_fn(jax.jit(gauss), pols["flow"], obs, tok, jax.random.key(2),
                                             repeats=cfg.repeats)["median_ms"]
@@ -177,9 +192,11 @@ def sample_and_select_latency(cfg, sizes, dtype) -> dict:
 
     out = {}
     for k in sizes.e2e_k:
-        sas = make_sample_and_select(SamplerConfig(num_policy=4, num_samples=k - 4, gripper_dims=(-1,)), fn)
-        out[f"k{k}_ms"] = timing.time_fn(lambda *a: sas(*a).action, models, obs, tok, jax.random.key(0), None, pol,
-                                         repeats=cfg.repeats)["median_ms"]
+        n = SamplerConfig.num_policy
+        sample_and_select = make_sample_and_select(SamplerConfig(num_policy=n, num_samples=k - n, gripper_dims=(-1,)),
+                                                   fn)
+        out[f"k{k}_ms"] = timing.time_fn(lambda *a, f=sample_and_select: f(*a).action, models, obs, tok,
+                                         jax.random.key(0), None, pol, repeats=cfg.repeats)["median_ms"]
     backbone = jax.jit(lambda m, o, t: m.module().features(o, t))
     draws = jax.jit(lambda p, o, t, key: sampling.sample_policy(fn, p, o, t, key, 4))
     out["backbone_ms"] = timing.time_fn(backbone, ver, obs, tok, repeats=cfg.repeats)["median_ms"]
@@ -196,11 +213,12 @@ def batch_scaling(cfg, sizes) -> dict:
     fn = policies.policy_fn(pol.config)
     models = TapModels(verifier=verifier_lib.init_model(configs.get("default").verifier, 0),
                        vae=vae_lib.init_model(configs.get("default").vae, 0))
-    sas = make_sample_and_select(SamplerConfig(num_policy=4, num_samples=20, gripper_dims=(-1,)), fn)
+    sample_and_select = make_sample_and_select(SamplerConfig(gripper_dims=(-1,)), fn)  # N = 4, M = 20
     out = {}
     for b in sizes.batch:
         obs, tok = _env_inputs(b, pol.config)
-        t = timing.time_fn(lambda *a: sas(*a).action, models, obs, tok, jax.random.key(0), None, pol, repeats=cfg.repeats)
+        t = timing.time_fn(lambda *a: sample_and_select(*a).action, models, obs, tok, jax.random.key(0), None, pol,
+                           repeats=cfg.repeats)
         out[b] = {"ms": t["median_ms"], "decisions_per_s": b / (t["median_ms"] / 1e3)}
     return out
 
@@ -208,31 +226,30 @@ def batch_scaling(cfg, sizes) -> dict:
 def rollout_throughput(cfg, sizes) -> dict:
     """Environment / physics steps per second with the policy and with TapSampling in the loop, and
     the wall time of `sizes.chains` five-task chains with TapSampling (trained models when --models)."""
-    from eval import experiments as X
-
     env = envs.TabletopChain(envs.TabletopConfig(instructions="eval"))
     if cfg.models is not None:
-        m = X.load_models(cfg.models, ("flow",), envs.make("tabletop"))
+        m = pretrained.load_models(cfg.models, ("flow",), envs.make("tabletop"))
         pol, tap, trained = m.policies["flow"], m.tap, True
     else:
         pol = _default_policy("flow")
         tap = TapModels(verifier=verifier_lib.init_model(configs.get("default").verifier, 0),
                         vae=vae_lib.init_model(configs.get("default").vae, 0))
         trained = False
-    rc = R.rollout_config(env, "hi3", chain=True)
-    sampler = SamplerConfig(num_policy=4, num_samples=20, gripper_dims=(-1,))
-    runs = {"policy": (R.make_rollout(env, R.policy_decider(pol.config), rc), pol),
-            "tapsampling": (R.make_rollout(env, R.tap_decider(sampler, pol.config), rc), (pol, tap))}
+    rc = rollout.rollout_config(env, "hi3", chain=True)
+    sampler = SamplerConfig(gripper_dims=(-1,))  # N = 4, M = 20, the paper's threshold
+    runs = {"policy": (rollout.make_rollout(env, rollout.policy_decider(pol.config), rc), pol),
+            "tapsampling": (rollout.make_rollout(env, rollout.tap_decider(sampler, pol.config), rc), (pol, tap))}
     out = {"env_steps_per_s": {}, "physics_steps_per_s": {}, "trained_models": trained, "physics": env.physics,
            "protocol": rc.protocol}
-    mesh = R.env_mesh()
+    mesh = rollout.env_mesh()
     for arm, (run, params) in runs.items():
         out["env_steps_per_s"][arm], out["physics_steps_per_s"][arm] = {}, {}
         for b in sizes.rollout_b:
-            kn = R.knobs_for(b, 0.08, 24) if arm == "tapsampling" else None
-            R.run_batched(run, params, np.arange(b) % 1000, np.zeros(b, int), kn, b, mesh)  # compile + warm-up
+            knobs = rollout.knobs_for(b, sampler.threshold, sampler.num_candidates) if arm == "tapsampling" else None
+            ids = np.arange(b) % chains.NUM_EVAL_CHAINS
+            rollout.run_batched(run, params, ids, np.zeros(b, int), knobs, b, mesh)  # compile + warm-up
             t0 = time.perf_counter()
-            rec = R.run_batched(run, params, np.arange(b) % 1000, np.ones(b, int), kn, b, mesh)
+            rec = rollout.run_batched(run, params, ids, np.ones(b, int), knobs, b, mesh)
             dt = time.perf_counter() - t0
             steps = int(rec.steps_at.sum())
             out["env_steps_per_s"][arm][b] = steps / dt
@@ -241,7 +258,8 @@ def rollout_throughput(cfg, sizes) -> dict:
     b = max(sizes.rollout_b)
     run, params = runs["tapsampling"]
     t0 = time.perf_counter()
-    rec = R.run_batched(run, params, np.arange(n) % 1000, np.full(n, 2), R.knobs_for(n, 0.08, 24), b, mesh)
+    rec = rollout.run_batched(run, params, np.arange(n) % chains.NUM_EVAL_CHAINS, np.full(n, 2),
+                              rollout.knobs_for(n, sampler.threshold, sampler.num_candidates), b, mesh)
     out[f"chains_{n}_tapsampling_s"] = time.perf_counter() - t0
     out["chains_avg_len"] = float(rec.completed.mean())
     return out
@@ -340,8 +358,10 @@ def markdown(r: dict) -> str:
         lines += ["## sample_and_select vs its floor (one env, qwen-shaped verifier, N = 4 flow draws)", "",
                   "| | ms |", "|---|---|"] + [f"| {k} | {v:.3f} |" for k, v in e.items()] + [""]
     if "batch_scaling" in r:
-        lines += ["## Batch scaling (K = 24, state verifier)", "", "| envs | ms / call | decisions/s |", "|---|---|---|"]
-        lines += [f"| {b} | {v['ms']:.2f} | {v['decisions_per_s']:,.0f} |" for b, v in r["batch_scaling"].items()] + [""]
+        lines += ["## Batch scaling (K = 24, state verifier)", "", "| envs | ms / call | decisions/s |",
+                  "|---|---|---|"]
+        lines += [f"| {b} | {v['ms']:.2f} | {v['decisions_per_s']:,.0f} |" for b,
+                  v in r["batch_scaling"].items()] + [""]
     if "rollout" in r:
         ro = r["rollout"]
         lines += [f"## Rollouts (five-task chains; trained models: {ro['trained_models']})", "",
@@ -378,9 +398,7 @@ def plot(r: dict, path: pathlib.Path) -> None:
         axes[1].set(xscale="log", yscale="log", xlabel="candidates k", ylabel="ms", title="Verification")
         axes[1].legend(fontsize=7)
     fig.tight_layout()
-    with files.replacing(path) as tmp:
-        fig.savefig(tmp, dpi=110)
-    plt.close(fig)
+    files.write_figure(path, fig)
 
 
 if __name__ == "__main__":

@@ -30,8 +30,9 @@ import numpy as np
 from tqdm import tqdm
 
 from eval import stats
-from tapjax import cli, envs, files, pretrained, rollout as R
-from tapjax.config import SamplerConfig
+from tapjax import cli, envs, files, pretrained, rollout
+from tapjax.config import SamplerConfig, threshold_or_default
+from tapjax.envs import chains
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,10 +47,11 @@ class DemoConfig:
     batch: int | None = None  # environments per compiled rollout call (None: all chains in one batch)
     instructions: Literal["eval", "train"] = "eval"  # "eval": held-out paraphrases; "train": the seen ones
     protocol: Literal["hi3", "chunk"] = "hi3"  # the execution protocol (hi3: the authors')
-    num_policy: int = 4  # N: policy draws per decision
-    num_samples: int = 20  # M: Action-VAE posterior samples per decision
+    num_policy: int = SamplerConfig.num_policy  # N: policy draws per decision
+    num_samples: int = SamplerConfig.num_samples  # M: Action-VAE posterior samples per decision
     rule: Literal["threshold", "greedy", "mean"] = "threshold"  # TapSampling's selection rule (greedy: the top-scored)
-    threshold: float | None = None  # None: the threshold tuned for this policy and verifier (the model card's), else 0.08
+    # None: the threshold tuned for this policy and verifier (the model card's), else 0.08
+    threshold: float | None = None
     sign: float = 1.0  # score sign: -1 with --rule greedy executes the lowest-scored candidate (a control arm)
     out: pathlib.Path = pathlib.Path("runs/demo")  # demo.{md,json,png}, demo.gif
     video: bool = True  # render one chain as a GIF (needs an offscreen OpenGL)
@@ -74,7 +76,8 @@ def _load(cfg: DemoConfig) -> tuple[pretrained.Pretrained, float]:
     thr = cfg.threshold
     if thr is None:
         stage = pretrained.VERIFIER_STAGES[cfg.labels]
-        thr = models.meta.get(stage, {}).get("extra", {}).get("tuned_threshold", {}).get(cfg.policy, 0.08)
+        tuned = models.meta.get(stage, {}).get("extra", {}).get("tuned_threshold", {})
+        thr = threshold_or_default(tuned.get(cfg.policy))
     return models, float(thr)
 
 
@@ -99,35 +102,38 @@ def run(cfg: DemoConfig) -> dict:
         raise ValueError(f"sign: expected 1 or -1, got {cfg.sign}")
     if cfg.batch is not None and cfg.batch < 1:
         raise ValueError(f"batch: expected >= 1 or None, got {cfg.batch}")
-    batch = R.batch_size(cfg.chains if cfg.batch is None else min(cfg.batch, cfg.chains))  # as run_batched pads it
+    # As run_batched pads it.
+    batch = rollout.batch_size(cfg.chains if cfg.batch is None else min(cfg.batch, cfg.chains))
     models, thr = _load(cfg)
     pol = models.policies[cfg.policy]
     over = {} if cfg.max_steps is None else {"max_steps": cfg.max_steps}
     env = envs.TabletopChain(envs.TabletopConfig(instructions=cfg.instructions, **over))
-    rc = R.rollout_config(env, cfg.protocol, chain=True)
+    rc = rollout.rollout_config(env, cfg.protocol, chain=True)
     idx = np.arange(cfg.chains)
     seeds = np.full(cfg.chains, cfg.seed)
     print(f"{cfg.chains} chains, policy {cfg.policy}, protocol {cfg.protocol}, {cfg.instructions} instructions, "
           f"physics {env.physics}; N = {cfg.num_policy}, M = {cfg.num_samples}, threshold {thr}, sign {cfg.sign:+g}, "
           f"batch {batch}", flush=True)
-    if R.default_loop() == "host":  # said once: the wait before the first progress is a compile
+    if rollout.default_loop() == "host":  # said once: the wait before the first progress is a compile
         print("(on a CPU the first batch of each arm compiles its rollout first: about a minute)", flush=True)
     # The TapSampling arm first: its GIF then renders in a subprocess while the base arm runs.
     sampler = SamplerConfig(num_policy=cfg.num_policy, num_samples=cfg.num_samples, rule=cfg.rule, gripper_dims=(-1,))
-    dec = R.tap_decider(sampler, pol.config, record_candidates=True)  # every decision's scores: the plot, the GIF
+    dec = rollout.tap_decider(sampler, pol.config, record_candidates=True)  # every decision's scores: the plot, the GIF
     bar = lambda arm: tqdm(total=cfg.chains, desc=arm, unit="chain", disable=batch >= cfg.chains)  # noqa: E731
     t0 = time.perf_counter()
     with bar("tapsampling") as b:  # a tick per batch when the chains run in several
-        tap = R.run_batched(R.make_rollout(env, dec, dataclasses.replace(rc, trace=cfg.video)),
+        tap = rollout.run_batched(rollout.make_rollout(env, dec, dataclasses.replace(rc, trace=cfg.video)),
                             (pol, models.with_verifier(cfg.labels)),
-                            idx, seeds, R.knobs_for(cfg.chains, thr, sampler.num_candidates, sign=cfg.sign), batch,
+                            idx, seeds, rollout.knobs_for(cfg.chains, thr, sampler.num_candidates, sign=cfg.sign),
+                                  batch,
                             reset_ids=idx, progress=b.update)
     t_tap = time.perf_counter() - t0
     render = start_video(cfg, env, tap, thr) if cfg.video else None
     t0 = time.perf_counter()
     try:
         with bar("base") as b:
-            base = R.run_batched(R.make_rollout(env, R.policy_decider(pol.config), rc), pol, idx, seeds, None, batch,
+            base = rollout.run_batched(rollout.make_rollout(env, rollout.policy_decider(pol.config), rc), pol, idx,
+                                       seeds, None, batch,
                                  reset_ids=idx, progress=b.update)
     except BaseException:
         if render is not None:  # no orphaned renderer
@@ -143,7 +149,8 @@ def run(cfg: DemoConfig) -> dict:
                          "dropped": scores[live][~kept[live] & (scores[live] > -1e8)].tolist()[:20000]},
               "physics": env.physics,
               "base": stats.chain_stats(base.completed), "tapsampling": stats.chain_stats(tap.completed),
-              "gain": stats.paired_gain(base.completed, tap.completed), "wall_s": {"base": t_base, "tapsampling": t_tap},
+              "gain": stats.paired_gain(base.completed, tap.completed),
+              "wall_s": {"base": t_base, "tapsampling": t_tap},
               "batch": batch, "completed": {"base": base.completed.tolist(), "tapsampling": tap.completed.tolist()},
               "models": cfg.models if not cfg.from_scratch else f"{cfg.scratch_root} (trained from scratch)"}
     cfg.out.mkdir(parents=True, exist_ok=True)
@@ -151,7 +158,8 @@ def run(cfg: DemoConfig) -> dict:
     print(md, flush=True)
     reference = shipped_table(models) if not cfg.from_scratch else ""
     if reference:
-        print(f"For comparison, what the model card records for {'these' if cfg.models in pretrained.SETS else 'the shipped'} "
+        which = "these" if cfg.models in pretrained.SETS else "the shipped"
+        print(f"For comparison, what the model card records for {which} "
               f"models (1000 chains per arm):\n\n{reference}\n", flush=True)
     files.write_text(cfg.out / "demo.md", md)
     plot(result, cfg.out / "demo.png")
@@ -193,12 +201,14 @@ def plot(r: dict, path: pathlib.Path) -> None:
     names = ["base", "+ TapSampling"]
     arms = [r["base"], r["tapsampling"]]
     axes[0].bar(names, [a["avg_len"] for a in arms],
-                yerr=[[a["avg_len"] - a["avg_len_ci"][0] for a in arms], [a["avg_len_ci"][1] - a["avg_len"] for a in arms]],
+                yerr=[[a["avg_len"] - a["avg_len_ci"][0] for a in arms],
+                      [a["avg_len_ci"][1] - a["avg_len"] for a in arms]],
                 capsize=4, color=["#999999", "#3b6fb6"])
     axes[0].set(ylabel="average length (of 5)", title=f"{r['chains']} chains, paired gain {r['gain']['gain']:+.2f}")
     for name, a in zip(names, arms):
-        axes[1].plot(range(1, 6), [100 * x for x in a["success_at"]], marker="o", label=name)
-    axes[1].set(xlabel="subtask", ylabel="chains completing it (%)", title="Success by subtask", xticks=range(1, 6))
+        axes[1].plot(range(1, chains.CHAIN_LENGTH + 1), [100 * x for x in a["success_at"]], marker="o", label=name)
+    axes[1].set(xlabel="subtask", ylabel="chains completing it (%)", title="Success by subtask",
+                xticks=range(1, chains.CHAIN_LENGTH + 1))
     axes[1].legend()
     sc = r.get("scores", {})
     if sc.get("kept") or sc.get("dropped"):  # what the verifier does: every candidate's score, kept or dropped
@@ -214,9 +224,7 @@ def plot(r: dict, path: pathlib.Path) -> None:
     else:
         axes[2].axis("off")
     fig.tight_layout()
-    with files.replacing(path) as tmp:
-        fig.savefig(tmp, dpi=110)
-    plt.close(fig)
+    files.write_figure(path, fig)
 
 
 @dataclasses.dataclass
@@ -234,11 +242,12 @@ class Render:
 def _launch(r: Render) -> None:
     r.gl = r.backends.pop(0)
     r.log = tempfile.TemporaryFile(mode="w+")
-    r.proc = subprocess.Popen([sys.executable, "-m", "tapjax.envs.render", "--trace", str(r.trace), "--out", str(r.out)],
+    r.proc = subprocess.Popen([sys.executable, "-m", "tapjax.envs.render", "--trace", str(r.trace), "--out",
+                               str(r.out)],
                               env=dict(os.environ, MUJOCO_GL=r.gl), stdout=r.log, stderr=subprocess.STDOUT, text=True)
 
 
-def start_video(cfg: DemoConfig, env, rec: R.Record, threshold: float) -> Render:
+def start_video(cfg: DemoConfig, env, rec: rollout.Record, threshold: float) -> Render:
     """Starts a GIF of the TapSampling chain that went furthest: frames rendered in a subprocess (the
     GL backend must be chosen before MuJoCo is imported; the job goes on meanwhile), with the
     instruction and each decision's candidate scores drawn beside them. `finish_video` waits."""
@@ -247,17 +256,19 @@ def start_video(cfg: DemoConfig, env, rec: R.Record, threshold: float) -> Render
     steps = int(np.argmax(tr["done"][:, i])) + 1 if tr["done"][:, i].any() else len(tr["done"])
     chain = env.chains[i]
     # Per step: which decision's scores to show (the latest decision at or before the step).
-    rc = R.rollout_config(env, cfg.protocol, chain=True)
+    rc = rollout.rollout_config(env, cfg.protocol, chain=True)
     decision_steps = np.array([n * rc.cycle + d for n in range(rc.num_cycles) for d in rc.decide_at])
     texts = [env.instruction_text(t, 0) for t in chain]
     cfg.out.mkdir(parents=True, exist_ok=True)
     data = cfg.out / "demo_trace.npz"
     with files.replacing(data) as tmp:
         np.savez_compressed(tmp, qpos=tr["qpos"][:steps, i], led=tr["led"][:steps, i], light=tr["light"][:steps, i],
-                            subtask=tr["subtask"][:steps, i], scores=rec.aux["scores"][:, i], kept=rec.aux["kept"][:, i],
+                            subtask=tr["subtask"][:steps, i], scores=rec.aux["scores"][:, i],
+                            kept=rec.aux["kept"][:, i],
                             decision_steps=decision_steps, texts=np.array(texts), threshold=np.float32(threshold),
                             completed=np.int32(rec.completed[i]), chain_index=np.int32(i))
-    r = Render(data, cfg.out / "demo.gif", [os.environ["MUJOCO_GL"]] if os.environ.get("MUJOCO_GL") else ["egl", "osmesa"])
+    r = Render(data, cfg.out / "demo.gif",
+               [os.environ["MUJOCO_GL"]] if os.environ.get("MUJOCO_GL") else ["egl", "osmesa"])
     _launch(r)
     return r
 

@@ -95,7 +95,7 @@ def expert_success(episodes_per_task: int, chains: int, joint_episodes_per_task:
         done = np.asarray(last.metrics["completed"])
         failed = [cenv.tasks[cenv.chains[i][c]] for i, c in enumerate(done) if c < 5]
         out["chains"] = {"n": chains, "avg_len": float(done.mean()), "full_rate": float((done == 5).mean()),
-                         "success_at": [float((done >= i).mean()) for i in range(1, 6)],
+                         "success_at": [float((done >= i).mean()) for i in range(1, chains.CHAIN_LENGTH + 1)],
                          "failed_at_task": {t: failed.count(t) for t in sorted(set(failed))}}
     return out
 

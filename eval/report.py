@@ -14,7 +14,7 @@ import pathlib
 
 import numpy as np
 
-from tapjax import files
+from tapjax import files, tables
 
 # The paper's numbers (CALVIN ABC->D unless noted) beside ours; the simulator differs.
 PAPER = {
@@ -48,16 +48,16 @@ def main_table_lines(r: dict) -> list[str]:
     lines += [f"- `{a}`: {d}" for a, d in r["arm_descriptions"].items()]
     for key, row in r["rows"].items():
         pp = PAPER["main_table"].get(row["policy"])
-        lines += ["", f"**{row['policy']}, {row['instructions']} instructions, `{row['protocol']}`** (tuned thresholds: "
+        lines += ["",
+                  f"**{row['policy']}, {row['instructions']} instructions, `{row['protocol']}`** (tuned thresholds: "
                   + ", ".join(f"{v} {t}" for v, t in row["threshold_tuned"].items())
-                  + (f"; paper: {pp[0]} {pp[1]:.2f} -> {pp[2]:.2f}" if pp else "") + ")", "",
-                  "| arm | avg len (95% CI) | gain vs base | gain vs policy ensemble | success at 1 / 3 / 5 (%) |",
-                  "|---|---|---|---|---|"]
-        for arm, a in row["arms"].items():
-            sa = a["success_at"]
-            lines.append(f"| {arm} | {a['avg_len']:.2f} {_ci(a['avg_len_ci'])} | {gain(row['gain_vs_base'].get(arm))} | "
-                         f"{gain(row['gain_vs_policy_ensemble'].get(arm))} | "
-                         f"{100 * sa[0]:.0f} / {100 * sa[2]:.0f} / {100 * sa[4]:.0f} |")
+                  + (f"; paper: {pp[0]} {pp[1]:.2f} -> {pp[2]:.2f}" if pp else "") + ")", ""]
+        lines += tables.table(
+            ["arm", "avg len (95% CI)", "gain vs base", "gain vs policy ensemble", "success at 1 / 3 / 5 (%)"],
+            [[arm, f"{a['avg_len']:.2f} {_ci(a['avg_len_ci'])}", gain(row["gain_vs_base"].get(arm)),
+              gain(row["gain_vs_policy_ensemble"].get(arm)),
+              f"{100 * a['success_at'][0]:.0f} / {100 * a['success_at'][2]:.0f} / {100 * a['success_at'][4]:.0f}"]
+             for arm, a in row["arms"].items()])
         lines.append("")
         lines.append("TapSampling (N + M) over TapSampling on the N policy draws alone: "
                      + "; ".join(f"{v} {gain(g)}" for v, g in row["gain_vs_tap_m0"].items()) + ".")
@@ -75,22 +75,20 @@ def markdown(name: str, r: dict) -> str:
     elif name == "single_task":
         lines += [f"Success (%) on each task alone, {next(iter(r['rows'].values()))['episodes_per_task']} episodes per "
                   f"task; base and + TapSampling (N = {r['num_policy']}, M = {r['num_samples']}) start from the same "
-                  f"states, gain paired with its bootstrap 95% CI. Protocol `{r['protocol']}`.", "",
-                  "| policy | instructions | base | + TapSampling (thr) | gain (points) |", "|---|---|---|---|---|"]
-        for row in r["rows"].values():
-            g = row["gain"]
-            lines.append(f"| {row['policy']} | {row['instructions']} | {100 * row['base']['mean']:.1f} | "
-                         f"{100 * row['tap']['mean']:.1f} ({row['threshold']}) | {100 * g['gain']:+.1f} "
-                         f"[{100 * g['gain_ci'][0]:+.1f}, {100 * g['gain_ci'][1]:+.1f}] |")
+                  f"states, gain paired with its bootstrap 95% CI. Protocol `{r['protocol']}`.", ""]
+        lines += tables.table(
+            ["policy", "instructions", "base", "+ TapSampling (thr)", "gain (points)"],
+            [[row["policy"], row["instructions"], f"{100 * row['base']['mean']:.1f}",
+              f"{100 * row['tap']['mean']:.1f} ({row['threshold']})",
+              f"{100 * row['gain']['gain']:+.1f} [{100 * row['gain']['gain_ci'][0]:+.1f}, "
+              f"{100 * row['gain']['gain_ci'][1]:+.1f}]"] for row in r["rows"].values()])
         ratios = [f"{row['policy']}: {row['held_out_over_seen']['base']:.2f} (base), "
                   f"{row['held_out_over_seen']['tap']:.2f} (+ TapSampling)"
                   for row in r["rows"].values() if "held_out_over_seen" in row]
-        lines += ["", "Held-out / seen instructions: " + "; ".join(ratios), "",
-                  "| task | " + " | ".join(f"{k} {a}" for k in r["rows"] for a in ("base", "tap")) + " |",
-                  "|---|" + "---|" * (2 * len(r["rows"]))]
-        for t in r["tasks"]:
-            lines.append(f"| {t} | " + " | ".join(f"{100 * row[a]['per_task'][t]:.0f}" for row in r["rows"].values()
-                                                  for a in ("base", "tap")) + " |")
+        lines += ["", "Held-out / seen instructions: " + "; ".join(ratios), ""]
+        lines += tables.table(["task"] + [f"{k} {a}" for k in r["rows"] for a in ("base", "tap")],
+                              [[t] + [f"{100 * row[a]['per_task'][t]:.0f}" for row in r["rows"].values()
+                                      for a in ("base", "tap")] for t in r["tasks"]])
     elif name == "sampling_ablation":
         lines += [f"Policy `{r['policy']}`, {r['candidates']} candidates, threshold {r['threshold']}.", "",
                   "| strategy | avg len (95% CI) | task 5 | latency ms / decision | paper avg len | paper latency ms |",
@@ -184,28 +182,34 @@ def markdown(name: str, r: dict) -> str:
         lines += ["", f"Along {ac['chains']} closed-loop `{ac['protocol']}` chains (seen instructions), per threshold: "
                   "the share of candidates kept at the decisions taken, the share of decisions that kept none (the "
                   "top-scored one executed), and the average length.", "",
-                  "| verifier | threshold | kept | none kept | decisions | avg len (95% CI) |", "|---|---|---|---|---|---|"]
+                  "| verifier | threshold | kept | none kept | decisions | avg len (95% CI) |",
+                  "|---|---|---|---|---|---|"]
         for v in vs:
             for t, cell in ac[v].items():
                 lines.append(f"| {v} | {t} | {100 * cell['kept_fraction']:.1f}% | {100 * cell['none_kept']:.1f}% | "
                              f"{cell['decisions']} | {cell['avg_len']:.2f} {_ci(cell['avg_len_ci'])} |")
     elif name == "label_ranking":
-        lines += [f"Open loop: {r['states']} held-out states of {r['of_states']} in `{r['file']}` (the base policy's own "
-                  f"states), {r['candidates']} candidates each, labelled by their simulated effect on the expert's "
-                  "remaining steps ((T_rem(s) - T_rem(s')) / T; an expert-like chunk of 10 steps scores about 10 / T).", "",
+        lines += [f"Open loop: {r['states']} held-out states of {r['of_states']} in `{r['file']}` "
+                  f"(the base policy's own states), {r['candidates']} candidates each, labelled by their simulated "
+                  "effect on the expert's remaining steps ((T_rem(s) - T_rem(s')) / T; an expert-like chunk of 10 "
+                  "steps scores about 10 / T).",
+                  "",
                   "| candidates from | mean label | median | below 0 | below -0.5 |", "|---|---|---|---|---|"]
         for name, b in r["by_source"].items():
             lines.append(f"| {name} | {b['mean']:+.4f} | {b['median']:+.4f} | {100 * b['below_zero']:.1f}% | "
                          f"{100 * b['below_minus_half']:.1f}% |")
         pl = r["pool"]
-        lines += ["", f"TapSampling's pool (policy draws + posterior samples): mean candidate {pl['mean_candidate']:+.4f}, "
+        lines += ["",
+                  f"TapSampling's pool (policy draws + posterior samples): mean candidate {pl['mean_candidate']:+.4f}, "
                   f"first policy draw {pl['first_policy_draw']:+.4f}, best {pl['oracle_best']:+.4f}, worst "
                   f"{pl['oracle_worst']:+.4f}.", "",
                   "| verifier | within-state Spearman (score vs label) | label of top-scored | of lowest-scored | "
-                  "threshold | kept | mean label kept / dropped | mean score by source |", "|---|---|---|---|---|---|---|---|"]
+                  "threshold | kept | mean label kept / dropped | mean score by source |",
+                  "|---|---|---|---|---|---|---|---|"]
         for v, b in r["by_verifier"].items():
-            lines.append(f"| {v} | {_f(b['within_state_spearman'])} | {b['top_scored']:+.4f} | {b['lowest_scored']:+.4f} | "
-                         f"{b['threshold']} | {100 * b['kept_fraction']:.0f}% | {_f(b['mean_label_kept'], 4)} / "
+            lines.append(f"| {v} | {_f(b['within_state_spearman'])} | {b['top_scored']:+.4f} | "
+                         f"{b['lowest_scored']:+.4f} | {b['threshold']} | {100 * b['kept_fraction']:.0f}% | "
+                         f"{_f(b['mean_label_kept'], 4)} / "
                          f"{_f(b['mean_label_dropped'], 4)} | "
                          + ", ".join(f"{k} {x:+.4f}" for k, x in b["mean_score_by_source"].items()) + " |")
     elif name == "soak":
@@ -237,7 +241,8 @@ def plot(name: str, r: dict, path: pathlib.Path) -> None:
         for j, arm in enumerate(arms):
             cells = [r["rows"][k]["arms"][arm] for k in keys]
             v = [a["avg_len"] for a in cells]
-            err = [[a["avg_len"] - a["avg_len_ci"][0] for a in cells], [a["avg_len_ci"][1] - a["avg_len"] for a in cells]]
+            err = [[a["avg_len"] - a["avg_len_ci"][0] for a in cells],
+                   [a["avg_len_ci"][1] - a["avg_len"] for a in cells]]
             ax.bar(x + (j - (len(arms) - 1) / 2) * w, v, w, yerr=err, capsize=1.5, label=arm.replace("_", " "),
                    color=colors[(2 * j) % 20 if j < 10 else (2 * j + 1) % 20])
         ax.set_xticks(x, [k.replace("/", " ") for k in keys], fontsize=7)
@@ -307,9 +312,7 @@ def plot(name: str, r: dict, path: pathlib.Path) -> None:
     if ax.get_legend_handles_labels()[0] and ax.get_legend() is None:
         ax.legend(fontsize=7)
     fig.tight_layout()
-    with files.replacing(path) as tmp:
-        fig.savefig(tmp, dpi=110)
-    plt.close(fig)
+    files.write_figure(path, fig)
 
 
 def _nan_to_none(v):

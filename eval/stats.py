@@ -6,6 +6,8 @@ from typing import Callable
 
 import numpy as np
 
+from tapjax.envs.chains import CHAIN_LENGTH
+
 
 def bootstrap_ci(values, stat: Callable = np.mean, num_resamples: int = 2000, level: float = 0.95,
                  seed: int = 0) -> tuple[float, float]:
@@ -31,7 +33,7 @@ def chain_stats(completed, seed: int = 0) -> dict:
     """avg_len with its 95% CI, success at subtask 1..5 and the episode count of chain results (n,)."""
     c = np.asarray(completed)
     return {"avg_len": float(c.mean()), "avg_len_ci": list(bootstrap_ci(c, seed=seed)),
-            "success_at": [float((c >= i).mean()) for i in range(1, 6)], "episodes": int(len(c))}
+            "success_at": [float((c >= i).mean()) for i in range(1, CHAIN_LENGTH + 1)], "episodes": int(len(c))}
 
 
 def rank_corr(x, y) -> float:

@@ -20,27 +20,37 @@ from tapjax.config import (
     VAEConfig,
     VerifierConfig,
 )
-from tapjax.inference import Knobs, SampleSelectOutput, TapModels, default_knobs, make_sample_and_select, sample_and_select
+from tapjax.inference import (
+    Knobs,
+    SampleSelectOutput,
+    TapModels,
+    default_knobs,
+    make_sample_and_select,
+    sample_and_select,
+)
 from tapjax.metrics import mmd
 from tapjax.model import Model
 from tapjax.progress import OODChunks, ProgressSamples, ood_variants, progress_samples
 from tapjax.sampling import PolicyFn, gaussian_sample, mixture_posterior_sample, sample_policy
 from tapjax.selection import Selection, select
-from tapjax.training.state import TrainState, ema_update, init_train_state, make_update
 
 __version__ = "0.1.0"
 
-# Heavier parts load on first use, so `import tapjax` stays light: tapjax.pretrained (the shipped
-# models), tapjax.checkpoint (Orbax), tapjax.envs (the MJX suite), tapjax.rollout, tapjax.data,
-# tapjax.training, tapjax.serve.
+# Heavier parts load on first use, so `import tapjax` stays light (no Optax, Orbax or tqdm;
+# tests/test_cli.py checks it): tapjax.pretrained (the shipped models), tapjax.checkpoint (Orbax),
+# tapjax.envs (the MJX suite), tapjax.rollout, tapjax.data, tapjax.training, tapjax.serve, and the
+# training state (Optax).
 _LAZY = ("checkpoint", "pretrained", "envs", "rollout", "data", "training", "serve", "adapters", "wire")
+_TRAINING_STATE = ("TrainState", "ema_update", "init_train_state", "make_update")
 
 
 def __getattr__(name):
-    if name in _LAZY:
-        import importlib
+    import importlib
 
+    if name in _LAZY:
         return importlib.import_module(f"tapjax.{name}")
+    if name in _TRAINING_STATE:
+        return getattr(importlib.import_module("tapjax.training.state"), name)
     raise AttributeError(f"module 'tapjax' has no attribute {name!r}")
 
 __all__ = [

@@ -262,7 +262,7 @@ def load_model(directory, step: int | None = None, use_ema: bool = True) -> tupl
     damaged or unfinished newer step, e.g. a trainer killed before its digest was written, is
     skipped with a warning that names it and the step used); meta["loaded_step"] says which.
     """
-    from tapjax import policies, vae, verifier  # the model modules import this one's config only
+    from tapjax import registry  # the model modules, loaded only when a model is
 
     if step is None:
         newest = _step(directory, None)
@@ -276,11 +276,10 @@ def load_model(directory, step: int | None = None, use_ema: bool = True) -> tupl
     _checked(directory, step)
     meta = read_meta(directory, step)
     cfg = config_from_dict(meta["model_config"])
-    init = {config_lib.VAEConfig: vae.init_model, config_lib.VerifierConfig: verifier.init_model,
-            config_lib.PolicyConfig: policies.init_model}.get(type(cfg))
-    if init is None:
+    fns = registry.model_fns_of(cfg)
+    if fns is None:
         raise ValueError(f"checkpoint: {directory} holds a {type(cfg).__name__}, not a model config")
-    model = abstract_model(init, cfg)
+    model = abstract_model(fns.init_model, cfg)
     has_ema = meta.get("extra", {}).get("has_ema", False)
     # Restore the raw tree (no optimizer template needed): only params or the EMA are kept.
     try:
@@ -297,10 +296,8 @@ def load_model(directory, step: int | None = None, use_ema: bool = True) -> tupl
         nnx.replace_by_pure_dict(params, _unwrap_values(tree))
     except (KeyError, ValueError, TypeError) as e:
         raise ValueError(f"checkpoint: saved params in {directory} do not match the saved config: {e}") from e
-    check = {config_lib.VAEConfig: vae.check, config_lib.VerifierConfig: verifier.check,
-             config_lib.PolicyConfig: policies.check}[type(cfg)]
     model = model.replace(params=jax.tree.map(jax.numpy.asarray, params))
-    check(f"checkpoint {directory}", model)
+    fns.check(f"checkpoint {directory}", model)
     return model, dict(meta, loaded_step=int(step))
 
 

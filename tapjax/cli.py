@@ -16,16 +16,18 @@ import sys
 from typing import Any, Callable
 
 
-def main(run: Callable[[Any], Any], config: Any) -> Any:
+def main(run: Callable[[Any], Any], config: Any, prog: str | None = None) -> Any:
     """Parses `config` (a dataclass type for tyro.cli, or a zero-argument callable returning the
-    parsed config) and returns `run(cfg)`; input errors exit with one line (see the module docstring)."""
+    parsed config) and returns `run(cfg)`; input errors exit with one line (see the module docstring).
+    `prog` names the program in usage lines (its file name in error lines; default: the script's)."""
     import tyro
 
-    prog = os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "tapjax"
+    named = prog
+    prog = os.path.basename(prog or (sys.argv[0] if sys.argv and sys.argv[0] else "tapjax"))
     if prog in ("__main__.py", "-c"):
         prog = "tapjax"
     try:
-        cfg = tyro.cli(config) if isinstance(config, type) else config()
+        cfg = (tyro.cli(config, prog=named) if named else tyro.cli(config)) if isinstance(config, type) else config()
         return run(cfg)
     except (ValueError, FileNotFoundError, MemoryError) as e:
         if os.environ.get("TAPJAX_TRACEBACK"):

@@ -319,7 +319,8 @@ class SamplerConfig:
 
     def __post_init__(self):
         n = type(self).__name__
-        _check(isinstance(self.num_policy, int) and self.num_policy >= 1, n, "num_policy", "an int >= 1 (N)", self.num_policy)
+        _check(isinstance(self.num_policy, int) and self.num_policy >= 1, n, "num_policy", "an int >= 1 (N)",
+               self.num_policy)
         _check(isinstance(self.num_samples, int) and self.num_samples >= 0, n, "num_samples", "an int >= 0 (M)",
                self.num_samples)
         _check((isinstance(self.strategy, str) and self.strategy in STRATEGIES)
@@ -342,3 +343,9 @@ class SamplerConfig:
         _check(isinstance(self.gaussian_std_floor, (int, float)) and math.isfinite(self.gaussian_std_floor)
                and self.gaussian_std_floor > 0, n, "gaussian_std_floor", "a finite number > 0",
                self.gaussian_std_floor)
+
+
+def threshold_or_default(tuned: float | None) -> float:
+    """The one rule for the threshold where none was tuned (an experiment whose main table did not
+    run, a model set without a tuned threshold): the paper's, `SamplerConfig`'s default."""
+    return SamplerConfig.threshold if tuned is None else float(tuned)

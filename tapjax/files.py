@@ -3,6 +3,7 @@
     with replacing("results/main_table.png") as tmp:   # tmp: ".main_table.png.<pid>.<tid>.tmp.png"
         fig.savefig(tmp)                               # any writer that takes a path
     write_text("results/main_table.json", text)        # the common case
+    write_figure("results/main_table.png", fig)        # a matplotlib figure, closed after
 
 A reader sees the old file or the new one, never a half-written one: a killed process, a crash or
 an exception while writing leaves the previous file as it was (an exception also removes the
@@ -100,6 +101,18 @@ def write_text(path: str | os.PathLike, text: str) -> pathlib.Path:
     with replacing(path) as tmp:
         tmp.write_text(text)
     return path
+
+
+def write_figure(path: str | os.PathLike, fig, dpi: int = 110) -> pathlib.Path:
+    """A matplotlib figure written whole as `path` (its format from the suffix), then closed."""
+    import matplotlib.pyplot as plt
+
+    try:
+        with replacing(path) as tmp:
+            fig.savefig(tmp, dpi=dpi)
+    finally:
+        plt.close(fig)
+    return pathlib.Path(path)
 
 
 def write_npz(path: str | os.PathLike, header: dict, arrays: dict) -> pathlib.Path:

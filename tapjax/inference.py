@@ -114,6 +114,18 @@ SAMPLERS: dict[str, Callable] = {"posterior": _posterior, "gaussian": _gaussian,
 assert tuple(SAMPLERS) == STRATEGIES
 
 
+def sample_more(config: SamplerConfig, strategy: str, models: TapModels | None, chunks: jax.Array, key: jax.Array, *,
+                policy: PolicyFn | None = None, policy_params: Any = None, obs: jax.Array | None = None,
+                instruction: jax.Array | None = None) -> jax.Array:
+    """The M = config.num_samples candidates (B, M, H, A) that `SAMPLERS[strategy]` draws from the
+    N policy chunks (B, N, H, A), as `sample_and_select` draws them (the Gaussian's std floor and
+    gripper vote from `config`). "posterior" reads models.vae; "policy" the policy and its inputs."""
+    if config.num_samples == 0:
+        return chunks[:, :0]
+    draw = _Draw(models, policy, policy_params, obs, instruction, chunks, config)
+    return SAMPLERS[strategy](draw, key, config.num_samples)
+
+
 def _sample_more(d: _Draw, key, which) -> jax.Array:
     """(B, M, H, A) from the compiled samplers, each environment taking the one `which` (B,) names."""
     m = d.config.num_samples

@@ -8,7 +8,7 @@ the tree structure (static), so a `Model` can be passed straight into `jax.jit`,
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 from flax import nnx, struct
@@ -31,6 +31,29 @@ class Model:
 
     def replace_params(self, params: nnx.State) -> "Model":
         return self.replace(params=params)
+
+
+class ModelFns(NamedTuple):
+    """What every model module offers, made once by `model_fns` (and looked up by config type in
+    `tapjax.registry`)."""
+
+    init: Callable  # (config, rngs: nnx.Rngs | key | int = 0) -> the freshly initialised NNX module
+    init_model: Callable  # (config, key = 0) -> the freshly initialised `Model`
+    check: Callable  # (name, model) -> None; ValueError naming `name` unless a Model of the config type
+
+
+def model_fns(build: Callable, config_type: type) -> ModelFns:
+    """The init / init_model / check of the models `build(config, rngs)` makes from a `config_type`."""
+    def init(config, rngs: nnx.Rngs | jax.Array | int = 0) -> nnx.Module:
+        return build(config, rngs if isinstance(rngs, nnx.Rngs) else nnx.Rngs(rngs))
+
+    def init_model(config, key: jax.Array | int = 0) -> Model:
+        return Model.from_module(init(config, key), config)
+
+    def check(name: str, model) -> None:
+        check_model(name, model, init, config_type)
+
+    return ModelFns(init, init_model, check)
 
 
 def abstract_model(init_model: Callable, config) -> Model:

@@ -27,7 +27,7 @@ from flax import nnx
 from tapjax import _checks
 from tapjax.backbones import StateTokenBackbone, check_instruction
 from tapjax.config import PolicyConfig
-from tapjax.model import Model, check_model
+from tapjax.model import Model, model_fns
 from tapjax.nn import MLP, HeadBlock
 
 
@@ -213,18 +213,13 @@ class TokenPolicy(nnx.Module):
         return -jnp.mean(jnp.take_along_axis(logp, target[..., None], axis=-1))
 
 
-def init(config: PolicyConfig, rngs: nnx.Rngs | jax.Array | int = 0) -> nnx.Module:
-    if not isinstance(rngs, nnx.Rngs):
-        rngs = nnx.Rngs(rngs)
+def _build(config: PolicyConfig, rngs: nnx.Rngs) -> nnx.Module:
     return (FlowPolicy if config.kind == "flow" else TokenPolicy)(config, rngs)
 
 
-def init_model(config: PolicyConfig, key: jax.Array | int = 0) -> Model:
-    return Model.from_module(init(config, key), config)
-
-
-def check(name: str, model: Model) -> None:
-    check_model(name, model, init, PolicyConfig)
+# init(config, rngs) -> FlowPolicy | TokenPolicy, init_model(config, key) -> Model, check(name, model).
+FNS = model_fns(_build, PolicyConfig)
+init, init_model, check = FNS
 
 
 @functools.partial(jax.jit, static_argnames="num_draws")

@@ -27,7 +27,7 @@ import jax
 import numpy as np
 from flax import nnx
 
-from tapjax import checkpoint, config as config_lib, files
+from tapjax import checkpoint, files, registry
 from tapjax.inference import TapModels
 from tapjax.model import Model, abstract_model
 
@@ -90,30 +90,26 @@ def export(path: str | os.PathLike, model: Model, meta: dict, dtype: str = "floa
 
 def load_file(path: str | os.PathLike) -> tuple[Model, dict]:
     """One exported model: (tapjax.Model, meta). Clear errors for a missing, damaged or mismatched file."""
-    from tapjax import policies, vae, verifier
-
     path = pathlib.Path(path)
     header, arrays = files.read_npz(path, "tapjax model file")
     flat = {k[len("params" + _SEP):]: v for k, v in arrays.items() if k.startswith("params" + _SEP)}
     cfg = checkpoint.config_from_dict(header["config"])
-    init, check = {config_lib.VAEConfig: (vae.init_model, vae.check),
-                   config_lib.VerifierConfig: (verifier.init_model, verifier.check),
-                   config_lib.PolicyConfig: (policies.init_model, policies.check)}.get(type(cfg), (None, None))
-    if init is None:
+    fns = registry.model_fns_of(cfg)
+    if fns is None:
         raise ValueError(f"{path}: holds a {type(cfg).__name__}, not a model config")
     bad = [k for k, v in flat.items() if not np.all(np.isfinite(v))]
     if bad:
         raise ValueError(f"{path}: non-finite weights in {bad[0]} (and {len(bad) - 1} more); the file is damaged")
-    model = abstract_model(init, cfg)
+    model = abstract_model(fns.init_model, cfg)
     params = model.params
     try:
         nnx.replace_by_pure_dict(params, _unflatten(flat))
     except (KeyError, ValueError, TypeError) as e:
         raise ValueError(f"{path}: its weights do not match its config: {e}") from e
-    like = abstract_model(init, cfg).params  # the dtypes the model computes in
+    like = abstract_model(fns.init_model, cfg).params  # the dtypes the model computes in
     params = jax.tree.map(lambda v, ref: jax.numpy.asarray(v, ref.dtype), params, like)
     model = model.replace(params=params)
-    check(f"model file {path}", model)
+    fns.check(f"model file {path}", model)
     return model, header["meta"]
 
 
@@ -168,7 +164,8 @@ class Pretrained:
         """TapModels with the verifier of `labels` ("demo" or "sim")."""
         if labels not in self.verifiers:
             raise ValueError(f"verifier: no verifier of {labels!r} labels in {self.folder}; have "
-                             f"{sorted(self.verifiers)} (the sim one: `python -m train.verifier <preset> --labels sim`)")
+                             f"{sorted(self.verifiers)} (the sim one: "
+                             f"`python -m train.verifier <preset> --labels sim`)")
         return TapModels(verifier=self.verifiers[labels], vae=self.tap.vae)
 
     @property
@@ -242,6 +239,13 @@ def _check_against(models: Pretrained, env) -> None:
         if (m.config.horizon, m.config.action_dim) != (ver.horizon, ver.action_dim):
             raise ValueError(f"models: {name} makes chunks of (H, A) = {(m.config.horizon, m.config.action_dim)} but "
                              f"the verifier scores {(ver.horizon, ver.action_dim)}")
+
+
+def load_model(path: str | os.PathLike) -> tuple[Model, dict]:
+    """(Model, meta) of one model: an exported file (.npz) or a checkpoint folder (its newest
+    intact step, `tapjax.checkpoint.load_model`)."""
+    path = pathlib.Path(path)
+    return load_file(path) if path.suffix == ".npz" else checkpoint.load_model(path)
 
 
 def model_dir_or_file(root: pathlib.Path, stage: str) -> Any:

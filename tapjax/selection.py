@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 
 from tapjax import _checks
-from tapjax.config import RULES
+from tapjax.config import RULES, SamplerConfig
 
 
 class Selection(NamedTuple):
@@ -85,7 +85,7 @@ def _select_one(candidates, scores, threshold, rule, temperature, key):
 def select(
     candidates: jax.Array,
     scores: jax.Array,
-    threshold: float = 0.08,
+    threshold: float = SamplerConfig.threshold,
     *,
     gripper_dims: Sequence[int] = (),
     rule: str = "threshold",

@@ -37,15 +37,15 @@ import queue
 import signal
 import threading
 import time
-from concurrent.futures import Future
 from collections.abc import Sequence
+from concurrent.futures import Future
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from tapjax import checkpoint, config as config_lib, language, pretrained, wire
+from tapjax import config as config_lib, language, pretrained, wire
 from tapjax.config import SamplerConfig
 from tapjax.inference import TapModels, default_knobs, make_sample_and_select, sample_and_select
 
@@ -83,7 +83,8 @@ def _keys_to_str(x):
 def _array(name: str, value, shape: tuple, dtype=np.float32) -> np.ndarray:
     """A request field as a finite float array of exactly `shape`; ValueError naming the field otherwise."""
     if isinstance(value, dict):
-        raise ValueError(f"{name}: expected an array of shape {shape}, got a map with keys {sorted(map(str, value))[:8]}")
+        raise ValueError(f"{name}: expected an array of shape {shape}, got a map with keys "
+                         f"{sorted(map(str, value))[:8]}")
     if isinstance(value, (str, bytes)) or value is None:
         raise ValueError(f"{name}: expected an array of shape {shape}, got {type(value).__name__}")
     try:
@@ -112,7 +113,8 @@ class TapServer:
             raise ValueError("models: expected TapModels(verifier=<a verifier Model>, vae=<an Action-VAE Model>); "
                              f"got a verifier with {type(getattr(models.verifier, 'config', None)).__name__}")
         if models.vae is not None and not isinstance(models.vae.config, config_lib.VAEConfig):
-            raise ValueError(f"models.vae: expected an Action-VAE Model, got one with {type(models.vae.config).__name__}")
+            raise ValueError(f"models.vae: expected an Action-VAE Model, got one with "
+                             f"{type(models.vae.config).__name__}")
         if batch_window_ms < 0 or not batch_sizes or sorted(batch_sizes) != list(batch_sizes) or batch_sizes[0] != 1:
             raise ValueError(f"batching: expected batch_window_ms >= 0 and increasing batch_sizes from 1, got "
                              f"{batch_window_ms}, {batch_sizes}")
@@ -143,7 +145,8 @@ class TapServer:
         if warmup:  # every batch size compiled before the first request (tens of seconds on a CPU)
             log = log or (lambda msg: None)
             log(f"tapjax.serve: compiling TapSampling for batch sizes {list(self.batch_sizes)} "
-                f"(K = {sampler.num_candidates} candidates) on {len(self.devices)} {self.devices[0].platform} device(s)")
+                f"(K = {sampler.num_candidates} candidates) on {len(self.devices)} {self.devices[0].platform} "
+                "device(s)")
             for b in self.batch_sizes:
                 t0 = time.perf_counter()
                 self._run(*self._padded([self._dummy()] * 1, b))
@@ -318,7 +321,7 @@ def load(vae_dir, verifier_dir) -> TapModels:
     """The VAE and verifier from checkpoints or exported files, each checked to be what its flag says."""
     def one(path, want, flag):
         path = pathlib.Path(path)
-        model, _ = pretrained.load_file(path) if path.suffix == ".npz" else checkpoint.load_model(path)
+        model, _ = pretrained.load_model(path)
         if not isinstance(model.config, want):
             raise ValueError(f"{flag} {path}: holds a {type(model.config).__name__}, expected a {want.__name__} "
                              f"(are --vae and --verifier swapped?)")

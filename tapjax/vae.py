@@ -19,7 +19,7 @@ from flax import nnx
 
 from tapjax import _checks
 from tapjax.config import VAEConfig
-from tapjax.model import Model, check_model
+from tapjax.model import Model, model_fns
 from tapjax.nn import SkipTransformer
 
 
@@ -59,20 +59,9 @@ class ActionVAE(nnx.Module):
         return self.action_out(x[..., 1:, :])
 
 
-def init(config: VAEConfig, rngs: nnx.Rngs | jax.Array | int = 0) -> ActionVAE:
-    """A freshly initialised ActionVAE module."""
-    if not isinstance(rngs, nnx.Rngs):
-        rngs = nnx.Rngs(rngs)
-    return ActionVAE(config, rngs)
-
-
-def init_model(config: VAEConfig, key: jax.Array | int = 0) -> Model:
-    """A freshly initialised Action-VAE as a `Model` (graph definition + params)."""
-    return Model.from_module(init(config, key), config)
-
-
-def check(name: str, model: Model) -> None:
-    check_model(name, model, init, VAEConfig)
+# init(config, rngs) -> ActionVAE, init_model(config, key) -> Model, check(name, model).
+FNS = model_fns(ActionVAE, VAEConfig)
+init, init_model, check = FNS
 
 
 @jax.jit

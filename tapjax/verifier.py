@@ -24,7 +24,7 @@ from flax import nnx
 from tapjax import _checks
 from tapjax.backbones import check_instruction, make_backbone
 from tapjax.config import QwenBackboneConfig, VerifierConfig
-from tapjax.model import Model, check_model
+from tapjax.model import Model, model_fns
 from tapjax.nn import HeadBlock
 
 
@@ -84,19 +84,9 @@ class Verifier(nnx.Module):
         raise ValueError(f"mode: expected 'shared' or 'per_candidate', got {mode!r}")
 
 
-def init(config: VerifierConfig, rngs: nnx.Rngs | jax.Array | int = 0) -> Verifier:
-    if not isinstance(rngs, nnx.Rngs):
-        rngs = nnx.Rngs(rngs)
-    return Verifier(config, rngs)
-
-
-def init_model(config: VerifierConfig, key: jax.Array | int = 0) -> Model:
-    """A freshly initialised verifier as a `Model`."""
-    return Model.from_module(init(config, key), config)
-
-
-def check(name: str, model: Model) -> None:
-    check_model(name, model, init, VerifierConfig)
+# init(config, rngs) -> Verifier, init_model(config, key) -> Model, check(name, model).
+FNS = model_fns(Verifier, VerifierConfig)
+init, init_model, check = FNS
 
 
 def check_inputs(config: VerifierConfig, obs, instruction, batch: int | None = None) -> None:

@@ -11,8 +11,7 @@ import pytest
 
 import configs
 import tapjax
-from eval import experiments as X
-from eval import report, stats
+from eval import experiments, report, stats
 from tapjax import checkpoint, envs, policies, pretrained, progress
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -54,7 +53,7 @@ def test_merge_records_restores_the_environment_order():
         e = np.asarray(envs_, float)
         return tapjax.rollout.Record(completed=e, steps_at=np.stack([e] * 5, 1), success=e > 1, nonfinite=0 * e,
                                      aux={"score": np.stack([e, 10 + e])}, trace=None)
-    m = X.merge_records([rec([2, 0]), rec([1])], np.array([2, 0, 1]))
+    m = experiments.merge_records([rec([2, 0]), rec([1])], np.array([2, 0, 1]))
     assert m.completed.tolist() == [0, 1, 2] and m.success.tolist() == [False, False, True]
     assert m.steps_at[:, 4].tolist() == [0, 1, 2] and m.trace is None
     assert m.aux["score"].tolist() == [[0, 1, 2], [10, 11, 12]]
@@ -64,9 +63,9 @@ def test_separate_policy_batches_keep_each_environments_inputs():
     """tap_all with interleaved policies: each policy's call gets exactly its environments' chains,
     knobs, splits and reset ids, and the merged record is back in the caller's order. (`tap` is
     replaced by a stub that echoes its inputs: the rollouts themselves are tested elsewhere.)"""
-    rn = X.Runner.__new__(X.Runner)
-    rn.cfg = dataclasses.replace(X.resolved(X.ExperimentConfig("tiny", policy_batches="separate")),
-                                 policies=("flow", "token"))
+    runner = experiments.Runner.__new__(experiments.Runner)
+    cfg = experiments.resolved(experiments.ExperimentConfig("tiny", policy_batches="separate"))
+    runner.cfg = dataclasses.replace(cfg, policies=("flow", "token"))
     calls = []
 
     def tap(p, chains_idx, knobs, seed, protocol=None, batch=None, splits=None, reset_ids=None, env="chain",
@@ -77,17 +76,17 @@ def test_separate_policy_batches_keep_each_environments_inputs():
                                      success=np.asarray(knobs.threshold) > 0, nonfinite=np.asarray(splits),
                                      aux={"p": np.stack([np.full(len(c), float(p == "token"))] * 2)})
 
-    rn.tap = tap
+    runner.tap = tap
     chains = np.array([10, 11, 12, 13, 14])
     which = np.array([1, 0, 1, 1, 0])
     kn = tapjax.rollout.knobs_for(5, 0.08, 4)._replace(threshold=np.array([0.1, -1.0, 0.2, -1.0, 0.3]))
-    rec = rn.tap_all(chains, kn, which, 0, splits=np.array([0, 1, 1, 0, 1]), env="task", reset_ids=chains + 100)
+    rec = runner.tap_all(chains, kn, which, 0, splits=np.array([0, 1, 1, 0, 1]), env="task", reset_ids=chains + 100)
     assert calls == [("flow", 2, "task"), ("token", 3, "task")]
     assert rec.completed.tolist() == chains.tolist() and rec.steps_at[:, 0].tolist() == (chains + 100).tolist()
     assert rec.success.tolist() == [True, False, True, False, True] and rec.nonfinite.tolist() == [0, 1, 1, 0, 1]
     assert rec.aux["p"][1].tolist() == which.tolist()
     with pytest.raises(ValueError, match="policy_batches"):
-        X.resolved(X.ExperimentConfig("tiny", policy_batches="both"))
+        experiments.resolved(experiments.ExperimentConfig("tiny", policy_batches="both"))
 
 
 def _tiny_policy(kind="flow"):
@@ -147,7 +146,7 @@ GROUPS = {"tables": ("main_table", "single_task", "mmd", "ood_verification"),
 
 def test_the_groups_are_every_experiment():
     names = [n for g in GROUPS.values() for n in g]
-    assert sorted(names) == sorted(X.EXPERIMENTS) and len(names) == len(set(names))
+    assert sorted(names) == sorted(experiments.EXPERIMENTS) and len(names) == len(set(names))
 
 
 def _check_tables(d):
@@ -198,7 +197,7 @@ def _check_studies(d):
     assert soak["chains"] == 4 and soak["nonfinite_steps"] == 0
     dg = json.loads((d / "diagnosis.json").read_text())
     bv = dg["by_verifier"]["demo"]
-    kept, none = ([bv[f][str(t)] for t in X.DIAGNOSIS_THRESHOLDS] for f in ("kept_fraction", "none_kept"))
+    kept, none = ([bv[f][str(t)] for t in experiments.DIAGNOSIS_THRESHOLDS] for f in ("kept_fraction", "none_kept"))
     assert all(0 <= v <= 1 for v in kept + none)
     assert kept == sorted(kept, reverse=True) and none == sorted(none)  # a higher threshold keeps no more
     assert bv["score_std_within_state"] >= 0 and bv["score_std_between_states"] >= 0
@@ -207,18 +206,19 @@ def _check_studies(d):
     b = lr["by_verifier"]["demo"]
     assert lr["pool"]["oracle_worst"] <= b["lowest_scored"] <= lr["pool"]["oracle_best"]
     assert lr["pool"]["oracle_worst"] <= b["top_scored"] <= lr["pool"]["oracle_best"]
-    chains = [dg["along_chains"]["demo"][str(t)] for t in X.DIAGNOSIS_THRESHOLDS]
+    chains = [dg["along_chains"]["demo"][str(t)] for t in experiments.DIAGNOSIS_THRESHOLDS]
     assert all(0 <= c["kept_fraction"] <= 1 and 0 <= c["none_kept"] <= 1 and c["decisions"] > 0 for c in chains)
 
 
 @pytest.mark.timeout(2400)  # a handful of rollout compilations on two CPU cores
 def test_every_experiment_writes_well_formed_output(tiny_models, tmp_path):
     names = tuple(n for g in GROUPS.values() for n in g)
-    cfg = X.ExperimentConfig("tiny", models=tiny_models, out=tmp_path, max_steps=3, chains=4, ablation_chains=2,
+    cfg = experiments.ExperimentConfig("tiny", models=tiny_models, out=tmp_path, max_steps=3, chains=4,
+                                       ablation_chains=2,
                              tune_chains=2, soak_chains=4, batch=4, mmd_states=2, mmd_samples=8, diagnosis_states=2,
                              latents=(8,), latent_steps=4, retries=2, sample_counts=(4, 10, 12), step_count_k=2,
                              sim_labels=tiny_models / "sim_labels.npz", sim_val_fraction=0.5, only=names)
-    out = X.run(cfg)
+    out = experiments.run(cfg)
     assert set(out) == set(names)
     for name in names:
         for ext in ("json", "md", "png"):
@@ -231,13 +231,14 @@ def test_every_experiment_writes_well_formed_output(tiny_models, tmp_path):
 
 
 def test_the_ood_chunks_are_the_progress_variants(tiny_models):
-    rn_cfg = X.resolved(X.ExperimentConfig("tiny", models=tiny_models))
+    cfg0 = experiments.resolved(experiments.ExperimentConfig("tiny", models=tiny_models))
     env = envs.make("tabletop")
-    models = X.load_models(rn_cfg.models, ("flow",), env)
-    obs, ins, samples, ood = X.ood_chunks(rn_cfg, models.tap.verifier.config)
+    models = pretrained.load_models(cfg0.models, ("flow",), env)
+    obs, ins, samples, ood = experiments.ood_chunks(cfg0, models.tap.verifier.config)
     np.testing.assert_array_equal(ood.forward, samples.positive)
     np.testing.assert_array_equal(ood.backward, samples.negative)
-    again = progress.ood_variants(samples, jax.random.key(rn_cfg.seed + 1), X._action_pool(rn_cfg, models.tap.verifier.config))
+    again = progress.ood_variants(samples, jax.random.key(cfg0.seed + 1),
+                                  experiments.action_pool(cfg0, models.tap.verifier.config))
     for name in progress.OODChunks._fields:
         np.testing.assert_array_equal(getattr(ood, name), getattr(again, name))
     assert obs.shape[0] == samples.positive.shape[0] == ins.shape[0]
@@ -245,21 +246,21 @@ def test_the_ood_chunks_are_the_progress_variants(tiny_models):
 
 def test_bad_input_names_what_is_missing(tmp_path, tiny_models):
     with pytest.raises(FileNotFoundError, match="train.all"):
-        X.run(X.ExperimentConfig("tiny", models=tmp_path / "nothing", out=tmp_path))
+        experiments.run(experiments.ExperimentConfig("tiny", models=tmp_path / "nothing", out=tmp_path))
     with pytest.raises(ValueError, match="unknown experiment"):
-        X.run(X.ExperimentConfig("tiny", models=tiny_models, only=("main",), out=tmp_path))
+        experiments.run(experiments.ExperimentConfig("tiny", models=tiny_models, only=("main",), out=tmp_path))
     with pytest.raises(ValueError, match="policies"):
-        X.run(X.ExperimentConfig("tiny", models=tiny_models, policies=("diffusion",), out=tmp_path))
+        experiments.run(experiments.ExperimentConfig("tiny", models=tiny_models, policies=("diffusion",), out=tmp_path))
     joint = envs.make("tabletop", action_mode="joint")
     with pytest.raises(ValueError, match="action space"):
-        X.load_models(tiny_models, ("flow",), joint)
+        pretrained.load_models(tiny_models, ("flow",), joint)
     with pytest.raises(FileNotFoundError, match="eval.experiments"):
         report.gather(report.ReportConfig(results=tmp_path / "empty"))
 
 
 def test_score_summary_on_a_hand_case():
     """Two states x two candidates: kept means score > threshold (strict, as selection keeps)."""
-    out = X.score_summary(np.array([[0.0, 0.1], [0.05, 0.05]]), (0.0, 0.08))
+    out = experiments.score_summary(np.array([[0.0, 0.1], [0.05, 0.05]]), (0.0, 0.08))
     assert out["kept_fraction"] == pytest.approx({"0.0": 0.75, "0.08": 0.25})  # 0.0 itself is not kept
     assert out["none_kept"] == pytest.approx({"0.0": 0.0, "0.08": 0.5})  # the second state keeps none at 0.08
     assert out["score_std_within_state"] == pytest.approx(0.025)  # (0.05 + 0) / 2

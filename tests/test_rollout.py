@@ -13,14 +13,14 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jax.sharding import NamedSharding, PartitionSpec
 import numpy as np
 import pytest
+from jax.sharding import NamedSharding, PartitionSpec
 
 import configs
 import tapjax
-from tapjax import envs, policies
-from tapjax import rollout as R
+from tapjax import envs, policies, rollout as R
+from tapjax.rollout import host, loop
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -69,15 +69,15 @@ def test_the_host_loop_compiles_each_piece_once(short_env):
     from the first call on, and the decision sees one key, not the episode's key array)."""
     env, b = short_env, 4
     keys = jax.random.split(jax.random.key(0), b)
-    mesh = R._mesh_of(keys)
+    mesh = host.mesh_of(keys)
 
     def decide(params, obs, instruction, key, knobs):
         return jnp.zeros((obs.shape[0], 10, 7)) + jax.random.uniform(key, ()), {"u": obs[:, 0]}
 
     def sizes():
         env_key = (type(env), env.config, mesh)
-        acts = {k: f._cache_size() for k, f in R._ACTS.items() if k[:3] == env_key}
-        return R._RESETS[env_key]._cache_size() if env_key in R._RESETS else 0, acts
+        acts = {k: f._cache_size() for k, f in host.ACTS.items() if k[:3] == env_key}
+        return host.RESETS[env_key]._cache_size() if env_key in host.RESETS else 0, acts
 
     def everything():
         for protocol, cycles in (("hi3", 1), ("hi3", 2), ("chunk", 2)):
@@ -88,11 +88,11 @@ def test_the_host_loop_compiles_each_piece_once(short_env):
 
     # jit caches are shared by every wrapper of one function with the same options, and other tests
     # in this process may have compiled some of these pieces already: count what each pass adds.
-    place = jax.jit(R._place, out_shardings=NamedSharding(mesh, PartitionSpec()))
+    place = jax.jit(loop.place, out_shardings=NamedSharding(mesh, PartitionSpec()))
     resets0, acts0 = sizes()
     places0 = place._cache_size()
     everything()
-    decision, _ = R._DECIDES[(decide, mesh)]
+    decision, _ = host.DECIDES[(decide, mesh)]
     resets1, acts1 = sizes()
     places1 = place._cache_size()
     assert decision._cache_size() == 1  # one decision for both protocols and both episode lengths
@@ -243,9 +243,9 @@ def test_stop_at_leaves_each_environment_where_its_policy_took_it_after_that_man
     rc = R.RolloutConfig("hi3", num_cycles=7, loop="host")
     stop = jnp.array([0, 3, 7, 100], jnp.int32)
     args = (None, jax.random.split(jax.random.key(0), b), jnp.arange(b), jax.random.key(1))
-    for loop in ("host", "device"):
-        last, rec = R.make_rollout(env, decide, dataclasses.replace(rc, loop=loop))(*args, stop_at=stop)
-        np.testing.assert_allclose(last.data.qpos[:, 0], [0.0, 1.5, 2 + 1 / 3, 5.0], atol=1e-4, err_msg=loop)
+    for which in ("host", "device"):
+        last, rec = R.make_rollout(env, decide, dataclasses.replace(rc, loop=which))(*args, stop_at=stop)
+        np.testing.assert_allclose(last.data.qpos[:, 0], [0.0, 1.5, 2 + 1 / 3, 5.0], atol=1e-4, err_msg=which)
         np.testing.assert_array_equal(rec.steps_at.sum(1), [0, 3, 7, 50])
         np.testing.assert_array_equal(rec.completed, [0, 1, 2, 5])
 

@@ -23,7 +23,7 @@ import shutil
 
 import tyro
 
-from tapjax import cli, pretrained
+from tapjax import cli, pretrained, tables
 
 STAGES = tuple(pretrained.FILES)
 
@@ -69,56 +69,65 @@ def card(cfg: ShipConfig, meta: dict[str, dict], sizes: dict[str, int]) -> str:
              f"- Trained by: `{cfg.command}` at commit `{cfg.commit}` on {cfg.device}"
              + (f" (jax {training['jax']})" if "jax" in training else ""),
              f"- Shipped by: `python -m train.ship {cfg.source}"
-             + (f" --training {cfg.training}" if cfg.training else "") + (f" --results {cfg.results}" if cfg.results else "")
+             + (f" --training {cfg.training}" if cfg.training else "")
+             + (f" --results {cfg.results}" if cfg.results else "")
              + "`",
              "- Data: scripted-expert demonstrations of the 21-task MJX tabletop suite"
              + (f", {col['episodes']} episodes ({col.get('episodes_per_task')} single-task episodes per task"
                 + (f" + the subtasks of {col['chains']} training chains" if col.get("chains") else "")
                 + f"), DART noise {col.get('dart')}"
-                + (f" in bursts of {col['dart_on']} steps every {col['dart_on'] + col['dart_off']} (chunks through a burst "
-                   "not trained on)" if col.get("dart_on") else "") if col else "") + "; generated, never downloaded (`python -m train.collect`).",
+                + (f" in bursts of {col['dart_on']} steps every {col['dart_on'] + col['dart_off']} "
+                   "(chunks through a burst not trained on)" if col.get("dart_on") else "") if col else "")
+             + "; generated, never downloaded (`python -m train.collect`).",
              f"- Instructions: embedded by {meta['policy-flow']['config_encoder']} (shipped table, no model needed at "
              "run time); 8 training paraphrases per task, 1 held out.",
              *(f"- Note: {n}" for n in cfg.note),
              f"- Size: {sum(sizes.values()) / 2**20:.2f} MiB in all, weights stored as {cfg.store} (" + ", ".join(
                  f"{pretrained.FILES[s]} {sizes[s] / 2**20:.2f} MiB" for s in STAGES if s in sizes) + ")", "",
-             "## Training and held-out metrics", "",
-             "| model | steps | batch | train loss | held-out metrics | wall s | steps/s |", "|---|---|---|---|---|---|---|"]
+             "## Training and held-out metrics", ""]
+    metric_rows = []
     for s in (s for s in STAGES if s in meta):
         st, m = stages.get(s) or _run_summary(cfg.source, s), meta[s]
         optim = m.get("optim", {})
         held = {k: v for k, v in st.items() if k.startswith("val_") and isinstance(v, float)
                 and not k.endswith(("_episodes", "_chunks"))}
-        lines.append(f"| {s} | {optim.get('steps', '?')} | {optim.get('batch_size', '?')} | "
-                     f"{_fmt(st.get('train_loss'))} | " + ", ".join(f"{k} {_fmt(v)}" for k, v in held.items())
-                     + f" | {_fmt(st.get('wall_s'), '.0f')} | {_fmt(st.get('steps_per_s'), '.1f')} |")
+        metric_rows.append([s, optim.get("steps", "?"), optim.get("batch_size", "?"), _fmt(st.get("train_loss")),
+                            ", ".join(f"{k} {_fmt(v)}" for k, v in held.items()), _fmt(st.get("wall_s"), ".0f"),
+                            _fmt(st.get("steps_per_s"), ".1f")])
+    lines += tables.table(["model", "steps", "batch", "train loss", "held-out metrics", "wall s", "steps/s"],
+                          metric_rows)
     lines += ["", "## Closed loop", ""]
     if "single_task" in res:
         r = res["single_task"]
         lines += [f"Single task ({next(iter(r['rows'].values()))['episodes_per_task']} episodes per task, protocol "
-                  f"`{r['protocol']}`, {r.get('device', '?')}):", "",
-                  "| policy | instructions | base | + TapSampling | gain (points, 95% CI) |", "|---|---|---|---|---|"]
-        for row in r["rows"].values():
-            g = row["gain"]
-            lines.append(f"| {row['policy']} | {row['instructions']} | {100 * row['base']['mean']:.1f}% | "
-                         f"{100 * row['tap']['mean']:.1f}% | {100 * g['gain']:+.1f} "
-                         f"[{100 * g['gain_ci'][0]:+.1f}, {100 * g['gain_ci'][1]:+.1f}] |")
+                  f"`{r['protocol']}`, {r.get('device', '?')}):", ""]
+        lines += tables.table(
+            ["policy", "instructions", "base", "+ TapSampling", "gain (points, 95% CI)"],
+            [[row["policy"], row["instructions"], f"{100 * row['base']['mean']:.1f}%",
+              f"{100 * row['tap']['mean']:.1f}%",
+              f"{100 * row['gain']['gain']:+.1f} [{100 * row['gain']['gain_ci'][0]:+.1f}, "
+              f"{100 * row['gain']['gain_ci'][1]:+.1f}]"] for row in r["rows"].values()])
         lines.append("")
     if "main_table" in res:
         r = res["main_table"]
         lines += [f"Five-task chains ({r['chains']} chains, average length of 5, protocol `{r['protocol']}`, "
-                  f"{r.get('device', '?')}; gains paired, 95% CI):", "",
-                  "| policy | instructions | verifier | base | policy ensemble | + TapSampling (tuned thr) | gain vs base "
-                  "| gain vs policy ensemble | TapSampling on the N draws alone (M = 0) | its gain vs policy ensemble |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
-        ci = lambda g: f"{g['gain']:+.2f} [{g['gain_ci'][0]:+.2f}, {g['gain_ci'][1]:+.2f}]"  # noqa: E731
+                  f"{r.get('device', '?')}; gains paired, 95% CI):", ""]
+
+        def ci(g):
+            return f"{g['gain']:+.2f} [{g['gain_ci'][0]:+.2f}, {g['gain_ci'][1]:+.2f}]"
+
+        chain_rows = []
         for row in r["rows"].values():
             for v, thr in row["threshold_tuned"].items():
                 tap, m0 = f"tap_tuned[{v}]", f"tap_m0[{v}]"
-                lines.append(f"| {row['policy']} | {row['instructions']} | {v} | {row['arms']['base']['avg_len']:.2f} | "
-                             f"{row['arms']['policy_ensemble']['avg_len']:.2f} | {row['arms'][tap]['avg_len']:.2f} "
-                             f"({thr}) | {ci(row['gain_vs_base'][tap])} | {ci(row['gain_vs_policy_ensemble'][tap])} | "
-                             f"{row['arms'][m0]['avg_len']:.2f} | {ci(row['gain_vs_policy_ensemble'][m0])} |")
+                arms = row["arms"]
+                chain_rows.append([row["policy"], row["instructions"], v, f"{arms['base']['avg_len']:.2f}",
+                                   f"{arms['policy_ensemble']['avg_len']:.2f}", f"{arms[tap]['avg_len']:.2f} ({thr})",
+                                   ci(row["gain_vs_base"][tap]), ci(row["gain_vs_policy_ensemble"][tap]),
+                                   f"{arms[m0]['avg_len']:.2f}", ci(row["gain_vs_policy_ensemble"][m0])])
+        lines += tables.table(["policy", "instructions", "verifier", "base", "policy ensemble",
+                               "+ TapSampling (tuned thr)", "gain vs base", "gain vs policy ensemble",
+                               "TapSampling on the N draws alone (M = 0)", "its gain vs policy ensemble"], chain_rows)
         lines.append("")
     if not res:
         lines += ["Not measured for this set (no --results given).", ""]

@@ -316,6 +316,4 @@ def plot_losses(metrics_file: pathlib.Path, png: pathlib.Path, title: str) -> No
         ax.set(xlabel="step", title="held-out")
         ax.legend(fontsize=7)
     fig.tight_layout()
-    with files.replacing(png) as tmp:
-        fig.savefig(tmp, dpi=110)
-    plt.close(fig)
+    files.write_figure(png, fig)

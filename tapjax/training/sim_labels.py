@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from tapjax import files, pretrained, rollout as R, verifier as verifier_lib
+from tapjax import files, pretrained, rollout, verifier as verifier_lib
 from tapjax.config import SamplerConfig
 from tapjax.data import lerobot
 from tapjax.envs import chains, progress_labels, tasks
@@ -108,7 +108,7 @@ def generate(cfg: SimLabelConfig, models: pretrained.Pretrained | None = None) -
     sampler = SamplerConfig(num_policy=cfg.num_policy, num_samples=cfg.num_samples, sign_gripper=False,
                             gripper_dims=(-1,))
     pool = make_sample_and_select(sampler, policy_fn(pol.config))
-    decide = R.policy_decider(pol.config)
+    decide = rollout.policy_decider(pol.config)
     rng = np.random.default_rng(cfg.seed)
     parts: dict[str, list] = {f: [] for f in FIELDS}
     t0 = time.perf_counter()
@@ -118,7 +118,7 @@ def generate(cfg: SimLabelConfig, models: pretrained.Pretrained | None = None) -
         for env, from_chain, n, max_visit in jobs:
             if n == 0:
                 continue
-            run = R.make_rollout(env, decide, R.rollout_config(env, "hi3", chain=from_chain))
+            run = rollout.make_rollout(env, decide, rollout.rollout_config(env, "hi3", chain=from_chain))
             label = _labeller(env, cap, h)
             for i0 in range(0, n, cfg.batch):  # every call the same shapes: one compile per piece
                 b = cfg.batch
@@ -127,13 +127,13 @@ def generate(cfg: SimLabelConfig, models: pretrained.Pretrained | None = None) -
                 seeds = np.full(b, cfg.seed * 100_003 + i0 + (1 << 20 if from_chain else 0))
                 ids = i0 + np.arange(b)
                 last: list = []
-                rec = R.run_batched(run, pol, arg, seeds, None, b, reset_ids=ids, stop_at=stop, last=last)
+                rec = rollout.run_batched(run, pol, arg, seeds, None, b, reset_ids=ids, stop_at=stop, last=last)
                 states = jax.tree.map(lambda x: x[:b], last[0])
                 # The subtask's start: the same rollout stopped where the current subtask began.
                 sub = np.asarray(states.info["subtask"]) if from_chain else np.zeros(b, int)
                 begun = np.array([rec.steps_at[j, :sub[j]].sum() for j in range(b)], np.int32)
                 first: list = []
-                R.run_batched(run, pol, arg, seeds, None, b, reset_ids=ids, stop_at=begun, last=first)
+                rollout.run_batched(run, pol, arg, seeds, None, b, reset_ids=ids, stop_at=begun, last=first)
                 starts = jax.tree.map(lambda x: x[:b], first[0])
                 obs, ins = states.obs["state"], states.obs["instruction"]
                 key = jax.random.fold_in(jax.random.key(cfg.seed), i0 + (1 << 20 if from_chain else 0))
