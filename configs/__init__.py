@@ -101,7 +101,8 @@ def _tiny() -> Preset:
     return Preset(
         vae=vae, verifier=verifier, sampler=tapjax.SamplerConfig(num_policy=4, num_samples=6, gripper_dims=(-1,)),
         policy=policy, collect=CollectConfig(out=root / "demos", episodes_per_task=3, batch=64), train=train,
-        experiments=ExperimentCounts(chains=24, ablation_chains=8, tune_chains=8, task_episodes=1, thresholds=(0.0, 0.04),
+        experiments=ExperimentCounts(chains=24, ablation_chains=8, tune_chains=8, task_episodes=1,
+                                     thresholds=(0.0, 0.04),
                                      sample_counts=(4, 6, 10), latents=(4, 8), latent_steps=100, mmd_states=8,
                                      mmd_samples=16, diagnosis_states=2, soak_chains=48, batch=24, max_steps=48,
                                      policy_batches="shared"),
@@ -132,7 +133,8 @@ def _default() -> Preset:
         eval_every=2000, checkpoint_every=4000, ema_decay=None))
     return Preset(
         vae=vae, verifier=verifier, sampler=tapjax.SamplerConfig(gripper_dims=(-1,)), policy=policy,
-        collect=CollectConfig(out=root / "demos", episodes_per_task=200, batch=4200, dart=0.5, chains=1000), train=train,
+        collect=CollectConfig(out=root / "demos", episodes_per_task=200, batch=4200, dart=0.5, chains=1000),
+                  train=train,
         experiments=ExperimentCounts(chains=1000, ablation_chains=400, tune_chains=256, task_episodes=16,
                                      thresholds=(0.0, 0.02, 0.04, 0.06, 0.08), sample_counts=(4, 8, 16, 24, 32, 48, 64),
                                      latents=(8, 16, 24, 32), latent_steps=4000, mmd_states=1000, mmd_samples=256,

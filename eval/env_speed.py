@@ -2,7 +2,8 @@
 
     python -m eval.env_speed --batches 1 16 64 --episodes-per-task 0 --chains 0 --out results/env_speed_cpu   # CPU
     python -m eval.env_speed --out results/env_speed_gpu                                                     # GPU
-    python -m eval.env_speed --physics mjx ...       # a physics backend (tapjax.envs.physics: mjx, mujoco, warp; default auto)
+    python -m eval.env_speed --physics mjx ...       # a physics backend (tapjax.envs.physics: mjx, mujoco, warp;
+                                                     # default auto)
 
 Physics steps/s: the backend's `env.advance` (one control step = `substeps` physics steps) vmapped
 over the batch, 10 control steps per timed call; env steps/s: `vmap(env.step)` with the scripted
@@ -110,8 +111,8 @@ def main(cfg: SpeedConfig) -> dict:
     result["expert"] = expert_success(cfg.episodes_per_task, cfg.chains, cfg.joint_episodes_per_task, cfg.physics)
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
     files.write_text(cfg.out.with_suffix(".json"), json.dumps(result, indent=2))
-    lines = [f"# Tabletop suite: speed and expert success ({result['device']}, {result['platform']}, jax {result['jax']}, "
-             f"physics {result['physics']})", "",
+    lines = [f"# Tabletop suite: speed and expert success ({result['device']}, {result['platform']}, "
+             f"jax {result['jax']}, physics {result['physics']})", "",
              "| environments | physics steps/s | env steps/s | physics steps/s inside env.step |", "|---|---|---|---|"]
     for b, r in result["throughput"].items():
         lines.append(f"| {b} | {r['physics_steps_per_s']:,.0f} | {r['env_steps_per_s']:,.0f} | "
@@ -120,7 +121,8 @@ def main(cfg: SpeedConfig) -> dict:
     if "per_task" in e:
         j = e.get("joint_mode")
         lines += ["", f"Expert success, {e['episodes_per_task']} episodes per task (mean {e['mean']:.1%})"
-                  + (f"; joint-target action mode, {j['episodes_per_task']} per task (mean {j['mean']:.1%})" if j else "")
+                  + (f"; joint-target action mode, {j['episodes_per_task']} per task (mean {j['mean']:.1%})"
+                     if j else "")
                   + ":", "", "| task | success | joint mode |" if j else "| task | success |",
                   "|---|---|---|" if j else "|---|---|"]
         lines += [f"| {n} | {r:.1%} |" + (f" {j['per_task'][n]:.1%} |" if j else "") for n, r in e["per_task"].items()]

@@ -126,7 +126,8 @@ def expert_plans(cfg: OpenLoopConfig) -> dict:
 
         t0 = time.perf_counter()
         ok = np.asarray(run(keys, ids)).reshape(len(env.tasks), -1)
-        out[f"{proto}-{ex}" if proto == "chunk" else proto] = {"mean": float(ok.mean()), "wall_s": time.perf_counter() - t0}
+        out[f"{proto}-{ex}" if proto == "chunk" else proto] = {"mean": float(ok.mean()),
+                                                               "wall_s": time.perf_counter() - t0}
     return out
 
 
@@ -154,7 +155,8 @@ def report(res: dict, cfg: OpenLoopConfig) -> str:
              "| noise | chunks | " + " | ".join(f"k={k}" for k in range(cfg.horizon)) + " |",
              "|---|---|" + "---|" * cfg.horizon]
     for name, r in res["labels"].items():
-        lines.append(f"| {name}, every chunk | {r['chunks']} | " + " | ".join(f"{x:.3f}" for x in r["every chunk"]) + " |")
+        lines.append(f"| {name}, every chunk | {r['chunks']} | "
+                     + " | ".join(f"{x:.3f}" for x in r["every chunk"]) + " |")
         if "kept chunks" in r:
             lines.append(f"| {name}, kept by the trainers | {r['kept']} | "
                          + " | ".join(f"{x:.3f}" for x in r["kept chunks"]) + " |")

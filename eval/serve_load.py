@@ -84,7 +84,8 @@ class Server:
                 self.stop()
                 raise SystemExit(f"serve_load: the server did not start within {cfg.startup_s} s")
         else:
-            raise SystemExit(f"serve_load: the server exited with {self.proc.wait()} before listening; see {self.log.name}")
+            raise SystemExit(f"serve_load: the server exited with {self.proc.wait()} before listening; "
+                             f"see {self.log.name}")
         self.startup_s = time.perf_counter() - t0
         threading.Thread(target=self._drain, daemon=True).start()
 
@@ -227,7 +228,8 @@ def markdown(r: dict) -> str:
         for x in m["runs"]:
             lines.append(f"| {mode} ({m['batch_window_ms']:g} ms window) | {x['clients']} | {x['requests']} | "
                          f"{x['requests_per_s']:.0f} | {x['p50_ms']:.2f} | {x['p99_ms']:.2f} | {x['errors']} |")
-    lines += ["", "| server | RSS after warm-up (MiB) | RSS after the load (MiB) | start (compile) s | exit on SIGTERM |",
+    lines += ["",
+              "| server | RSS after warm-up (MiB) | RSS after the load (MiB) | start (compile) s | exit on SIGTERM |",
               "|---|---|---|---|---|"]
     for mode, m in r["modes"].items():
         lines.append(f"| {mode} | {m['rss_mib_after_warmup']:.0f} | {m['rss_mib_after_load']:.0f} | "

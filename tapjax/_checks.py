@@ -43,7 +43,8 @@ def check_array(
     if shape is not None:
         ndim = len(shape)
     if ndim is not None and x.ndim != ndim:
-        want = "(" + ", ".join("?" if s is None else str(s) for s in shape) + ")" if shape is not None else f"rank {ndim}"
+        want = ("(" + ", ".join("?" if s is None else str(s) for s in shape) + ")" if shape is not None
+                else f"rank {ndim}")
         raise ValueError(f"{name}: expected shape {want} (rank {ndim}), got shape {tuple(x.shape)}")
     if shape is not None:
         for axis, (want, got) in enumerate(zip(shape, x.shape)):
@@ -98,7 +99,8 @@ def check_dims(name: str, dims: Sequence[int], size: int) -> tuple[int, ...]:
 def check_key(name: str, key, shape: tuple[int, ...] = ()) -> None:
     """A PRNG key: one `jax.random.key(...)` (or a legacy `PRNGKey`, uint32 (2,)) for shape (), or a
     batch of them of `shape` (e.g. (B,) from `jax.random.split`). Works on tracers (shapes only)."""
-    want = "one jax.random.key(...)" if shape == () else f"a batch of {shape[0]} keys (jax.random.split(key, {shape[0]}))"
+    want = ("one jax.random.key(...)" if shape == ()
+            else f"a batch of {shape[0]} keys (jax.random.split(key, {shape[0]}))")
     dtype = getattr(key, "dtype", None)
     if dtype is None:
         raise ValueError(f"{name}: expected {want}, got {type(key).__name__} {key!r}")

@@ -6,7 +6,6 @@ import os
 import tyro
 
 import tapjax
-
 from eval.bench import BenchConfig
 from eval.demo import DemoConfig
 from eval.env_speed import SpeedConfig

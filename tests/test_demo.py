@@ -70,8 +70,8 @@ def test_from_scratch_trains_the_tiny_preset_then_loads_what_it_trained(tmp_path
     cfg = demo.DemoConfig(from_scratch=True, scratch_root=tmp_path / "tiny", scratch_episodes_per_task=1)
     models, thr = demo._load(cfg)
     (c,) = calls
-    assert (c.preset, c.root, c.episodes_per_task, c.closed_loop, c.overwrite) == ("tiny", tmp_path / "tiny", 1,
-                                                                                   False, True)
+    assert (c.preset, c.root, c.episodes_per_task) == ("tiny", tmp_path / "tiny", 1)
+    assert (c.closed_loop, c.overwrite) == (False, True)
     assert set(c.skip) == {"policy-token"}  # the flow job trains no token policy
     assert set(models.policies) == {"flow"} and models.policies["flow"].config == t.policy["flow"]
     assert thr == 0.08  # no tuned threshold recorded with these models: the paper's

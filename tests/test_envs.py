@@ -302,7 +302,8 @@ def test_demonstrations_read_back_exactly(tmp_path):
         np.testing.assert_array_equal(a.actions, b.actions)
         np.testing.assert_array_equal(a.states, b.states)
         assert (a.instruction, a.success, a.task_index) == (b.instruction, b.success, b.task_index)
-        np.testing.assert_array_equal(np.zeros(len(a.actions), bool) if a.perturbed is None else a.perturbed, b.perturbed)
+        np.testing.assert_array_equal(np.zeros(len(a.actions), bool) if a.perturbed is None else a.perturbed,
+                                      b.perturbed)
     write_lerobot(path, eps[:1], fps=50.0)  # replaced as a whole
     assert len(read_lerobot(path)) == 1
     with pytest.raises(ValueError, match="non-finite"):
@@ -366,7 +367,9 @@ def test_annotated_frames_put_the_latest_decisions_panel_beside_each_scene(monke
     the scene on the left, and on the right a panel that changes at the second decision only."""
     from tapjax.envs import render
 
-    scene = lambda q, led, light, **kw: [np.full((60, 80, 3), 10 * t, np.uint8) for t in range(0, len(q), kw["every"])]  # noqa: E731
+    def scene(q, led, light, **kw):
+        return [np.full((60, 80, 3), 10 * t, np.uint8) for t in range(0, len(q), kw["every"])]
+
     monkeypatch.setattr(render, "render_frames", scene)  # no OpenGL needed: the scene is a stand-in
     trace = {"qpos": np.zeros((8, 3)), "led": np.zeros(8), "light": np.zeros(8), "subtask": np.zeros(8, int),
              "decision_steps": np.array([0, 4]), "scores": np.array([[0.1, -0.2, 0.3], [-0.3, 0.2, 0.0]]),

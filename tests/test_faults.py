@@ -64,7 +64,8 @@ def run(finished_run, tmp_path):
 
 
 def _data_files(ck, step):
-    files = [p for p in checkpoint.step_dir(ck, step).rglob("*") if p.is_file() and "ocdbt" in str(p) and "/d/" in str(p)]
+    files = [p for p in checkpoint.step_dir(ck,
+                                            step).rglob("*") if p.is_file() and "ocdbt" in str(p) and "/d/" in str(p)]
     return sorted(files, key=lambda p: -p.stat().st_size)
 
 

@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import A, H, TINY_VAE
+from conftest import TINY_VAE, A, H
 
 import tapjax
 from tapjax import inference
@@ -52,7 +52,9 @@ def test_second_call_with_same_shapes_does_not_retrace(models, batch):
 
 def test_deterministic_per_key(models, batch):
     obs, instr, chunks = batch
-    run = lambda k: tapjax.sample_and_select(models, obs, instr, jax.random.key(k), CFG, policy_chunks=chunks)  # noqa: E731
+    def run(k):
+        return tapjax.sample_and_select(models, obs, instr, jax.random.key(k), CFG, policy_chunks=chunks)
+
     a, b, c = run(4), run(4), run(5)
     np.testing.assert_array_equal(a.candidates, b.candidates)
     np.testing.assert_array_equal(a.action, b.action)

@@ -35,7 +35,8 @@ def test_the_layout_reads_as_lerobot_reads_it(dataset):
     for col in ("episode_index", "tasks", "length", "data/chunk_index", "data/file_index", "dataset_from_index",
                 "dataset_to_index", "meta/episodes/chunk_index", "meta/episodes/file_index"):
         assert col in episodes.columns, col
-    assert {c for c in episodes.columns if c.startswith("stats/")} == {f"stats/{f}/{k}" for f in FEATURES for k in STATS}
+    stats_columns = {c for c in episodes.columns if c.startswith("stats/")}
+    assert stats_columns == {f"stats/{f}/{k}" for f in FEATURES for k in STATS}
     assert list(episodes["dataset_to_index"]) == [5, 13, 16] and list(episodes["tasks"].iloc[1]) == ["open the drawer"]
     stats = json.loads((path / "meta/stats.json").read_text())
     assert set(stats) == set(FEATURES) and all(set(v) == STATS for v in stats.values())
@@ -48,7 +49,8 @@ def test_the_layout_reads_as_lerobot_reads_it(dataset):
     assert {"data_files_size_in_mb", "video_files_size_in_mb", "chunks_size", "data_path"} <= set(info)
     data = pq.read_table(path / "data/chunk-000/file-000.parquet")
     at = data.schema.field("action").type
-    assert isinstance(at, __import__("pyarrow").FixedSizeListType) and at.list_size == 7 and str(at.value_type) == "float"
+    assert isinstance(at, __import__("pyarrow").FixedSizeListType)
+    assert at.list_size == 7 and str(at.value_type) == "float"
     assert str(data.schema.field("timestamp").type) == "float" and str(data.schema.field("index").type) == "int64"
     back = read_episodes(f"lerobot:{path}")
     assert [(b.instruction, b.success, b.task_index) for b in back] == [(e.instruction, e.success, e.task_index)

@@ -12,7 +12,7 @@ from tapjax import policies
 from tapjax.config import PolicyConfig, StateBackboneConfig
 
 BB = StateBackboneConfig(width=32, mlp_dim=64, num_heads=2, num_layers=1)  # the suite's 63-D observation
-O = BB.obs_dim
+OBS = BB.obs_dim
 
 
 def _cfg(kind, **kw):
@@ -23,7 +23,7 @@ def _cfg(kind, **kw):
 
 @pytest.fixture(scope="module")
 def inputs():
-    obs = jax.random.normal(jax.random.key(0), (3, O))
+    obs = jax.random.normal(jax.random.key(0), (3, OBS))
     instr = jnp.asarray(tapjax.language.embed(["lift the red block", "open the drawer", "turn off the light"]))
     return obs, instr
 
@@ -53,7 +53,8 @@ def test_bins_round_trip_within_half_a_bin():
     a = jnp.linspace(-1.0, 1.0, 101)
     back = policies.from_bins(policies.to_bins(a, c), c)
     assert float(jnp.max(jnp.abs(back - a))) <= 1.0 / c.num_bins + 1e-6  # half of a bin of width 2 / 32
-    assert int(policies.to_bins(jnp.float32(5.0), c)) == c.num_bins - 1 and int(policies.to_bins(jnp.float32(-5.0), c)) == 0
+    assert int(policies.to_bins(jnp.float32(5.0), c)) == c.num_bins - 1
+    assert int(policies.to_bins(jnp.float32(-5.0), c)) == 0
 
 
 @pytest.mark.parametrize("kind", ["flow", "token"])
@@ -68,7 +69,7 @@ def test_policy_fn_drives_sample_and_select(kind, inputs, models):
 
 def test_obs_normalisation_in_the_config_equals_normalised_input(inputs):
     obs, instr = inputs
-    mean, std = tuple(float(x) for x in np.linspace(-1, 1, O)), tuple(float(x) for x in np.linspace(0.5, 2, O))
+    mean, std = tuple(float(x) for x in np.linspace(-1, 1, OBS)), tuple(float(x) for x in np.linspace(0.5, 2, OBS))
     plain = tapjax.VerifierConfig(backbone=BB, head_width=32, head_mlp_dim=64, head_heads=2, head_layers=1,
                                   num_queries=2)
     normed = dataclasses.replace(plain, backbone=dataclasses.replace(BB, obs_mean=mean, obs_std=std))

@@ -1,6 +1,6 @@
 """The shipped model set: it loads by name, its files match the manifest, its configs are the ones the
-suite and the code expect (the main job's test in test_demo.py runs them closed loop); damage is refused with the file's name
-and the command that regenerates it; `train.ship` writes a set atomically."""
+suite and the code expect (the main job's test in test_demo.py runs them closed loop); damage is refused with the
+file's name and the command that regenerates it; `train.ship` writes a set atomically."""
 
 import json
 import pathlib
@@ -83,8 +83,10 @@ def test_damaged_shipped_files_are_refused_by_name(tmp_path):
 
 def _tiny_exports(folder: pathlib.Path) -> None:
     t = configs.get("tiny")
-    meta = lambda m: {"model_config": checkpoint.config_to_dict(m.config), "optim": {"steps": 1, "batch_size": 2},  # noqa: E731
-                      "data": {"sha256": "0" * 64}, "extra": {}}
+    def meta(m):
+        return {"model_config": checkpoint.config_to_dict(m.config), "optim": {"steps": 1, "batch_size": 2},
+                "data": {"sha256": "0" * 64}, "extra": {}}
+
     for kind in ("flow", "token"):
         m = policies.init_model(t.policy[kind], 0)
         pretrained.export(folder / f"policy-{kind}.npz", m, meta(m))

@@ -12,10 +12,8 @@ import configs
 import tapjax
 from tapjax import checkpoint, envs, pretrained
 from tapjax.data import Episode, write_lerobot
-from tapjax.envs import progress_labels as PL
-from tapjax.envs import wrappers
-from tapjax.training import sim_labels as SL
-from tapjax.training import verifier as verifier_train
+from tapjax.envs import progress_labels as PL, wrappers
+from tapjax.training import sim_labels as SL, verifier as verifier_train
 
 
 def test_a_label_is_the_change_in_remaining_steps_over_the_task_length():
@@ -97,7 +95,8 @@ def test_a_label_file_from_the_policys_states_trains_the_verifier(tiny_set):
     d = SL.load(cfg.out, obs_dim=63, action_dim=7, encoder="all-MiniLM-L6-v2")
     s, c = d["labels"].shape
     assert c == 4 + 2 + 1 and d["header"]["sources"] == ["policy"] * 4 + ["posterior"] * 2 + ["expert"]
-    assert s == out["header"]["states_kept"] and 1 <= s <= 4 and d["from_chain"].all() and d["candidates"].shape == (s, c, 10, 7)
+    assert s == out["header"]["states_kept"] and 1 <= s <= 4 and d["from_chain"].all()
+    assert d["candidates"].shape == (s, c, 10, 7)
     # Each label is (T_rem(s) - T_rem(s')) / T with the step counts stored beside it.
     want = (d["t_rem"][:, None] - d["t_after"]) / np.maximum(d["t_task"], 1)[:, None]
     np.testing.assert_allclose(d["labels"], want, rtol=1e-5)

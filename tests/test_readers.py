@@ -73,7 +73,8 @@ def test_lerobot_v21_one_file_per_episode(tmp_path):
     (root / "data" / "chunk-000").mkdir(parents=True)
     (root / "meta" / "info.json").write_text(json.dumps({"codebase_version": "v2.1", "fps": 10}))
     (root / "meta" / "tasks.jsonl").write_text("\n".join(json.dumps({"task_index": i, "task": t})
-                                                         for i, t in enumerate(["open the drawer", "lift the red block"])))
+                                                         for i,
+                                                         t in enumerate(["open the drawer", "lift the red block"])))
     (root / "meta" / "episodes.jsonl").write_text("\n".join(json.dumps({"episode_index": i, "tasks": [t], "length": n})
                                                             for i, (n, t) in enumerate(zip(LENGTHS, TEXTS))))
     for i, e in enumerate(eps):

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import OBS_SIZES, A, H
 from websockets.sync.client import connect
 from websockets.sync.server import serve
 
@@ -14,8 +15,6 @@ import tapjax
 from tapjax import pretrained, wire
 from tapjax.adapters import JaxPolicy, OpenPIClient, PolicyServerError, PrecomputedChunks
 from tapjax.serve import RequestKeys, TapServer
-
-from conftest import H, A, OBS_SIZES
 
 
 def _free_port():
@@ -137,7 +136,8 @@ def test_the_warm_up_compiles_the_encoder_for_every_sentence_up_to_64_tokens(ser
     (lambda o, c: b"\xc1 junk", "malformed"),
     (lambda o, c: [1, 2, 3], "expected a map"),
     (lambda o, c: {"prompt": "x", "chunks": c}, "missing 'observation/state'"),
-    (lambda o, c: {"observation/state": o, "prompt": "open the drawer", "chunks": c[:3]}, r"chunks: expected shape \(4,"),
+    (lambda o, c: {"observation/state": o, "prompt": "open the drawer", "chunks": c[:3]},
+     r"chunks: expected shape \(4,"),
     (lambda o, c: {"observation/state": {"x": o}, "prompt": "open the drawer", "chunks": c}, "got a map"),
     (lambda o, c: {"observation/state": "text", "prompt": "open the drawer", "chunks": c}, "got str"),
     (lambda o, c: {"observation/state": np.zeros((0,), np.float32), "prompt": "a", "chunks": c}, "empty array"),
@@ -309,7 +309,8 @@ def test_the_load_tests_compute_bound_counts_the_served_work(tmp_path, models):
     cb = serve_load.compute_bound(cfg, sizes=(1, 4))
     g = cb["gflop_per_request"]
     assert set(g) == {"1", "4"} and g["1"] > 0 and g["4"] == pytest.approx(g["1"], rel=0.05)
-    assert cb["matmul_gflop_per_s"] > 0 and cb["max_requests_per_s"] == pytest.approx(cb["matmul_gflop_per_s"] / max(g.values()))
+    assert cb["matmul_gflop_per_s"] > 0
+    assert cb["max_requests_per_s"] == pytest.approx(cb["matmul_gflop_per_s"] / max(g.values()))
     run = {"clients": 16, "requests": 10, "requests_per_s": 5.0, "p50_ms": 1.0, "p99_ms": 2.0, "errors": 0}
     mode = {"batch_window_ms": 1.0, "runs": [run], "rss_mib_after_warmup": 1.0, "rss_mib_after_load": 1.0,
             "startup_s": 1.0, "sigterm_exit_code": 0, "metadata": {"num_policy": 4, "horizon": 10, "action_dim": 7}}

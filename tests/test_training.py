@@ -214,7 +214,8 @@ def test_bad_input_is_refused_before_training(dataset, tmp_path):
     with pytest.raises(ValueError, match="cannot write"):
         vae.train(_cfg("vae", dataset, blocker / "out", optim=QUICK))
     with pytest.raises(ValueError, match="action_dim"):
-        vae.train(_cfg("vae", dataset, tmp_path / "o", model=dataclasses.replace(configs.get("tiny").vae, action_dim=6)))
+        vae.train(_cfg("vae", dataset, tmp_path / "o",
+                       model=dataclasses.replace(configs.get("tiny").vae, action_dim=6)))
 
 
 def test_chunks_pad_with_hold_still():
@@ -340,9 +341,8 @@ def test_the_tiny_chain_trains_and_runs_the_main_job(tmp_path):
     """python -m train.all tiny: collect demonstrations in the suite, train both policies, the VAE
     and the verifier; every stage leaves a loadable checkpoint and the report names them all; the
     main job (`eval.demo`, what `--from-scratch` runs after training) runs on the export."""
-    from train import all as train_all
-
     from tapjax import pretrained
+    from train import all as train_all
 
     with pytest.raises(ValueError, match="export_dtype"):  # refused before anything is collected
         train_all.run(train_all.AllConfig(preset="tiny", root=tmp_path / "bad", export_dtype="int8"))

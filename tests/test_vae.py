@@ -24,7 +24,8 @@ def test_encoder_and_decoder_shapes_for_each_latent_size(latent):
 
 def test_default_config_is_the_authors_seven_layer_skip_transformer():
     cfg = tapjax.VAEConfig()
-    assert (cfg.horizon, cfg.action_dim, cfg.latent_dim, cfg.width, cfg.mlp_dim, cfg.num_heads) == (10, 7, 24, 256, 256, 4)
+    assert (cfg.horizon, cfg.action_dim, cfg.latent_dim) == (10, 7, 24)
+    assert (cfg.width, cfg.mlp_dim, cfg.num_heads) == (256, 256, 4)
     assert (cfg.dropout, cfg.kl_weight, cfg.logvar_clamp, cfg.huber_delta) == (0.1, 1e-6, 10.0, 1.0)
     module = nnx.eval_shape(lambda: vae.init(cfg, 0))
     for net in (module.encoder, module.decoder):

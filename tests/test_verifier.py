@@ -65,7 +65,8 @@ def test_l1_loss_hand_checked(batch):
     model = verifier.init_model(TINY_VERIFIER, 0)
     pred = verifier.score(model, obs, instr, chunks[:, :1])[:, 0]
     target = pred + jnp.array([1.0, -2.0, 0.0])
-    loss, out = jax.jit(verifier.make_loss(model.graphdef))(model.params, verifier.ProgressBatch(obs, instr, chunks[:, 0], target))
+    loss, out = jax.jit(verifier.make_loss(model.graphdef))(model.params,
+                                                            verifier.ProgressBatch(obs, instr, chunks[:, 0], target))
     np.testing.assert_allclose(out, pred, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(loss, 1.0, rtol=1e-5)  # (1 + 2 + 0) / 3
 

@@ -158,7 +158,8 @@ def report(r: dict) -> str:
         s = st[name]
         held = ", ".join(f"{k} {v:.4g}" for k, v in s.items() if k.startswith("val_") and isinstance(v, float))
         steps = round(s["wall_s"] * s["steps_per_s"])
-        lines.append(f"| {name} | {steps} | {s['train_loss']:.4g} | {held} | {s['wall_s']:.0f} | {s['steps_per_s']:.0f} |")
+        lines.append(f"| {name} | {steps} | {s['train_loss']:.4g} | {held} | {s['wall_s']:.0f} | "
+                     f"{s['steps_per_s']:.0f} |")
     for name in ("policy-flow", "policy-token"):
         cl = st.get(name, {}).get("closed_loop")
         if not cl:
@@ -167,7 +168,8 @@ def report(r: dict) -> str:
         seen, held = cl.get("single_task_seen"), cl.get("single_task_held_out")
         if seen and held:
             lines += [f"Single-task success, {seen['episodes_per_task']} episodes per task: seen instructions "
-                      f"{seen['mean']:.1%}, held-out {held['mean']:.1%} (held-out / seen {cl['held_out_over_seen']:.2f})",
+                      f"{seen['mean']:.1%}, held-out {held['mean']:.1%} "
+                      f"(held-out / seen {cl['held_out_over_seen']:.2f})",
                       "", "| task | seen | held-out |", "|---|---|---|"]
             lines += [f"| {k} | {v:.1%} | {held['per_task'][k]:.1%} |" for k, v in seen["per_task"].items()]
         if "chains_seen" in cl:

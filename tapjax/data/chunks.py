@@ -2,7 +2,8 @@
 
     check_episodes(episodes, horizon)           # clear errors for empty / short / NaN / ragged data
     train, val = split_episodes(episodes, 0.1, seed=0)
-    chunks = chunk_arrays(train, horizon=10)     # per frame: obs (N, O), actions (N, H, A), episode (N,), open_loop (N,)
+    chunks = chunk_arrays(train, horizon=10)     # per frame: obs (N, O), actions (N, H, A), episode (N,),
+                                                 # open_loop (N,)
     chunks = open_loop_chunks(train, 10)          # the same, only the chunks no DART push runs through
     padded = episode_arrays(train)               # obs (E, T, O), actions (E, T, A), length (E,), instruction (E, D)
     ids, vectors = instruction_vectors(train)    # per episode an index into the (U, D) unique instruction vectors
@@ -64,7 +65,8 @@ def instruction_vectors(episodes: Sequence[Episode], encoder: str = DEFAULT_ENCO
     return np.array([where[k] for k in keys], np.int32), embed(unique, encoder)
 
 
-def chunk_arrays(episodes: Sequence[Episode], horizon: int, gripper_dims: Sequence[int] = (-1,)) -> dict[str, np.ndarray]:
+def chunk_arrays(episodes: Sequence[Episode], horizon: int,
+                 gripper_dims: Sequence[int] = (-1,)) -> dict[str, np.ndarray]:
     """One sample per frame t: the state at t and the chunk a[t : t + H].
 
     Chunks that run past the episode's end are padded with "hold still": zero for the motion dims
@@ -96,7 +98,8 @@ def chunk_arrays(episodes: Sequence[Episode], horizon: int, gripper_dims: Sequen
             "valid": np.concatenate(valid), "open_loop": np.concatenate(open_loop)}
 
 
-def open_loop_chunks(episodes: Sequence[Episode], horizon: int, gripper_dims: Sequence[int] = (-1,)) -> dict[str, np.ndarray]:
+def open_loop_chunks(episodes: Sequence[Episode], horizon: int,
+                     gripper_dims: Sequence[int] = (-1,)) -> dict[str, np.ndarray]:
     """`chunk_arrays` restricted to its "open_loop" rows: the chunks a policy or an Action-VAE learns
     (what the expert does open loop from the chunk's first state). ValueError when none is left."""
     ch = chunk_arrays(episodes, horizon, gripper_dims)

@@ -79,7 +79,8 @@ def _tasks_table(instructions: list[str]) -> pa.Table:
     meta = {"index_columns": ["task"],
             "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object",
                                 "metadata": {"encoding": "UTF-8"}}],
-            "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64",
+            "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
+                         "numpy_type": "int64",
                          "metadata": None},
                         {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object",
                          "metadata": None}],
@@ -100,7 +101,8 @@ def write_lerobot(path: str | os.PathLike, episodes: Sequence[Episode], *, fps: 
         raise ValueError("episodes: nothing to write (empty list)")
     a_dim, s_dim = episodes[0].actions.shape[1], episodes[0].states.shape[1]
     for i, e in enumerate(episodes):
-        if e.actions.ndim != 2 or e.states.ndim != 2 or e.actions.shape[0] != e.states.shape[0] or e.actions.shape[0] < 1:
+        if (e.actions.ndim != 2 or e.states.ndim != 2 or e.actions.shape[0] != e.states.shape[0]
+                or e.actions.shape[0] < 1):
             raise ValueError(f"episodes[{i}]: expected actions (T, A) and states (T, S) with T >= 1, got "
                              f"{e.actions.shape} and {e.states.shape}")
         if e.actions.shape[1] != a_dim or e.states.shape[1] != s_dim:
@@ -154,12 +156,14 @@ def write_lerobot(path: str | os.PathLike, episodes: Sequence[Episode], *, fps: 
             for k in per_ep[0][f]:
                 vals = [st[f][k] for st in per_ep]
                 if k == "count" or (f in ints and k in ("min", "max")):
-                    ep_cols[f"stats/{f}/{k}"] = pa.array([v.astype(np.int64).tolist() for v in vals], pa.list_(pa.int64()))
+                    ep_cols[f"stats/{f}/{k}"] = pa.array([v.astype(np.int64).tolist() for v in vals],
+                                                         pa.list_(pa.int64()))
                 else:
                     ep_cols[f"stats/{f}/{k}"] = pa.array([v.astype(np.float64).tolist() for v in vals],
                                                          pa.list_(pa.float64()))
         pq.write_table(pa.table(ep_cols), tmp / EPISODES_PATH.format(chunk_index=0, file_index=0))
-        ours = {"episode_index": np.arange(len(episodes), dtype=np.int64), "success": [bool(e.success) for e in episodes],
+        ours = {"episode_index": np.arange(len(episodes), dtype=np.int64),
+                "success": [bool(e.success) for e in episodes],
                 "suite_task_index": np.array([e.task_index for e in episodes], np.int64)}
         if any(e.perturbed is not None for e in episodes):  # DART bursts (Episode.perturbed), per step
             ours["perturbed"] = pa.array([(np.zeros(n, bool) if e.perturbed is None else np.asarray(e.perturbed, bool)
@@ -167,7 +171,9 @@ def write_lerobot(path: str | os.PathLike, episodes: Sequence[Episode], *, fps: 
         pq.write_table(pa.table(ours), tmp / "meta/tapjax_episodes.parquet")
         stats = {f: {k: v.tolist() for k, v in aggregate_stats([st[f] for st in per_ep]).items()} for f in columns}
         (tmp / "meta/stats.json").write_text(json.dumps(stats, indent=1))
-        feature = lambda dim, names: {"dtype": "float32", "shape": [dim], "names": list(names) if names else None}  # noqa: E731
+        def feature(dim, names):
+            return {"dtype": "float32", "shape": [dim], "names": list(names) if names else None}
+
         info = {
             "codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "fps": fps,
             "total_episodes": len(episodes), "total_frames": int(lengths.sum()), "total_tasks": len(instructions),

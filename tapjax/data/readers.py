@@ -177,7 +177,8 @@ def read_lerobot_any(path: pathlib.Path, keys: KeyMap = KeyMap()) -> list[Episod
             text = (m.get("tasks") or [""])[0]
         pushed = m.get("perturbed")
         if pushed is not None and len(pushed) != len(rows):
-            raise ValueError(f"{path / 'meta' / 'tapjax_episodes.parquet'}: episode {e} has {len(pushed)} perturbed flags but {len(rows)} frames")
+            raise ValueError(f"{path / 'meta' / 'tapjax_episodes.parquet'}: episode {e} has {len(pushed)} perturbed "
+                             f"flags but {len(rows)} frames")
         out.append(Episode(actions[rows], states[rows], str(text), bool(m.get("success", True)),
                            int(m.get("suite_task_index", task_index[rows[0]])), pushed))
     return out

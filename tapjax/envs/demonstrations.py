@@ -25,8 +25,7 @@ from tqdm import tqdm
 
 import tapjax.envs as envs
 from tapjax.data import Episode, write_lerobot
-from tapjax.envs import chains as chain_sets
-from tapjax.envs import scene, tasks
+from tapjax.envs import chains as chain_sets, scene, tasks
 from tapjax.envs.tabletop import TabletopChain, TabletopConfig, check_dart_bursts, expert_rollout
 
 

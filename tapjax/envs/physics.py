@@ -29,8 +29,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
-from mujoco import rollout as mj_rollout
+from mujoco import mjx, rollout as mj_rollout
 
 BACKENDS = ("auto", "mjx", "mujoco", "warp")
 WARP_CONTACTS_PER_WORLD = 64  # Warp preallocates contacts and constraint rows: generous for the tabletop scene

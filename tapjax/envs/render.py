@@ -20,7 +20,6 @@ import numpy as np
 
 from tapjax import files
 
-
 GL_HINT = ("rendering needs an offscreen OpenGL: on a CPU machine `apt-get install libosmesa6` and "
            "`MUJOCO_GL=osmesa`; on a GPU machine `MUJOCO_GL=egl`")
 

@@ -136,9 +136,10 @@ def observation(d, led: jax.Array, light: jax.Array) -> jax.Array:
     grip_quat = d.xquat[ix.hand_body]
     width = d.qpos[ix.finger_qpos].sum(keepdims=True)
     arm = d.qpos[ix.arm_qpos]
-    blocks = jnp.concatenate([jnp.concatenate([d.qpos[a : a + 7], d.qpos[a : a + 3] - grip_pos]) for a in ix.block_qpos])
+    blocks = jnp.concatenate([jnp.concatenate([d.qpos[a : a + 7], d.qpos[a : a + 3] - grip_pos])
+                              for a in ix.block_qpos])
     art = jnp.stack([d.qpos[ix.drawer], d.qpos[ix.slider], d.qpos[ix.button], led, d.qpos[ix.switch], light])
     g = ix.geom
-    fixtures = jnp.concatenate([d.geom_xpos[g[n]] - grip_pos for n in ("drawer_knob", "slider_knob", "button_cap",
-                                                                         "lever_tip")])
+    fixtures = jnp.concatenate([d.geom_xpos[g[n]] - grip_pos
+                                for n in ("drawer_knob", "slider_knob", "button_cap", "lever_tip")])
     return jnp.concatenate([grip_pos, grip_quat, width, arm, blocks, art, fixtures])

@@ -50,7 +50,8 @@ class TabletopConfig:
 
     def __post_init__(self):
         if self.max_steps < 1 or self.substeps < 1:
-            raise ValueError(f"TabletopConfig: max_steps and substeps must be >= 1, got {self.max_steps}, {self.substeps}")
+            raise ValueError(f"TabletopConfig: max_steps and substeps must be >= 1, got {self.max_steps}, "
+                             f"{self.substeps}")
         if self.instructions not in ("train", "eval"):
             raise ValueError(f"TabletopConfig.instructions: expected 'train' or 'eval', got {self.instructions!r}")
         if self.expert_noise < 0 or self.waypoint_jitter < 0:

@@ -58,7 +58,8 @@ def fingerprint(spec: str | pathlib.Path) -> dict:
 
 
 def write_summary(out: pathlib.Path, summary: dict) -> None:
-    files.write_text(pathlib.Path(out) / "summary.json", json.dumps(summary, indent=2, default=lambda o: float(np.asarray(o))))
+    files.write_text(pathlib.Path(out) / "summary.json",
+                     json.dumps(summary, indent=2, default=lambda o: float(np.asarray(o))))
 
 
 def run_dict(cfg) -> dict:

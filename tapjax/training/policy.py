@@ -23,8 +23,8 @@ import numpy as np
 from tapjax import checkpoint, policies
 from tapjax.config import PolicyConfig
 from tapjax.data.chunks import action_stats, instruction_vectors, obs_stats, open_loop_chunks, split_episodes
-from tapjax.policies import PolicyBatch
 from tapjax.data.readers import KeyMap
+from tapjax.policies import PolicyBatch
 from tapjax.training import data as common
 from tapjax.training.loop import FitSpec, OptimConfig, fit
 

@@ -2,7 +2,8 @@
 candidates labelled in simulation.
 
     python -m train.verifier tiny --data runs/tiny/demos --out runs/tiny/verifier
-    python -m train.verifier default --labels sim --sim-labels runs/default/sim_labels.npz --out runs/default/verifier-sim
+    python -m train.verifier default --labels sim --sim-labels runs/default/sim_labels.npz \
+        --out runs/default/verifier-sim
 
 labels "demo" (the paper's): every step draws batch_size / 2 training episodes; from each, one
 start index i and one k uniform in [3, 12]: the positive chunk a[i : i + k] (label +k/T) and the
@@ -25,16 +26,15 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
-
 from flax import nnx
 
 from tapjax import checkpoint, progress, verifier as verifier_lib
 from tapjax.config import VerifierConfig
 from tapjax.data.chunks import action_stats, episode_arrays, obs_stats, split_episodes
-from tapjax.verifier import ProgressBatch
 from tapjax.data.readers import KeyMap, robot_type
 from tapjax.training import data as common, sim_labels as sim_labels_lib
 from tapjax.training.loop import FitSpec, OptimConfig, fit
+from tapjax.verifier import ProgressBatch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,7 +107,8 @@ def _samples(data, key, per_episode, cfg: VerifierTrainConfig, horizon):
     obs = jnp.take_along_axis(data["obs"], s.start[..., None], axis=1)  # (E, per, O)
     ins = jnp.broadcast_to(data["instruction"][:, None], (e, per_episode) + data["instruction"].shape[1:])
     flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731
-    return ProgressBatch(obs=jnp.concatenate([flat(obs), flat(obs)]), instruction=jnp.concatenate([flat(ins), flat(ins)]),
+    return ProgressBatch(obs=jnp.concatenate([flat(obs), flat(obs)]),
+                         instruction=jnp.concatenate([flat(ins), flat(ins)]),
                          actions=jnp.concatenate([flat(s.positive), flat(s.negative)]),
                          target=jnp.concatenate([flat(s.positive_target), flat(s.negative_target)]))
 
@@ -284,7 +285,8 @@ def _sim_split(cfg: VerifierTrainConfig, c: VerifierConfig):
     if d["header"].get("suite") != sim_labels_lib.SUITE:
         raise ValueError(f"{cfg.sim_labels}: labelled by {d['header'].get('suite')!r}, not {sim_labels_lib.SUITE!r}")
     if d["candidates"].shape[2] != c.horizon:
-        raise ValueError(f"{cfg.sim_labels}: chunks of {d['candidates'].shape[2]} steps, the verifier reads {c.horizon}")
+        raise ValueError(f"{cfg.sim_labels}: chunks of {d['candidates'].shape[2]} steps, the verifier reads "
+                         f"{c.horizon}")
     s = d["labels"].shape[0]
     order = np.random.default_rng(cfg.split_seed).permutation(s)
     n_val = 0 if cfg.sim_val_fraction == 0 else max(1, int(round(cfg.sim_val_fraction * s)))

@@ -20,11 +20,42 @@ import jax.numpy as jnp
 import numpy as np
 
 from tapjax.envs.tasks import blocks, fixtures
-from tapjax.envs.tasks.spec import (BLUE, BUTTON_TOP, CLOSE, COLORS, DRAWER_KNOB, DRAWER_SLOT, GRIP_START, LEVER_TIP,
-                                    NUM_ANCHORS, OPEN, PINK, PUSH_CLEARANCE, PUSH_SIDE, PUSH_STEP, PUSH_Y_RANGE, READY,
-                                    READY_POS, RED, REGISTRY, SETUP_PHASES, SLIDER_KNOB, YAW_BLOCK, YAW_BLOCK_SIDE,
-                                    YAW_SIDE, YAW_ZERO, Scene, Snapshot, Symbolic, TaskSpec, Waypoint, block_poses,
-                                    register, scene_of, snapshot)
+from tapjax.envs.tasks.spec import (
+    BLUE,
+    BUTTON_TOP,
+    CLOSE,
+    COLORS,
+    DRAWER_KNOB,
+    DRAWER_SLOT,
+    GRIP_START,
+    LEVER_TIP,
+    NUM_ANCHORS,
+    OPEN,
+    PINK,
+    PUSH_CLEARANCE,
+    PUSH_SIDE,
+    PUSH_STEP,
+    PUSH_Y_RANGE,
+    READY,
+    READY_POS,
+    RED,
+    REGISTRY,
+    SETUP_PHASES,
+    SLIDER_KNOB,
+    YAW_BLOCK,
+    YAW_BLOCK_SIDE,
+    YAW_SIDE,
+    YAW_ZERO,
+    Scene,
+    Snapshot,
+    Symbolic,
+    TaskSpec,
+    Waypoint,
+    block_poses,
+    register,
+    scene_of,
+    snapshot,
+)
 
 
 def _build() -> None:

@@ -5,8 +5,23 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from tapjax.envs import scene
-from tapjax.envs.tasks.spec import (BLUE, CLOSE, DRAWER_SLOT, OPEN, PUSH_SIDE, PUSH_STEP, PUSH_Y_RANGE, RED,
-                                    YAW_BLOCK, YAW_BLOCK_SIDE, TaskSpec, Waypoint, clear, grasp, up)
+from tapjax.envs.tasks.spec import (
+    BLUE,
+    CLOSE,
+    DRAWER_SLOT,
+    OPEN,
+    PUSH_SIDE,
+    PUSH_STEP,
+    PUSH_Y_RANGE,
+    RED,
+    YAW_BLOCK,
+    YAW_BLOCK_SIDE,
+    TaskSpec,
+    Waypoint,
+    clear,
+    grasp,
+    up,
+)
 
 H = scene.BLOCK_HALF
 LIFT = (["lift the {c} block", "pick up the {c} block", "raise the {c} block", "pick the {c} block up",
@@ -22,7 +37,8 @@ PUSH = {+1: (["push the {c} block to the left", "slide the {c} block left", "sho
               "slide the {c} block to the right side", "move the {c} block right"],
              ["move the {c} block rightwards"])}
 PLACE = (["put the {c} block in the drawer", "place the {c} block into the drawer", "drop the {c} block in the drawer",
-          "put the {c} cube into the drawer", "move the {c} block into the drawer", "place the {c} block in the open drawer",
+          "put the {c} cube into the drawer", "move the {c} block into the drawer",
+          "place the {c} block in the open drawer",
           "pick up the {c} block and put it in the drawer", "set the {c} block down in the drawer"],
          ["store the {c} block inside the drawer"])
 STACK = (["stack the red block on the blue block", "put the red block on top of the blue one",

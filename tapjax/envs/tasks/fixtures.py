@@ -3,8 +3,20 @@
 from __future__ import annotations
 
 from tapjax.envs import scene
-from tapjax.envs.tasks.spec import (BUTTON_TOP, CLOSE, DRAWER_KNOB, LEVER_TIP, OPEN, SLIDER_KNOB, YAW_SIDE, YAW_ZERO,
-                                    TaskSpec, Waypoint, grasp, up)
+from tapjax.envs.tasks.spec import (
+    BUTTON_TOP,
+    CLOSE,
+    DRAWER_KNOB,
+    LEVER_TIP,
+    OPEN,
+    SLIDER_KNOB,
+    YAW_SIDE,
+    YAW_ZERO,
+    TaskSpec,
+    Waypoint,
+    grasp,
+    up,
+)
 
 
 def _pull_knob(ref, delta):
@@ -100,7 +112,8 @@ def light(on: bool) -> TaskSpec:
         success=(lambda x: x.light > 0.5) if on else (lambda x: x.light < 0.5),
         feasible=(lambda s: not s.light) if on else (lambda s: s.light),
         effect=_set("light", on),
-        instructions=((f"turn {word} the light", f"flip the switch to turn the light {word}", f"switch {word} the light",
+        instructions=((f"turn {word} the light", f"flip the switch to turn the light {word}",
+                       f"switch {word} the light",
                        f"push the lever to turn {word} the light", f"turn the light {word}",
                        f"flip the lever to switch the light {word}",
                        "move the switch to light the bulb" if on else "move the switch to put out the bulb",
