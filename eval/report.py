@@ -371,9 +371,11 @@ def claims(*folders: pathlib.Path) -> list[tuple[str, str, str, str]]:
             rows.append((claim, f"{pname}: {pb:.2f} -> {pt:.2f}", ours, _verdict(g)))
     sa = load("sampling_ablation")
     pa = PAPER["sampling_ablation"]
-    for key, (hi, lo) in (("posterior_vs_gaussian", ("posterior", "gaussian")), ("policy_vs_posterior", ("policy", "posterior"))):
+    for key, (hi, lo) in (("posterior_vs_gaussian", ("posterior", "gaussian")),
+                          ("policy_vs_posterior", ("policy", "posterior"))):
         g = None if sa is None else sa.get("pairs", {}).get(key)
-        ours = "not run" if g is None else f"{sa['arms'][hi]['avg_len']:.2f} vs {sa['arms'][lo]['avg_len']:.2f}, {_g(g)}"
+        ours = ("not run" if g is None
+                else f"{sa['arms'][hi]['avg_len']:.2f} vs {sa['arms'][lo]['avg_len']:.2f}, {_g(g)}")
         rows.append((f"sampling: {hi} candidates >= {lo} candidates (avg len)", f"{pa[hi][0]:.2f} vs {pa[lo][0]:.2f}",
                      ours, _verdict(g)))
     if sa is None:
@@ -384,7 +386,8 @@ def claims(*folders: pathlib.Path) -> list[tuple[str, str, str, str]]:
         rows.append(("latency per decision: Gaussian < posterior < policy sampling", "465 < 488 < 2638 ms",
                      " < ".join(f"{x:.2f}" for x in lat) + " ms", "yes" if lat[0] <= lat[1] < lat[2] else "no"))
     mm = load("mmd")
-    ours = "not run" if mm is None else ", ".join(f"{a:.3f} vs {b:.3f}" for a, b in zip(mm["posterior"], mm["gaussian"]))
+    ours = ("not run" if mm is None
+            else ", ".join(f"{a:.3f} vs {b:.3f}" for a, b in zip(mm["posterior"], mm["gaussian"])))
     rows.append(("MMD to the policy's samples: posterior < Gaussian at every bandwidth",
                  ", ".join(f"{a:.3f} vs {b:.3f}" for a, b in zip(PAPER["mmd"]["posterior"], PAPER["mmd"]["gaussian"])),
                  ours, "not run" if mm is None else
@@ -415,8 +418,8 @@ def claims(*folders: pathlib.Path) -> list[tuple[str, str, str, str]]:
             continue
         hs, ls = cell["high"]["mean_steps"], cell["low"]["mean_steps"]
         g = cell.get("high_vs_low")
-        ours = f"{_f(hs, 1)} vs {_f(ls, 1)} steps; avg len {cell['high']['avg_len']:.2f} vs {cell['low']['avg_len']:.2f}" \
-            + (f", {_g(g)}" if g else "")
+        ours = (f"{_f(hs, 1)} vs {_f(ls, 1)} steps; avg len {cell['high']['avg_len']:.2f} vs "
+                f"{cell['low']['avg_len']:.2f}" + (f", {_g(g)}" if g else ""))
         steps = "no subtask completed" if hs is None or ls is None else "yes" if hs < ls else "no"
         rows.append((claim, "Fig. 5: fewer", ours, steps + (f"; avg len {_verdict(g)}" if g else "")))
     cc = load("candidate_count")
@@ -440,7 +443,8 @@ def claims(*folders: pathlib.Path) -> list[tuple[str, str, str, str]]:
                      "yes" if larger and rec[8] > max(larger) else "no"))
     rb = load("retry_bound")
     ours = "not run" if rb is None else ", ".join(f"{n}: {a:.2f}" for n, a in zip(rb["retries"], rb["avg_len"]))
-    rows.append(("retries raise the average length (oracle pass@k; non-decreasing by construction, the size is the claim)",
+    rows.append(("retries raise the average length (oracle pass@k; non-decreasing by construction, the size is the "
+                 "claim)",
                  "0: 4.39, 1: 4.61, 4: 4.72", ours, "not run" if rb is None else
                  "yes" if rb["avg_len"][-1] > rb["avg_len"][0] else "no"))
     return rows
@@ -452,8 +456,8 @@ def claims_markdown(*folders: pathlib.Path) -> str:
     return "\n".join(lines) + "\n"
 
 
-ORDER = ("main_table", "single_task", "sampling_ablation", "mmd", "ood_verification", "step_count", "candidate_count", "latent_dim",
-         "retry_bound", "diagnosis", "label_ranking", "soak")
+ORDER = ("main_table", "single_task", "sampling_ablation", "mmd", "ood_verification", "step_count", "candidate_count",
+         "latent_dim", "retry_bound", "diagnosis", "label_ranking", "soak")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -141,7 +141,7 @@ def test_dct_round_trip_error_is_the_rounding_and_low_frequencies_come_first():
 
 
 def test_a_dct_token_policy_samples_chunks_with_the_cache_and_without():
-    obs = jax.random.normal(jax.random.key(0), (2, O))
+    obs = jax.random.normal(jax.random.key(0), (2, OBS))
     instr = jnp.asarray(tapjax.language.embed(["lift the red block", "open the drawer"]))
     m = policies.init_model(_dct(dct_keep=4), 1)
     x = policies.sample(m, obs, instr, jax.random.key(2), num_draws=3)
