@@ -102,8 +102,12 @@ def markdown(name: str, r: dict) -> str:
     elif name == "mmd":
         lines += ["| strategy | " + " | ".join(f"gamma {g:g}" for g in r["gamma"]) + " |",
                   "|---|" + "---|" * len(r["gamma"])]
-        for k in ("gaussian", "posterior", "policy_vs_policy"):
-            lines.append(f"| {k} | " + " | ".join(f"{v:.3f}" for v in r[k]) + " |")
+        rows = [("gaussian", r["gaussian"])]
+        by_scale = r.get("posterior_by_scale", {"1": r["posterior"]})
+        rows += [(f"posterior (spread x{sc})", v) for sc, v in by_scale.items()]
+        rows += [("policy_vs_policy", r["policy_vs_policy"])]
+        for k, v in rows:
+            lines.append(f"| {k} | " + " | ".join(f"{x:.3f}" for x in v) + " |")
         for k in ("gaussian", "posterior"):
             lines.append(f"| paper {k} | " + " | ".join(f"{v:.3f}" for v in PAPER["mmd"][k]) + " |")
         lines += ["", f"{r['states']} states ({r['states_from']}), {r['samples']} samples each; "

@@ -304,6 +304,9 @@ class SamplerConfig:
     gripper_dims: tuple[int, ...] = ()  # action dims of a -1/+1 gripper (empty: none)
     sign_gripper: bool = True  # the selected chunk's gripper_dims set to their sign
     gaussian_std_floor: float = 1e-3  # gaussian strategy: least std per entry of the fitted Gaussian
+    # posterior strategy: each mixture component's std times this (1: the paper's; 0: its mean, i.e. the
+    # Action-VAE's reconstruction of that policy chunk)
+    posterior_scale: float = 1.0
 
     @property
     def num_candidates(self) -> int:
@@ -343,6 +346,8 @@ class SamplerConfig:
         _check(isinstance(self.gaussian_std_floor, (int, float)) and math.isfinite(self.gaussian_std_floor)
                and self.gaussian_std_floor > 0, n, "gaussian_std_floor", "a finite number > 0",
                self.gaussian_std_floor)
+        _check(isinstance(self.posterior_scale, (int, float)) and math.isfinite(self.posterior_scale)
+               and self.posterior_scale >= 0, n, "posterior_scale", "a finite number >= 0", self.posterior_scale)
 
 
 def threshold_or_default(tuned: float | None) -> float:

@@ -92,10 +92,12 @@ class _Draw(NamedTuple):
 
 
 def _posterior(d: _Draw, key, m):
-    """The paper's sampler: each chunk's Action-VAE posterior, their equal mixture, M decoded draws."""
+    """The paper's sampler: each chunk's Action-VAE posterior, their equal mixture (each component's
+    std times config.posterior_scale), M decoded draws."""
     vae = d.models.vae.module()
     mu, logvar = vae.encode(d.chunks)  # (B, N, D) each
-    z = jax.vmap(mixture_posterior_sample, in_axes=(0, 0, 0, None))(jax.random.split(key, mu.shape[0]), mu, logvar, m)
+    z = jax.vmap(mixture_posterior_sample, in_axes=(0, 0, 0, None, None))(
+        jax.random.split(key, mu.shape[0]), mu, logvar, m, d.config.posterior_scale)
     return vae.decode(z)
 
 

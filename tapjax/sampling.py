@@ -23,10 +23,12 @@ class PolicyFn(Protocol):
 LOGVAR_LIMIT = 30.0  # log-variances are clamped to [-30, 30] (the Action-VAE itself clamps to +-10)
 
 
-def mixture_posterior_sample(key: jax.Array, mu: jax.Array, logvar: jax.Array, num_samples: int) -> jax.Array:
+def mixture_posterior_sample(key: jax.Array, mu: jax.Array, logvar: jax.Array, num_samples: int,
+                             scale: float = 1.0) -> jax.Array:
     """Draws latents from the equal-weight mixture of diagonal Gaussians q_mix = 1/N sum_i N(mu_i, exp(logvar_i)).
 
-    Each sample picks a component uniformly with replacement, then draws z ~ N(mu_i, diag exp(logvar_i)).
+    Each sample picks a component uniformly with replacement, then draws z ~ N(mu_i, diag exp(logvar_i));
+    `scale` multiplies every component's standard deviation (1: the paper's mixture; 0: the means).
     Inside jit too: a component with a non-finite mean or log-variance is never picked (a sample
     that drew it picks again among the finite ones), and log-variances are clamped to
     [-LOGVAR_LIMIT, LOGVAR_LIMIT]; with no finite component every latent is NaN (its decoded
@@ -37,10 +39,13 @@ def mixture_posterior_sample(key: jax.Array, mu: jax.Array, logvar: jax.Array, n
       mu: (N, D) component means.
       logvar: (N, D) component log-variances.
       num_samples: M, the number of latents.
+      scale: a finite number >= 0, the components' spread.
     Returns:
       z: (M, D).
     """
     _checks.check_key("key", key)
+    if not (isinstance(scale, (int, float)) and math.isfinite(scale) and scale >= 0):
+        raise ValueError(f"scale: expected a finite number >= 0, got {scale!r}")
     _checks.check_array("mu", mu, ndim=2)
     _checks.check_array("logvar", logvar, shape=mu.shape)
     _checks.check_int("num_samples", num_samples, minimum=0)
@@ -56,7 +61,7 @@ def mixture_posterior_sample(key: jax.Array, mu: jax.Array, logvar: jax.Array, n
     again = jax.random.categorical(jax.random.fold_in(k_idx, 1), jnp.where(ok, 0.0, -jnp.inf), shape=(num_samples,))
     idx = jnp.where(ok[idx], idx, again)
     eps = jax.random.normal(k_eps, (num_samples, mu.shape[1]), mu.dtype)
-    z = mu[idx] + jnp.exp(0.5 * jnp.clip(logvar[idx], -LOGVAR_LIMIT, LOGVAR_LIMIT)) * eps
+    z = mu[idx] + scale * jnp.exp(0.5 * jnp.clip(logvar[idx], -LOGVAR_LIMIT, LOGVAR_LIMIT)) * eps
     return jnp.where(jnp.any(ok), z, jnp.nan)
 
 

@@ -69,3 +69,21 @@ def test_bad_sampler_inputs_are_named():
         tapjax.gaussian_sample(jax.random.key(0), jnp.zeros((4, 10, 7), jnp.int32), 3)
     with pytest.raises(ValueError, match="N >= 1"):
         tapjax.gaussian_sample(jax.random.key(0), jnp.zeros((0, 10, 7)), 3)
+
+
+def test_the_mixture_spread_scales_each_draws_distance_from_its_component_mean():
+    mu = jnp.array([[0.0, 0.0], [20.0, -20.0]])
+    logvar = jnp.log(jnp.array([[1.0, 4.0], [0.25, 1.0]]))
+    key = jax.random.key(3)
+    one = tapjax.sampling.mixture_posterior_sample(key, mu, logvar, 64)
+    half = tapjax.sampling.mixture_posterior_sample(key, mu, logvar, 64, scale=0.5)
+    zero = np.asarray(tapjax.sampling.mixture_posterior_sample(key, mu, logvar, 64, scale=0.0))
+    # same key: the same components and noise, the deviation from the picked mean halved
+    picked = np.where(np.asarray(one)[:, :1] > 10.0, 1, 0)  # the components are 20 std apart in dim 0
+    means = np.asarray(mu)[picked[:, 0]]
+    np.testing.assert_allclose(np.asarray(half) - means, 0.5 * (np.asarray(one) - means), atol=1e-5)
+    np.testing.assert_allclose(zero, means, atol=1e-6)  # spread 0: every draw is a component's mean
+    with pytest.raises(ValueError, match="scale"):
+        tapjax.sampling.mixture_posterior_sample(key, mu, logvar, 4, scale=-1.0)
+    with pytest.raises(ValueError, match="posterior_scale"):
+        tapjax.SamplerConfig(posterior_scale=float("nan"))

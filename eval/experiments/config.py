@@ -62,6 +62,8 @@ class ExperimentConfig:
     latent_steps: int | None = None  # latent_dim: training steps of each VAE
     mmd_states: int | None = None  # mmd: states
     mmd_samples: int | None = None  # mmd: samples per state and sampler
+    mmd_posterior_scales: tuple[float, ...] = (1.0, 0.5, 0.25, 0.0)  # mmd: the posterior's spreads compared
+    posterior_scale: float = SamplerConfig.posterior_scale  # the posterior sampler's spread in every rollout
     step_count_k: int = 8  # step_count: policy chunks scored per decision
     retries: int = 4  # retry_bound: retries per chain
     diagnosis_states: int | None = None  # diagnosis: probe states (a multiple of the 21 tasks)

@@ -35,7 +35,7 @@ class Runner:
         """N = cfg.num_policy, M = num_samples (default cfg.num_samples)."""
         m = self.cfg.num_samples if num_samples is None else num_samples
         return SamplerConfig(num_policy=self.cfg.num_policy, num_samples=m, strategy=strategy, rule=RULES,
-                             gripper_dims=(-1,))
+                             gripper_dims=(-1,), posterior_scale=self.cfg.posterior_scale)
 
     def tap_models(self, vae=None, labels: str = "demo") -> TapModels:
         """TapModels with the verifier of `labels` and the shipped VAE (or `vae`)."""
