@@ -2,6 +2,10 @@
 # The README's test command: installs what it needs, then runs the whole test suite on CPU.
 set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/setup.sh"
+# Lint and the layering contracts (pyproject.toml) first: they take seconds.
+.venv/bin/ruff check .
+.venv/bin/lint-imports > /tmp/lint-imports.$$ 2>&1 || { cat /tmp/lint-imports.$$; exit 1; }
+tail -n 4 /tmp/lint-imports.$$; rm -f /tmp/lint-imports.$$
 export JAX_PLATFORMS=${JAX_PLATFORMS:-cpu}
 # JAX's persistent compilation cache: the test workers and the child processes that the tests start
 # compile many of the same programs (a training step, a model), and a re-run compiles almost nothing.
@@ -9,4 +13,5 @@ export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/.jax-cache}
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=${JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS:-0.5}
 # Two test processes (TAPJAX_TEST_WORKERS; 0: one): XLA on a CPU keeps a process's work mostly on
 # one thread, so on this project's 2-core machines two workers halve the wall time.
-exec .venv/bin/python -m pytest -n "${TAPJAX_TEST_WORKERS:-2}" --dist worksteal "$@"
+# The slowest tests are listed at the end (CI time is a goal: `-m "not slow"` is the fast tier).
+exec .venv/bin/python -m pytest -n "${TAPJAX_TEST_WORKERS:-2}" --dist worksteal --durations=15 "$@"

@@ -27,6 +27,7 @@ def _check(out, r, chains):
     assert stats.paired_gain(np.array(j["completed"]["base"]), np.array(j["completed"]["tapsampling"])) == j["gain"]
 
 
+@pytest.mark.slow
 def test_the_main_job_on_the_shipped_models_says_how_to_get_opengl(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("MUJOCO_GL", "no-such-backend")  # no renderer: the table must still come
     out = tmp_path / "demo"
@@ -42,6 +43,7 @@ def test_the_main_job_on_the_shipped_models_says_how_to_get_opengl(tmp_path, cap
     assert r["threshold"] == pytest.approx(card.get("flow", 0.08))  # the threshold the shipped set names
 
 
+@pytest.mark.slow
 def test_from_scratch_trains_the_tiny_preset_then_loads_what_it_trained(tmp_path, monkeypatch):
     """--from-scratch runs train.all on the tiny preset (only the stages the job needs), then loads
     the models from that root. The training itself, and the main job on what it trained, run for

@@ -210,6 +210,7 @@ def _check_studies(d):
     assert all(0 <= c["kept_fraction"] <= 1 and 0 <= c["none_kept"] <= 1 and c["decisions"] > 0 for c in chains)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(2400)  # a handful of rollout compilations on two CPU cores
 def test_every_experiment_writes_well_formed_output(tiny_models, tmp_path):
     names = tuple(n for g in GROUPS.values() for n in g)
@@ -230,6 +231,7 @@ def test_every_experiment_writes_well_formed_output(tiny_models, tmp_path):
     assert all(f"![{n}]({n}.png)" in text for n in names)
 
 
+@pytest.mark.slow
 def test_the_ood_chunks_are_the_progress_variants(tiny_models):
     cfg0 = experiments.resolved(experiments.ExperimentConfig("tiny", models=tiny_models))
     env = envs.make("tabletop")
@@ -244,6 +246,7 @@ def test_the_ood_chunks_are_the_progress_variants(tiny_models):
     assert obs.shape[0] == samples.positive.shape[0] == ins.shape[0]
 
 
+@pytest.mark.slow
 def test_bad_input_names_what_is_missing(tmp_path, tiny_models):
     with pytest.raises(FileNotFoundError, match="train.all"):
         experiments.run(experiments.ExperimentConfig("tiny", models=tmp_path / "nothing", out=tmp_path))

@@ -86,6 +86,7 @@ def tiny_set(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow
 def test_a_label_file_from_the_policys_states_trains_the_verifier(tiny_set):
     # Chain states only (one environment's compiles): a chain's later subtask starts where the last one
     # ended, which is the harder case of the subtask's start state.

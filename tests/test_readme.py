@@ -19,6 +19,7 @@ def test_the_docs_have_code_to_run():
     assert python_blocks((ROOT / "README.md").read_text()), "README.md has no python block"
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)  # a few compiles of the shipped models and the suite on two CPU cores
 @pytest.mark.parametrize("doc", [d for d in DOCS if python_blocks(d.read_text())], ids=lambda d: d.name)
 def test_every_python_block_runs(doc, monkeypatch, tmp_path, capsys):

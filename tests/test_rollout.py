@@ -298,6 +298,7 @@ def test_tap_decider_knobs_select_the_base_draw_and_the_lowest():
     assert not np.allclose(act2[1], act1[1])
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(1500)  # a child process with eight CPU devices compiling the rollout for two meshes
 def test_one_and_eight_devices_give_the_same_rollout():
     """The host loop on one device and the one-program device loop split over eight give one rollout."""

@@ -127,6 +127,7 @@ def _run_child(code, env_extra=None):
                           timeout=600, cwd=ROOT)
 
 
+@pytest.mark.slow
 def test_one_and_eight_devices_give_the_same_losses(dataset, tmp_path):
     """100 verifier steps on this process's one device and, in a child, on eight host devices (the
     batch split over them): the same losses and validation L1 (longer runs drift apart as float
@@ -250,6 +251,7 @@ def test_chunks_spanning_a_perturbed_step_are_not_open_loop_targets():
         check_episodes([e._replace(perturbed=np.ones(19, bool))], 4)
 
 
+@pytest.mark.slow
 def test_train_all_processes_on_one_root_keep_each_others_stages(tmp_path):
     """Two train.all processes training stages of one root side by side (scripts/gpu.sh does): each
     saves its own stage into what the file holds then, so the later save keeps the earlier one's
@@ -277,6 +279,7 @@ def test_train_all_processes_on_one_root_keep_each_others_stages(tmp_path):
     assert sorted(p.name for p in root.iterdir()) == [".training.lock", "report", "training.json", "training.md"]
 
 
+@pytest.mark.slow
 def test_train_all_saves_racing_from_four_processes_lose_no_stage(tmp_path):
     """The lock raced: four processes, started together once all have imported, each save their
     own stage 200 times from the row set they began with (as side-by-side trainers do). Each
@@ -336,6 +339,7 @@ def test_gpu_sh_refuses_bad_input_before_it_installs_or_runs_anything(tmp_path, 
     assert not any((tmp_path / "root").iterdir())
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(1200)  # a collection, four trainers and one closed-loop rollout compiled on a CPU
 def test_the_tiny_chain_trains_and_runs_the_main_job(tmp_path):
     """python -m train.all tiny: collect demonstrations in the suite, train both policies, the VAE
