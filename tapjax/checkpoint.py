@@ -33,7 +33,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import nnx
 
-from tapjax import config as config_lib, files
+from tapjax import config as config_lib, distributed, files
 from tapjax.model import abstract_model
 
 CONFIG_TYPES = {c.__name__: c for c in (config_lib.VAEConfig, config_lib.StateBackboneConfig,
@@ -142,10 +142,11 @@ def steps(directory) -> list[int]:
         return sorted(mngr.all_steps(), reverse=True)
 
 
-def _prune(directory, keep: int) -> None:
-    """Keeps the `keep` newest intact steps; deletes older steps and damaged ones below them."""
+def _prune(directory, keep: int, committed: list[int]) -> None:
+    """Keeps the `keep` newest intact steps of `committed` (`steps`, newest first); deletes older
+    steps and damaged ones below them."""
     intact = 0
-    for st in steps(directory):
+    for st in committed:
         if intact >= keep:
             shutil.rmtree(step_dir(directory, st), ignore_errors=True)
         elif verify_step(directory, st) is None:
@@ -168,15 +169,20 @@ def save(directory, step: int, state, key: jax.Array, meta: dict, keep: int = 2)
     if not finite.all():
         raise FloatingPointError(f"checkpoint: refusing to save step {step} to {directory}: parameter "
                                  f"{jax.tree_util.keystr(leaves[int(np.argmin(finite))][0])} is not finite")
-    if step_dir(directory, step).exists():  # a damaged step a fallback resume is now re-writing
+    primary = distributed.is_primary()  # several processes: Orbax coordinates them, process 0 does the rest
+    if primary and step_dir(directory, step).exists():  # a damaged step a fallback resume is now re-writing
         shutil.rmtree(step_dir(directory, step))
+    distributed.barrier(f"tapjax.checkpoint.clear.{step}")
     with _manager(directory) as mngr:
         tree = {"train_state": state, "key": jax.random.key_data(key)}
         mngr.save(int(step), args=ocp.args.Composite(state=ocp.args.StandardSave(tree),
                                                      meta=ocp.args.JsonSave(jsonable(meta))), force=True)
         mngr.wait_until_finished()
-    _write_integrity(directory, step)
-    _prune(directory, keep)
+    committed = steps(directory)  # every process: listing opens a CheckpointManager, which Orbax synchronises
+    if primary:
+        _write_integrity(directory, step)
+        _prune(directory, keep, committed)
+    distributed.barrier(f"tapjax.checkpoint.saved.{step}")
 
 
 def latest_step(directory) -> int | None:
@@ -283,8 +289,9 @@ def load_model(directory, step: int | None = None, use_ema: bool = True) -> tupl
     has_ema = meta.get("extra", {}).get("has_ema", False)
     # Restore the raw tree (no optimizer template needed): only params or the EMA are kept.
     try:
+        target = _local_target(directory, step)
         with _manager(directory, create=False) as mngr:
-            raw = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
+            raw = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target)))
     except Exception as e:
         raise CheckpointError(f"checkpoint {directory}: step {step} cannot be read ({type(e).__name__}: "
                               f"{str(e)[:300]})") from e
@@ -299,6 +306,16 @@ def load_model(directory, step: int | None = None, use_ema: bool = True) -> tupl
     model = model.replace(params=jax.tree.map(jax.numpy.asarray, params))
     fns.check(f"checkpoint {directory}", model)
     return model, dict(meta, loaded_step=int(step))
+
+
+def _local_target(directory, step: int):
+    """The saved tree's shapes and dtypes on this process's first device: Orbax would restore each
+    array with the shardings it was saved with, so a checkpoint of a multi-process run (arrays over
+    several processes' devices, `tapjax.distributed`) would not load in one process."""
+    tree = ocp.StandardCheckpointHandler().metadata(step_dir(directory, step) / "state")
+    tree = getattr(tree, "tree", tree)
+    here = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    return jax.tree.map(lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=here), tree)
 
 
 def _unwrap_values(tree):

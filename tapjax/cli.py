@@ -7,6 +7,7 @@
 A ValueError, FileNotFoundError or MemoryError (the library's checks: a bad value, a missing file,
 a damaged checkpoint, work too large for the device) ends the program with `<program>: error:
 <message>` and exit status 2 instead of a traceback; TAPJAX_TRACEBACK=1 shows the traceback too.
+Before parsing, a multi-process run is joined when the environment names one (`tapjax.distributed`).
 """
 
 from __future__ import annotations
@@ -27,8 +28,13 @@ def main(run: Callable[[Any], Any], config: Any, prog: str | None = None) -> Any
     if prog in ("__main__.py", "-c"):
         prog = "tapjax"
     try:
+        from tapjax import distributed
+
+        distributed.initialize_from_env()  # a multi-process run when the environment names one
         cfg = (tyro.cli(config, prog=named) if named else tyro.cli(config)) if isinstance(config, type) else config()
-        return run(cfg)
+        out = run(cfg)
+        distributed.shutdown()
+        return out
     except (ValueError, FileNotFoundError, MemoryError) as e:
         if os.environ.get("TAPJAX_TRACEBACK"):
             raise

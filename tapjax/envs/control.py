@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.scipy.spatial.transform import Rotation
 from mujoco import mjx
 
@@ -18,8 +19,9 @@ from tapjax.envs import scene
 
 POS_SCALE = 0.01  # metres per control step at |a| = 1
 ROT_SCALE = 0.06  # radians per control step at |a| = 1
-WORKSPACE_LO = jnp.array([0.25, -0.45, 0.012])
-WORKSPACE_HI = jnp.array([0.78, 0.45, 0.40])
+# NumPy, not jnp: importing tapjax must not start a JAX backend (jax.distributed.initialize comes first)
+WORKSPACE_LO = np.array([0.25, -0.45, 0.012], np.float32)
+WORKSPACE_HI = np.array([0.78, 0.45, 0.40], np.float32)
 DAMPING = 0.05
 NULL_GAIN = 0.05
 POS_LEAD = 0.03  # the target never leads the grip by more than this (m) ...

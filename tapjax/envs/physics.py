@@ -183,7 +183,7 @@ def _warp_stepper(mj_model: mujoco.MjModel, mjx_model: mjx.Model, substeps: int)
 
     if not mjxw.WARP_INSTALLED:
         raise ImportError("physics 'warp': needs warp-lang (pip install 'tapjax[warp]', i.e. mujoco-mjx[warp])")
-    mw = mjx.put_model(mj_model, impl="warp")
+    mw = mjx.put_model(mj_model, device=jax.local_devices()[0], impl="warp")
 
     def run(n, time, qpos, qvel, ctrl):
         """n worlds (leading axis) -> their (time, qpos, qvel) `substeps` steps later."""

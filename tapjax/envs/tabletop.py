@@ -69,7 +69,9 @@ class Tabletop:
     def __init__(self, config: TabletopConfig = TabletopConfig()):
         self.config = config
         self.mj_model: mujoco.MjModel = scene.mj_model()
-        self.mjx_model: mjx.Model = mjx.put_model(self.mj_model, impl="jax")
+        # On this process's device: MJX's default is jax.devices()[0], another process's in a
+        # multi-process run (tapjax.distributed), which a jitted step cannot close over.
+        self.mjx_model: mjx.Model = mjx.put_model(self.mj_model, device=jax.local_devices()[0], impl="jax")
         self.tasks = tasks.TASKS
         self.max_steps = config.max_steps
         self.action_dim = control.ACTION_DIM if config.action_mode == "ee" else control.JOINT_ACTION_DIM

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from tapjax import _checks
+from tapjax import _checks, distributed
 from tapjax.rollout.loop import Record
 
 
@@ -23,13 +23,12 @@ def env_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
 
 def shard(tree, mesh: Mesh):
     """Puts every (B, ...) array of `tree` split over the mesh's "env" axis (B divisible by its size)."""
-    spec = NamedSharding(mesh, PartitionSpec("env"))
-    return jax.tree.map(lambda x: jax.device_put(x, spec), tree)
+    return distributed.put(tree, NamedSharding(mesh, PartitionSpec("env")))
 
 
 def replicate(tree, mesh: Mesh):
     spec = NamedSharding(mesh, PartitionSpec())
-    return jax.tree.map(lambda x: jax.device_put(x, spec) if isinstance(x, jax.Array) else x, tree)
+    return jax.tree.map(lambda x: distributed.put(x, spec) if isinstance(x, jax.Array) else x, tree)
 
 
 def batch_size(batch: int, mesh: Mesh | None = None) -> int:
@@ -78,9 +77,9 @@ def run_batched(run: Callable, params, task_arg: np.ndarray, seeds: np.ndarray, 
         if last is not None:
             last.append(final)
         take = min(batch, n - i0)
-        out.append(Record(*(np.asarray(x)[:take] for x in rec[:4]),
-                          jax.tree.map(lambda x: np.asarray(x)[:, :take], rec.aux),
-                          None if rec.trace is None else jax.tree.map(lambda x: np.asarray(x)[:, :take], rec.trace)))
+        rec = distributed.to_host(rec)  # split over several processes' devices: gathered on every one
+        out.append(Record(*(x[:take] for x in rec[:4]), jax.tree.map(lambda x: x[:, :take], rec.aux),
+                          None if rec.trace is None else jax.tree.map(lambda x: x[:, :take], rec.trace)))
         if progress:
             progress(take)
     return _concatenate(out)

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from tapjax import distributed
 from tapjax.envs import chains, wrappers
 from tapjax.rollout.batching import env_mesh
 from tapjax.rollout.loop import (
@@ -129,8 +130,8 @@ def host_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
         decision_keys = jax.random.split(key, config.num_decisions)
 
         def new_cycle():
-            return (jax.device_put(jnp.zeros((q,) + chunk0.shape, chunk0.dtype), replicated),
-                    jax.device_put(jnp.zeros((q,), bool), replicated), None)  # t = 0 always decides: last_ok set
+            return (distributed.put(jnp.zeros((q,) + chunk0.shape, chunk0.dtype), replicated),
+                    distributed.put(jnp.zeros((q,), bool), replicated), None)  # t = 0 always decides: last_ok set
 
         driver = Driver(
             while_cycles=_while_cycles, scan_steps=_scan_steps,
@@ -141,16 +142,16 @@ def host_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
             place=lambda chunks, made, chunk, j: host_place(chunks, made, chunk, jnp.int32(j)),
             act=lambda s, chunks, made, t, *rest: host_act(s, chunks, made, jnp.int32(t), *rest),
             keep_decision=_append, keep_row=_append, first_cycle=0)
-        steps_at = jax.device_put(jnp.zeros((b, chains.CHAIN_LENGTH), jnp.int32), per_env)
-        bad = jax.device_put(jnp.zeros((b,), jnp.int32), per_env)
-        stop_at = jax.device_put(no_stop(keys) if stop_at is None else jnp.asarray(stop_at, jnp.int32), per_env)
-        trace = jax.tree.map(np.array, empty_trace(config, s)) if config.trace else None  # the first state's
+        steps_at = distributed.put(jnp.zeros((b, chains.CHAIN_LENGTH), jnp.int32), per_env)
+        bad = distributed.put(jnp.zeros((b,), jnp.int32), per_env)
+        stop_at = distributed.put(no_stop(keys) if stop_at is None else jnp.asarray(stop_at, jnp.int32), per_env)
+        trace = jax.tree.map(np.array, distributed.to_host(empty_trace(config, s))) if config.trace else None
         s, steps_at, bad, taken, rows = run_cycles(driver, config, s, steps_at, bad, [], [], stop_at)
         decisions = jax.tree.map(lambda x: np.zeros((config.num_decisions,) + x.shape, x.dtype), aux0)
         for i, row in rows:
-            jax.tree.map(lambda buf, x: buf.__setitem__(i, np.asarray(x)), trace, row)
+            jax.tree.map(lambda buf, x: buf.__setitem__(i, x), trace, distributed.to_host(row))
         for i, aux in taken:  # decisions never taken keep zeros, as in the device loop
-            jax.tree.map(lambda buf, x: buf.__setitem__(i, np.asarray(x)), decisions, aux)
+            jax.tree.map(lambda buf, x: buf.__setitem__(i, x), decisions, distributed.to_host(aux))
         return s, Record(s.metrics["completed"], steps_at, (s.success > 0) & s.done, bad, decisions, trace)
 
     return run

@@ -27,7 +27,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from tqdm import tqdm
 
-from tapjax import checkpoint, files
+from tapjax import checkpoint, distributed, files
 from tapjax.training.state import init_train_state, make_update
 
 
@@ -123,7 +123,7 @@ def check_out_dir(out: pathlib.Path) -> None:
     """Creates `out` and checks that it can be written, before any training starts."""
     try:
         out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write-probe"
+        probe = out / f".write-probe.{os.getpid()}"  # one per process: a multi-process run probes at once
         probe.write_text("ok")
         probe.unlink()
     except OSError as e:
@@ -131,6 +131,7 @@ def check_out_dir(out: pathlib.Path) -> None:
 
 
 def _mesh() -> Mesh:
+    """The "data" mesh over every device of every process (`tapjax.distributed`)."""
     return Mesh(np.array(jax.devices()), ("data",))
 
 
@@ -172,6 +173,7 @@ def fit(spec: FitSpec, optim: OptimConfig, out: str | os.PathLike, resume: bool 
     ckpt_dir = out / "checkpoints"
     mesh = _mesh()
     ndev = mesh.devices.size
+    primary = distributed.is_primary()  # in a multi-process run process 0 writes the files
     if optim.batch_size % ndev:
         raise ValueError(f"OptimConfig.batch_size: {optim.batch_size} does not split over {ndev} devices")
     optimizer = make_optimizer(optim)
@@ -204,18 +206,21 @@ def fit(spec: FitSpec, optim: OptimConfig, out: str | os.PathLike, resume: bool 
                              + "; ".join(diff))
         state, base_key, _ = checkpoint.restore(ckpt_dir, state, step0)
         rows = [r for r in read_metrics_rows(metrics_file) if r["step"] <= int(state.step)]
-        files.write_text(metrics_file, "".join(json.dumps(r) + "\n" for r in rows))
+        if primary:
+            files.write_text(metrics_file, "".join(json.dumps(r) + "\n" for r in rows))
     else:
         if existing and not overwrite:
             raise ValueError(f"out: {out} already holds a run (checkpoint steps {existing}); pass --resume to "
                              f"continue it or --overwrite to replace it")
-        if existing:
+        if existing and primary:
             shutil.rmtree(ckpt_dir)
-        files.write_text(metrics_file, "")
+        if primary:
+            files.write_text(metrics_file, "")
+    distributed.barrier("tapjax.fit.start")  # process 0 has cleared the folder the others' Orbax reads
     # The key is placed like the state: a restored key is committed to one device, a fresh one is
     # not, and the two would compile the step program twice (a resumed run would miss the cache).
-    state, base_key = jax.device_put((state, base_key), replicated)
-    data = jax.device_put(spec.data, replicated)
+    state, base_key = distributed.put((state, base_key), replicated)
+    data = distributed.put(spec.data, replicated)
 
     def one(data, base_key, state, _):
         key = jax.random.fold_in(base_key, state.step)
@@ -237,8 +242,8 @@ def fit(spec: FitSpec, optim: OptimConfig, out: str | os.PathLike, resume: bool 
         history["eval"] = [(r["step"], r["eval"]) for r in rows if "eval" in r]
     t0, trained = time.perf_counter(), 0
     bar = tqdm(total=optim.steps, initial=start, desc=spec.name, unit="step", disable=not progress)
-    board = _tensorboard(out)
-    with metrics_file.open("a") as log:
+    board = _tensorboard(out) if primary else None
+    with metrics_file.open("a") if primary else open(os.devnull, "w") as log:
         end = optim.steps if stop_at is None else min(stop_at, optim.steps)
         while int(state.step) < end:
             state, losses = run(state, data, base_key)
@@ -275,7 +280,8 @@ def fit(spec: FitSpec, optim: OptimConfig, out: str | os.PathLike, resume: bool 
     history.update(wall_s=wall, steps_per_s=trained / wall if wall > 0 else 0.0,
                    final=history["eval"][-1][1] if history["eval"] else {}, params=state.params, ema=state.ema,
                    step=int(state.step))
-    plot_losses(metrics_file, out / "loss.png", spec.name)
+    if primary:
+        plot_losses(metrics_file, out / "loss.png", spec.name)
     return history
 
 
