@@ -11,6 +11,13 @@ export JAX_PLATFORMS=${JAX_PLATFORMS:-cpu}
 # compile many of the same programs (a training step, a model), and a re-run compiles almost nothing.
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/.jax-cache}
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=${JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS:-0.5}
+# XLA's CPU backend optimisation off (unless XLA_FLAGS sets a level): the tests compile many programs
+# and run each for a few steps at tiny sizes, so compile time dominates; on this project's 2-core
+# machine the suite took 14.6 min with it (c22c5c3, 243 tests) against 17.8 min without (fa36a7a, 233).
+case " ${XLA_FLAGS:-} " in
+  *xla_backend_optimization_level*) ;;
+  *) export XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_backend_optimization_level=0" ;;
+esac
 # Two test processes (TAPJAX_TEST_WORKERS; 0: one): XLA on a CPU keeps a process's work mostly on
 # one thread, so on this project's 2-core machines two workers halve the wall time.
 # The slowest tests are listed at the end (CI time is a goal: `-m "not slow"` is the fast tier).

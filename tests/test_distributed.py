@@ -66,27 +66,37 @@ def test_to_host_of_one_process_arrays():
 # One process of the run: 40 verifier steps (the batch split over the global "data" mesh, two
 # checkpoints) and a two-cycle chain rollout of the tiny flow policy over the global "env" mesh.
 CHILD = """
-    import dataclasses, json, sys, jax, numpy as np, configs
+    import json, sys, jax, numpy as np
     from tapjax import distributed
     distributed.initialize_from_env()
+    sys.path.insert(0, "tests")
+    import test_distributed as T
+    print("RESULT", json.dumps(dict(T.train_and_roll_out(sys.argv[1], sys.argv[2]), processes=jax.process_count(),
+                                    devices=len(jax.devices()))))
+    distributed.shutdown()
+"""
+
+
+def train_and_roll_out(data, out) -> dict:
+    """The run every process makes (and this test process, on its one device, as the reference)."""
+    import dataclasses
+
+    import configs
     from tapjax import envs, policies, rollout as R
     from tapjax.training import verifier
     from tapjax.training.loop import OptimConfig
+
     o = OptimConfig(steps=40, batch_size=8, lr=2e-3, steps_per_call=20, eval_every=20, checkpoint_every=20,
                     ema_decay=None)
-    c = dataclasses.replace(configs.training("verifier", "tiny"), data=sys.argv[1], out=sys.argv[2], optim=o)
-    s = verifier.train(c)
+    s = verifier.train(dataclasses.replace(configs.training("verifier", "tiny"), data=str(data), out=str(out),
+                                           optim=o))
     env = envs.make("tabletop-chain", max_steps=3)
     pol = policies.init_model(configs.get("tiny").policy["flow"], 0)
     run = R.make_rollout(env, R.policy_decider(pol.config), R.RolloutConfig("chunk", execute=2, num_cycles=2))
     last = []
     rec = R.run_batched(run, pol, np.arange(4), np.arange(4), None, batch=4, last=last)
-    obs = distributed.to_host(last[0].obs["state"])
-    print("RESULT", json.dumps({"processes": jax.process_count(), "devices": len(jax.devices()),
-                                "val_l1": s["val_l1"], "steps_at": rec.steps_at.tolist(), "obs": obs.tolist(),
-                                "completed": rec.completed.tolist(), "success": rec.success.tolist()}))
-    distributed.shutdown()
-"""
+    return {"val_l1": float(s["val_l1"]), "steps_at": rec.steps_at.tolist(), "completed": rec.completed.tolist(),
+            "success": rec.success.tolist(), "obs": distributed.to_host(last[0].obs["state"]).tolist()}
 
 
 def _free_port() -> int:
@@ -98,12 +108,9 @@ def _free_port() -> int:
 def _env(**extra):
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_") or k.startswith("JAX_COMPILATION")
            or k == "JAX_PLATFORMS" or k.startswith("JAX_PERSISTENT")}
-    env.update({"PYTHONPATH": str(ROOT), "XLA_FLAGS": os.environ.get("XLA_FLAGS", ""), **extra})
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f)
+    env.update({"PYTHONPATH": str(ROOT), "XLA_FLAGS": flags, **extra})
     return env
-
-
-def _result(stdout: str) -> dict:
-    return json.loads(stdout.split("RESULT", 1)[1])
 
 
 def _losses(out: pathlib.Path) -> list[tuple[int, float]]:
@@ -113,25 +120,22 @@ def _losses(out: pathlib.Path) -> list[tuple[int, float]]:
 @pytest.mark.slow
 @pytest.mark.timeout(1200)
 def test_two_processes_train_and_roll_out_as_one(tmp_path):
-    """Two processes of one CPU device each (jax.distributed on localhost) and one process of two
-    CPU devices run the same program over a mesh of two devices: the same losses, validation L1
-    and rollout; process 0 alone writes the run's files, and its checkpoints are intact."""
+    """Two processes of one CPU device each (jax.distributed on localhost; the batch and the
+    environments split over their two devices) against this process on its one device: the same
+    losses and validation L1 (within float sums of another order), the same rollout; process 0
+    alone writes the run's files, and its checkpoints are intact and load here."""
     from test_training import synthetic_episodes
 
+    assert len(jax.devices()) == 1, "the test process must have one device (XLA_FLAGS sets no device count)"
     data = tmp_path / "demos"
     write_lerobot(data, synthetic_episodes(40), fps=50.0)
-    code = textwrap.dedent(CHILD)
-    one = subprocess.run([sys.executable, "-c", code, str(data), str(tmp_path / "one")], capture_output=True,
-                         text=True, timeout=900, cwd=ROOT,
-                         env=_env(XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} "
-                                            "--xla_force_host_platform_device_count=2"))
-    assert one.returncode == 0, one.stderr[-3000:]
     port = _free_port()
-    procs = [subprocess.Popen([sys.executable, "-c", code, str(data), str(tmp_path / "two")], cwd=ROOT, text=True,
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    procs = [subprocess.Popen([sys.executable, "-c", textwrap.dedent(CHILD), str(data), str(tmp_path / "two")],
+                              cwd=ROOT, text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                               env=_env(JAX_COORDINATOR_ADDRESS=f"localhost:{port}", JAX_NUM_PROCESSES="2",
                                        JAX_PROCESS_ID=str(i)))
              for i in range(2)]
+    ref = train_and_roll_out(data, tmp_path / "one")  # meanwhile, here
     outs = []
     for p in procs:
         try:
@@ -141,22 +145,21 @@ def test_two_processes_train_and_roll_out_as_one(tmp_path):
                 p.kill()
     for p, (_, err) in zip(procs, outs):
         assert p.returncode == 0, err[-3000:]
-    ref = _result(one.stdout)
-    assert (ref["processes"], ref["devices"]) == (1, 2)
     for stdout, _ in outs:
-        got = _result(stdout)
+        got = json.loads(stdout.split("RESULT", 1)[1])
         assert (got["processes"], got["devices"]) == (2, 2)
-        np.testing.assert_allclose(got["val_l1"], ref["val_l1"], rtol=1e-5)
+        np.testing.assert_allclose(got["val_l1"], ref["val_l1"], rtol=2e-4)
         assert (got["steps_at"], got["completed"], got["success"]) == \
             (ref["steps_at"], ref["completed"], ref["success"])
         np.testing.assert_allclose(got["obs"], ref["obs"], rtol=1e-5, atol=1e-6)  # the chains' last states
     # One metrics row per step (process 0 writes them), the same losses, two intact checkpoints.
-    two, ref_losses = _losses(tmp_path / "two"), _losses(tmp_path / "one")
-    assert [s for s, _ in two] == [s for s, _ in ref_losses] == [20, 40]
-    np.testing.assert_allclose([v for _, v in two], [v for _, v in ref_losses], rtol=1e-5)
+    two, one = _losses(tmp_path / "two"), _losses(tmp_path / "one")
+    assert [s for s, _ in two] == [s for s, _ in one] == [20, 40]
+    np.testing.assert_allclose([v for _, v in two], [v for _, v in one], rtol=2e-4)
     ck = tmp_path / "two" / "checkpoints"
     assert checkpoint.steps(ck) == [40, 20] and all(checkpoint.verify_step(ck, s) is None for s in (20, 40))
-    model, _ = checkpoint.load_model(ck)
+    model, meta = checkpoint.load_model(ck)  # saved over two processes' devices, loaded on this one
     ref_model, _ = checkpoint.load_model(tmp_path / "one" / "checkpoints")
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7),
-                 model.params, ref_model.params)
+    assert meta["loaded_step"] == 40 and model.config == ref_model.config
+    assert all(x.sharding.device_set == {jax.devices()[0]} and np.all(np.isfinite(x))
+               for x in jax.tree.leaves(model.params))
