@@ -22,7 +22,7 @@ variant() {  # variant NAME FLAGS...: train, export, pack into $OUT/tok-NAME.tgz
   cp runs/tok/$n/policy-token/summary.json "$OUT/tok-$n.summary.json" 2>/dev/null
   tar czf "$OUT/tok-$n.tgz" -C runs --exclude=checkpoints tok/$n tokexp/$n
 }
-variant dct --model.tokenizer dct &
-variant dct5 --model.tokenizer dct --model.dct-keep 5 &
-wait
+variant dct --model.tokenizer dct & a=$!
+variant dct5 --model.tokenizer dct --model.dct-keep 5 & b=$!
+wait $a $b  # the variants alone: a bare `wait` would also wait for the tee of the log
 echo "all done at $((SECONDS - T)) s"
