@@ -130,8 +130,9 @@ def host_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
         decision_keys = jax.random.split(key, config.num_decisions)
 
         def new_cycle():
-            return (distributed.put(jnp.zeros((q,) + chunk0.shape, chunk0.dtype), replicated),
-                    distributed.put(jnp.zeros((q,), bool), replicated), None)  # t = 0 always decides: last_ok set
+            # NumPy zeros: placed straight from the host (no device round trip over several processes)
+            return (distributed.put(np.zeros((q,) + chunk0.shape, chunk0.dtype), replicated),
+                    distributed.put(np.zeros((q,), bool), replicated), None)  # t = 0 always decides: last_ok set
 
         driver = Driver(
             while_cycles=_while_cycles, scan_steps=_scan_steps,
@@ -142,8 +143,8 @@ def host_rollout(env, decide: Callable, config: RolloutConfig) -> Callable:
             place=lambda chunks, made, chunk, j: host_place(chunks, made, chunk, jnp.int32(j)),
             act=lambda s, chunks, made, t, *rest: host_act(s, chunks, made, jnp.int32(t), *rest),
             keep_decision=_append, keep_row=_append, first_cycle=0)
-        steps_at = distributed.put(jnp.zeros((b, chains.CHAIN_LENGTH), jnp.int32), per_env)
-        bad = distributed.put(jnp.zeros((b,), jnp.int32), per_env)
+        steps_at = distributed.put(np.zeros((b, chains.CHAIN_LENGTH), np.int32), per_env)
+        bad = distributed.put(np.zeros((b,), np.int32), per_env)
         stop_at = distributed.put(no_stop(keys) if stop_at is None else jnp.asarray(stop_at, jnp.int32), per_env)
         trace = jax.tree.map(np.array, distributed.to_host(empty_trace(config, s))) if config.trace else None
         s, steps_at, bad, taken, rows = run_cycles(driver, config, s, steps_at, bad, [], [], stop_at)

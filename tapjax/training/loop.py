@@ -212,9 +212,9 @@ def fit(spec: FitSpec, optim: OptimConfig, out: str | os.PathLike, resume: bool 
         if existing and not overwrite:
             raise ValueError(f"out: {out} already holds a run (checkpoint steps {existing}); pass --resume to "
                              f"continue it or --overwrite to replace it")
-        if existing and primary:
-            shutil.rmtree(ckpt_dir)
         if primary:
+            if existing:
+                shutil.rmtree(ckpt_dir)
             files.write_text(metrics_file, "")
     distributed.barrier("tapjax.fit.start")  # process 0 has cleared the folder the others' Orbax reads
     # The key is placed like the state: a restored key is committed to one device, a fresh one is
