@@ -45,7 +45,17 @@ ROBOMONKEY7B = QwenBackboneConfig(vocab_size=32_000, width=4096, mlp_dim=11_008,
                                   num_layers=32)  # LLaVA-7B-shaped (Llama-2-7B dims), run once per candidate
 
 
-SECTION_NAMES = ("sampling", "token_cache", "verification", "sample_and_select", "batch", "rollout")
+SECTION_NAMES = ("shared_pass", "verification", "sample_and_select", "serve", "token_cache", "batch", "sampling",
+                 "rollout")
+# The shared backbone pass's levers, each row adding one change to the row above (`_lever_verifier`).
+LEVERS = {
+    "f32_weights": "float32 weights converted to the compute dtype in every call",
+    "bf16_weights": "+ weights stored in the compute dtype (`verifier.for_inference`, fused=False)",
+    "fused": "+ q/k/v and gate/up fused into one matmul each",
+    "cudnn": "+ cuDNN's fused attention kernel (a GPU only)",
+}
+# XLA flags measured in a child process each, on the best lever row (a GPU only)
+XLA_FLAG_VARIANTS = {"no_command_buffers": "--xla_gpu_enable_command_buffer="}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,7 +70,17 @@ class BenchConfig:
     dtype: str | None = None  # backbone compute dtype (default: bfloat16 on GPU, float32 on CPU)
     verify_k: tuple[int, ...] | None = None  # override the preset's candidate counts (verification)
     rm_k: tuple[int, ...] | None = None  # ... and the RoboMonkey-shaped verifier's (() skips it)
+    sample_k: tuple[int, ...] | None = None  # ... the sampling and token_cache sections' candidate counts
+    batch: tuple[int, ...] | None = None  # ... the batch section's environment counts
+    rollout_b: tuple[int, ...] | None = None  # ... the rollout section's environment counts
+    chains: int | None = None  # ... and its TapSampling chains
     render: pathlib.Path | None = None  # only re-write the markdown and plot of an existing bench JSON
+    # shared_pass: the lever rows to measure (default: all that apply) and the XLA-flag variants
+    # measured in child processes (a GPU only; () for none)
+    levers: tuple[Literal[tuple(LEVERS)], ...] = ()
+    xla_flag_variants: tuple[Literal[tuple(XLA_FLAG_VARIANTS)], ...] = tuple(XLA_FLAG_VARIANTS)
+    profile_calls: int = 20  # traced calls of the shared pass (its device profile)
+    serve_requests: int = 500  # serve: requests per client (eval.serve_load at 1, 4, 16 clients)
 
 
 SECTIONS = SECTION_NAMES
@@ -134,9 +154,84 @@ def token_cache(cfg, sizes) -> dict:
     return out
 
 
-def _verifier(backbone, dtype):
+def _verifier(backbone, dtype, lever: str = "f32_weights"):
+    """The Qwen-shaped verifier (random weights) as a lever row of `LEVERS` sets it up."""
     bb = dataclasses.replace(backbone, dtype=dtype)
-    return verifier_lib.init_model(VerifierConfig(backbone=bb), 0)
+    m = verifier_lib.init_model(VerifierConfig(backbone=bb), 0)
+    if lever == "f32_weights":
+        return m
+    return verifier_lib.for_inference(m, dtype, fused=lever in ("fused", "cudnn"),
+                                      attention="cudnn" if lever == "cudnn" else None)
+
+
+def _levers_that_apply(cfg, dtype) -> list[str]:
+    gpu = jax.devices()[0].platform == "gpu"
+    rows = list(cfg.levers or LEVERS)
+    return [r for r in rows if r != "cudnn" or (gpu and dtype in ("bfloat16", "float16"))]
+
+
+def shared_pass(cfg, sizes, dtype) -> dict:
+    """The qwen-shaped verifier's shared pass (backbone + head, one environment) at k = 1 and the
+    largest k, for each lever row; a device profile of the first and the fastest row at k = 1; the
+    fastest row under each XLA-flag variant (a child process each). "best" is the fastest row, the
+    set-up the verification and sample_and_select sections use (by the k = 1 figure)."""
+    from eval import device_profile
+
+    ks = (1, max(sizes.verify_k))
+    out: dict = {"rows": {}, "k": list(ks), "describe": {}}
+    for lever in _levers_that_apply(cfg, dtype):
+        try:
+            m = _verifier(sizes.qwen, dtype, lever)
+            obs, tok = _env_inputs(1, m.config)
+            f = _score_fn("shared")
+            row = {k: timing.time_fn(f, m, obs, tok, jnp.zeros((1, k, 10, 7)), repeats=cfg.repeats)["median_ms"]
+                   for k in ks}
+        except Exception as e:  # a lever the card or library cannot run is reported, not fatal
+            row = {"error": f"{type(e).__name__}: {str(e)[:300]}"}
+        out["rows"][lever], out["describe"][lever] = row, LEVERS[lever]
+        print("shared_pass", lever, row, flush=True)
+    ok = {k: v for k, v in out["rows"].items() if "error" not in v}
+    if not ok:
+        raise RuntimeError(f"shared_pass: no lever row ran: {out['rows']}")
+    out["best"] = min(ok, key=lambda k: ok[k][ks[0]])  # the k = 1 figure is the target
+    first = next(iter(ok))
+    out["profile"] = {}
+    for lever in dict.fromkeys((first, out["best"])):
+        m = _verifier(sizes.qwen, dtype, lever)
+        obs, tok = _env_inputs(1, m.config)
+        try:
+            out["profile"][lever] = device_profile.trace_calls(_score_fn("shared"), m, obs, tok,
+                                                               jnp.zeros((1, 1, 10, 7)), calls=cfg.profile_calls)
+        except Exception as e:  # a profiler that cannot attach (no CUPTI) loses only the profile
+            out["profile"][lever] = {"error": f"{type(e).__name__}: {str(e)[:300]}"}
+        del m
+    out["xla_flags"] = {}
+    if jax.devices()[0].platform == "gpu":
+        for name in cfg.xla_flag_variants:
+            out["xla_flags"][name] = _child_shared_pass(cfg, out["best"], name)
+    return out
+
+
+def _child_shared_pass(cfg, lever: str, variant: str) -> dict:
+    """`lever`'s shared pass in a child process whose XLA_FLAGS add XLA_FLAG_VARIANTS[variant]."""
+    import os
+    import subprocess
+    import sys
+    import tempfile
+
+    flag = XLA_FLAG_VARIANTS[variant]
+    with tempfile.TemporaryDirectory() as tmp:
+        env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + flag).strip(),
+                   XLA_PYTHON_CLIENT_MEM_FRACTION="0.2")  # this process holds the rest of the GPU
+        cmd = [sys.executable, "-m", "eval.bench", cfg.preset, "--only", "shared_pass", "--levers", lever,
+               "--xla-flag-variants", "--profile-calls", "1", "--repeats", str(cfg.repeats), "--out", tmp,
+               "--name", "child"] + (["--dtype", cfg.dtype] if cfg.dtype else [])
+        r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+        path = pathlib.Path(tmp) / "child.json"
+        if r.returncode != 0 or not path.exists():
+            return {"flag": flag, "lever": lever, "error": (r.stderr or r.stdout)[-400:]}
+        row = json.loads(path.read_text())["shared_pass"]["rows"][lever]
+    return {"flag": flag, "lever": lever, **row}
 
 
 def _score_fn(mode: str, chunk: int | None = None):
@@ -149,11 +244,12 @@ def _score_fn(mode: str, chunk: int | None = None):
     return jax.jit(f)
 
 
-def verification_latency(cfg, sizes, dtype) -> dict:
+def verification_latency(cfg, sizes, dtype, lever) -> dict:
     out: dict = {"state": {"shared": {}, "per_candidate": {}}, "qwen0.5b": {"shared": {}, "per_candidate": {}},
-                 "robomonkey7b": {}}
+                 "robomonkey7b": {}, "qwen_lever": lever}
     for name, bb in (("state", configs.get("default").verifier.backbone), ("qwen0.5b", sizes.qwen)):
-        m = _verifier(bb, dtype) if name != "state" else verifier_lib.init_model(configs.get("default").verifier, 0)
+        m = (_verifier(bb, dtype, lever) if name != "state"
+             else verifier_lib.init_model(configs.get("default").verifier, 0))
         obs, tok = _env_inputs(1, m.config)
         for mode in ("shared", "per_candidate"):
             f = _score_fn(mode)
@@ -162,7 +258,7 @@ def verification_latency(cfg, sizes, dtype) -> dict:
                 out[name][mode][k] = timing.time_fn(f, m, obs, tok, cands, repeats=cfg.repeats)["median_ms"]
         del m
     if sizes.robomonkey_k:
-        m = _verifier(ROBOMONKEY7B, dtype)
+        m = _verifier(ROBOMONKEY7B, dtype, "bf16_weights" if lever != "f32_weights" else lever)
         obs, tok = _env_inputs(1, m.config)
         for k in sizes.robomonkey_k:
             cands = jnp.zeros((1, k, 10, 7))
@@ -177,11 +273,11 @@ def verification_latency(cfg, sizes, dtype) -> dict:
     return out
 
 
-def sample_and_select_latency(cfg, sizes, dtype) -> dict:
+def sample_and_select_latency(cfg, sizes, dtype, lever) -> dict:
     """One decision (N = 4 flow-policy draws, posterior to K, qwen-shaped verifier) vs its floor:
     one backbone pass + the N policy draws, timed in the same run."""
     pol = _default_policy("flow")
-    ver = _verifier(sizes.qwen, dtype)
+    ver = _verifier(sizes.qwen, dtype, lever)
     models = TapModels(verifier=ver, vae=vae_lib.init_model(configs.get("default").vae, 0))
     obs, tok = _env_inputs(1, ver.config)  # the qwen-shaped backbone reads token ids ...
     _, emb = _env_inputs(1, pol.config)  # ... the policy the instruction's embedding
@@ -190,7 +286,7 @@ def sample_and_select_latency(cfg, sizes, dtype) -> dict:
     def fn(p, o, t, key):
         return flow(p, o, emb, key)
 
-    out = {}
+    out = {"qwen_lever": lever}
     for k in sizes.e2e_k:
         n = SamplerConfig.num_policy
         sample_and_select = make_sample_and_select(SamplerConfig(num_policy=n, num_samples=k - n, gripper_dims=(-1,)),
@@ -205,6 +301,28 @@ def sample_and_select_latency(cfg, sizes, dtype) -> dict:
     for k in sizes.e2e_k:
         out[f"k{k}_over_floor"] = out[f"k{k}_ms"] / out["floor_ms"]
     return out
+
+
+def serve(cfg) -> dict:
+    """`eval.serve_load` on this machine (the shipped set, batched at 1 / 4 / 16 clients, unbatched at
+    16), in a child process: its report lands beside the bench's as serve_load.{md,json}."""
+    import os
+    import subprocess
+    import sys
+
+    md = cfg.out / "serve_load.md"
+    # The servers are children of the child: this process holds most of a GPU's memory.
+    env = dict(os.environ, XLA_PYTHON_CLIENT_MEM_FRACTION="0.1")
+    cmd = [sys.executable, "-m", "eval.serve_load", "--requests", str(cfg.serve_requests), "--out", str(md)]
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    if r.returncode != 0 or not md.with_suffix(".json").exists():
+        raise RuntimeError(f"serve: eval.serve_load failed (rc {r.returncode}): {(r.stderr or r.stdout)[-600:]}")
+    out = json.loads(md.with_suffix(".json").read_text())
+    runs = {f"{mode} {x['clients']}": {k: x[k] for k in ("requests", "requests_per_s", "p50_ms", "p99_ms", "errors")}
+            for mode, m in out["modes"].items() for x in m["runs"]}
+    return {"command": " ".join(["python -m eval.serve_load"] + cmd[3:]), "runs": runs,
+            "batched_over_unbatched": out["batched_over_unbatched"],
+            "startup_s": {mode: m["startup_s"] for mode, m in out["modes"].items()}}
 
 
 def batch_scaling(cfg, sizes) -> dict:
@@ -282,10 +400,14 @@ def run(cfg: BenchConfig) -> dict:
     bad = sorted(set(cfg.only) - set(SECTIONS))
     if bad:
         raise ValueError(f"only: unknown section(s) {bad}; known: {list(SECTIONS)}")
-    if cfg.verify_k is not None:
-        sizes = dataclasses.replace(sizes, verify_k=cfg.verify_k)
-    if cfg.rm_k is not None:
-        sizes = dataclasses.replace(sizes, robomonkey_k=cfg.rm_k)
+    overrides = {"verify_k": cfg.verify_k, "robomonkey_k": cfg.rm_k, "sample_k": cfg.sample_k, "batch": cfg.batch,
+                 "rollout_b": cfg.rollout_b, "chains": cfg.chains}
+    for name, v in overrides.items():
+        sizes_ = (v,) if isinstance(v, int) else v
+        if v is not None and ((not sizes_ and name != "robomonkey_k") or any(x < 1 for x in sizes_)):
+            raise ValueError(f"{name}: expected positive sizes{'' if name == 'robomonkey_k' else ', at least one'}, "
+                             f"got {v!r}")
+    sizes = dataclasses.replace(sizes, **{k: v for k, v in overrides.items() if v is not None})
     dev = jax.devices()[0]
     dtype = cfg.dtype or ("bfloat16" if dev.platform == "gpu" else "float32")
     res = {"device": f"{dev.device_kind} ({dev.platform})", "platform": dev.platform, "jax": jax.__version__,
@@ -293,11 +415,16 @@ def run(cfg: BenchConfig) -> dict:
     todo = cfg.only or SECTIONS
     t0 = time.perf_counter()
     cfg.out.mkdir(parents=True, exist_ok=True)
-    steps = [("sampling", "sampling_ms", lambda: sampling_latency(cfg, sizes)),
+    # The verification and sample_and_select sections set the qwen-shaped verifier up as the fastest
+    # lever row measured (default when shared_pass does not run: every lever that applies).
+    lever = lambda: res.get("shared_pass", {}).get("best") or _levers_that_apply(cfg, dtype)[-1]  # noqa: E731
+    steps = [("shared_pass", "shared_pass", lambda: shared_pass(cfg, sizes, dtype)),
+             ("verification", "verify_ms", lambda: verification_latency(cfg, sizes, dtype, lever())),
+             ("sample_and_select", "sample_and_select", lambda: sample_and_select_latency(cfg, sizes, dtype, lever())),
+             ("serve", "serve", lambda: serve(cfg)),
              ("token_cache", "token_cache_ms", lambda: token_cache(cfg, sizes)),
-             ("verification", "verify_ms", lambda: verification_latency(cfg, sizes, dtype)),
-             ("sample_and_select", "sample_and_select", lambda: sample_and_select_latency(cfg, sizes, dtype)),
              ("batch", "batch_scaling", lambda: batch_scaling(cfg, sizes)),
+             ("sampling", "sampling_ms", lambda: sampling_latency(cfg, sizes)),
              ("rollout", "rollout", lambda: rollout_throughput(cfg, sizes))]
     for section, key, fn in steps:
         if section in todo:
@@ -321,6 +448,8 @@ def markdown(r: dict) -> str:
     lines = [f"# Benchmarks ({r['device']}, jax {r['jax']}, backbone dtype {r['dtype']}, preset {r['preset']})", "",
              f"Method: {r['method']}. CPU numbers are marked by the device line." if r["platform"] == "cpu" else
              f"Method: {r['method']}.", ""]
+    if "shared_pass" in r:
+        lines += _shared_pass_md(r["shared_pass"])
     if "sampling_ms" in r:
         s = r["sampling_ms"]
         ks = list(s["gaussian"])
@@ -342,8 +471,9 @@ def markdown(r: dict) -> str:
     if "verify_ms" in r:
         v = r["verify_ms"]
         ks = list(v["state"]["shared"])
-        lines += ["## Verification latency (ms) vs candidates k", "", "| verifier | " + " | ".join(map(str, ks)) + " |",
-                  "|---|" + "---|" * len(ks)]
+        lines += ["## Verification latency (ms) vs candidates k", "",
+                  f"Qwen-shaped verifier set up as lever row `{v.get('qwen_lever', 'f32_weights')}`.", "",
+                  "| verifier | " + " | ".join(map(str, ks)) + " |", "|---|" + "---|" * len(ks)]
         for n in ("state", "qwen0.5b"):
             for mode in ("shared", "per_candidate"):
                 lines.append(f"| {n} {mode} | " + _row(v[n][mode], ks) + " |")
@@ -356,7 +486,17 @@ def markdown(r: dict) -> str:
     if "sample_and_select" in r:
         e = r["sample_and_select"]
         lines += ["## sample_and_select vs its floor (one env, qwen-shaped verifier, N = 4 flow draws)", "",
-                  "| | ms |", "|---|---|"] + [f"| {k} | {v:.3f} |" for k, v in e.items()] + [""]
+                  f"Qwen-shaped verifier set up as lever row `{e.get('qwen_lever', 'f32_weights')}`.", "",
+                  "| | ms |", "|---|---|"] + [f"| {k} | {v:.3f} |" for k, v in e.items() if k != "qwen_lever"] + [""]
+    if "serve" in r:
+        sv = r["serve"]
+        lines += ["## The server under load (`eval.serve_load`, localhost, the shipped set)", "",
+                  f"Command: `{sv['command']}`; its full report is serve_load.md beside this file.", "",
+                  "| server, clients | requests | req/s | p50 ms | p99 ms | errors |", "|---|---|---|---|---|---|"]
+        lines += [f"| {name} | {x['requests']} | {x['requests_per_s']:.0f} | {x['p50_ms']:.2f} | {x['p99_ms']:.2f} | "
+                  f"{x['errors']} |" for name, x in sv["runs"].items()]
+        lines += [""] + [f"Batched / unbatched throughput at {c} clients: {v:.2f}x (target >= 3)."
+                         for c, v in sv["batched_over_unbatched"].items()] + [""]
     if "batch_scaling" in r:
         lines += ["## Batch scaling (K = 24, state verifier)", "", "| envs | ms / call | decisions/s |",
                   "|---|---|---|"]
@@ -372,6 +512,45 @@ def markdown(r: dict) -> str:
         wall = [k for k in ro if k.startswith("chains_") and k.endswith("_s")]
         lines += [""] + [f"{k}: {ro[k]:.1f} s (avg len {ro['chains_avg_len']:.2f})" for k in wall] + [""]
     return "\n".join(lines) + "\n"
+
+
+def _shared_pass_md(sp: dict) -> list[str]:
+    k1, kn = sp["k"]
+    lines = ["## The shared pass (qwen-shaped verifier, one environment): levers", "",
+             "Each row adds one change to the row above; ms per call (median).", "",
+             f"| row | what | k = {k1} | k = {kn} | k = {kn} / k = {k1} |", "|---|---|---|---|---|"]
+    for name, row in sp["rows"].items():
+        if "error" in row:
+            lines.append(f"| {name} | {sp['describe'][name]} | failed: {row['error'][:120]} | | |")
+            continue
+        a, b = row[str(k1)] if str(k1) in row else row[k1], row[str(kn)] if str(kn) in row else row[kn]
+        lines.append(f"| {name} | {sp['describe'][name]} | {a:.3f} | {b:.3f} | {b / a:.2f} |")
+    for name, row in sp.get("xla_flags", {}).items():
+        if "error" in row:
+            lines.append(f"| {row['lever']} with `{row['flag']}` | {name} | failed: {row['error'][-120:]} | | |")
+            continue
+        a, b = row[str(k1)], row[str(kn)]
+        lines.append(f"| {row['lever']} with `{row['flag']}` | {name} (a child process) | {a:.3f} | {b:.3f} | "
+                     f"{b / a:.2f} |")
+    lines += ["", f"Fastest row: `{sp['best']}` (the set-up of the verification and sample_and_select sections).", ""]
+    for name, pr in sp.get("profile", {}).items():
+        if "error" in pr:
+            lines += [f"Profile of `{name}`: failed ({pr['error'][:200]}).", ""]
+            continue
+        dev = f", device time {pr['module_ms_per_call']:.3f} ms" if pr.get("module_ms_per_call") else ""
+        lines += [f"### Profile of `{name}` at k = 1 ({pr['calls']} traced calls, `jax.profiler`; per call)", "",
+                  f"Wall {pr['wall_ms_per_call']:.3f} ms (the profiler's cost included){dev}, kernels busy "
+                  f"{pr['busy_ms_per_call']:.3f} ms, {pr['launches_per_call']:.0f} kernel launches, "
+                  f"{pr['ops_per_call']:.0f} XLA ops.", "",
+                  "| op | count | ms | share |", "|---|---|---|---|"]
+        lines += [f"| `{o['name'][:80]}` | {o['count_per_call']:.0f} | {o['ms_per_call']:.3f} | {o['share']:.1%} |"
+                  for o in pr["top_ops"]]
+        if pr["top_kernels"] != pr["top_ops"]:
+            lines += ["", "| kernel | count | ms | share |", "|---|---|---|---|"]
+            lines += [f"| `{o['name'][:80]}` | {o['count_per_call']:.0f} | {o['ms_per_call']:.3f} | "
+                      f"{o['share']:.1%} |" for o in pr["top_kernels"]]
+        lines.append("")
+    return lines
 
 
 def plot(r: dict, path: pathlib.Path) -> None:

@@ -219,8 +219,9 @@ def markdown(r: dict) -> str:
     c = r["config"]
     meta = next(iter(r["modes"].values()))["metadata"]
     lines = ["# TapSampling server under load (localhost)", "",
-             f"Command: `python -m eval.serve_load --models {c['models']} --requests {c['requests']}` on a "
-             f"{r['cpu']}-core CPU. Each client sends {c['requests']} requests back to back (N = "
+             f"Command: `python -m eval.serve_load --models {c['models']} --requests {c['requests']}`; the server "
+             f"on {meta.get('devices', 1)} x {meta.get('device_kind', 'CPU')}, a {r['cpu']}-core host. "
+             f"Each client sends {c['requests']} requests back to back (N = "
              f"{meta['num_policy']} chunks of ({meta['horizon']}, {meta['action_dim']}), an instruction string); "
              "latency is per request at the client.", "",
              "| server | clients | requests | req/s | p50 ms | p99 ms | errors |", "|---|---|---|---|---|---|---|"]

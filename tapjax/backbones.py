@@ -80,7 +80,8 @@ class QwenShapedBackbone(nnx.Module):
         self.obs_tokens = nnx.Param(nnx.initializers.normal(0.02)(rngs.params(), (c.num_obs_tokens, d)))
         self.embed = nnx.Embed(c.vocab_size, d, dtype=self.dtype, rngs=rngs)
         self.blocks = nnx.List(
-            [QwenBlock(d, c.mlp_dim, c.num_heads, c.num_kv_heads, c.rope_theta, dtype=self.dtype, rngs=rngs)
+            [QwenBlock(d, c.mlp_dim, c.num_heads, c.num_kv_heads, c.rope_theta, fused=c.fused_projections,
+                       attention=c.attention, dtype=self.dtype, rngs=rngs)
              for _ in range(c.num_layers)]
         )
         self.norm = nnx.RMSNorm(d, epsilon=1e-6, dtype=self.dtype, rngs=rngs)

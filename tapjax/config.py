@@ -131,6 +131,11 @@ class QwenBackboneConfig:
     rope_theta: float = 1_000_000.0  # rotary position embedding base
     pad_id: int = 0  # the token id of padding (masked out)
     dtype: DType = "float32"  # compute dtype
+    # q/k/v and gate/up projections each as one matmul (the same function; `verifier.with_backbone`
+    # converts a model's parameters either way)
+    fused_projections: bool = False
+    # attention kernel: "xla", or "cudnn" (cuDNN's fused attention: a GPU and float16 / bfloat16 only)
+    attention: Literal["xla", "cudnn"] = "xla"
 
     @property
     def instruction_dim(self) -> int:
@@ -152,6 +157,10 @@ class QwenBackboneConfig:
         _check(self.num_heads % self.num_kv_heads == 0, n, "num_kv_heads",
                f"a divisor of num_heads={self.num_heads}", self.num_kv_heads)
         _check(0 <= self.pad_id < self.vocab_size, n, "pad_id", f"in [0, vocab_size={self.vocab_size})", self.pad_id)
+        _check(isinstance(self.fused_projections, bool), n, "fused_projections", "a bool", self.fused_projections)
+        _check(self.attention in ("xla", "cudnn"), n, "attention", "'xla' or 'cudnn'", self.attention)
+        _check(self.attention != "cudnn" or self.dtype in ("float16", "bfloat16"), n, "attention",
+               f"'xla' with dtype={self.dtype!r} (cuDNN attention takes float16 or bfloat16)", self.attention)
 
 
 BackboneConfig = StateBackboneConfig | QwenBackboneConfig

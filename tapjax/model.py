@@ -33,6 +33,22 @@ class Model:
         return self.replace(params=params)
 
 
+def cast(model: Model, dtype) -> Model:
+    """The model with its floating-point parameters stored as `dtype` (integer leaves kept).
+
+    For inference in a low precision: a module computing in bfloat16 still reads float32 weights
+    and converts them on every call; stored as bfloat16 it reads half the bytes and converts none.
+    The modules' compute dtype is their config's, unchanged.
+    """
+    if not isinstance(model, Model):
+        raise ValueError(f"model: expected a tapjax.Model, got {type(model).__name__}")
+    dtype = jax.numpy.dtype(dtype)
+    if not jax.numpy.issubdtype(dtype, jax.numpy.floating):
+        raise ValueError(f"dtype: expected a floating-point dtype, got {dtype}")
+    return model.replace(params=jax.tree.map(
+        lambda x: x.astype(dtype) if jax.numpy.issubdtype(x.dtype, jax.numpy.floating) else x, model.params))
+
+
 class ModelFns(NamedTuple):
     """What every model module offers, made once by `model_fns` (and looked up by config type in
     `tapjax.registry`)."""

@@ -31,34 +31,61 @@ class Attention(nnx.Module):
     """Multi-head self-attention with optional grouped-query heads and RoPE.
 
     x: (..., S, d), key_mask: (..., S) bool (True = attend) or None -> (..., S, d).
+    fused: the query, key and value projections as one matmul (`qkv`, kernel (d, d + 2 * kv)) instead
+    of three (`q`, `k`, `v`); the same function (`fuse_projections` converts the parameters).
+    implementation: `jax.nn.dot_product_attention`'s ("xla", or "cudnn": cuDNN's fused kernel on a GPU,
+    float16 / bfloat16 only); None: XLA.
     """
 
     def __init__(self, width: int, num_heads: int, *, num_kv_heads: int | None = None, use_bias: bool = True,
-                 rope_theta: float | None = None, dtype=jnp.float32, rngs: nnx.Rngs):
+                 rope_theta: float | None = None, fused: bool = False, implementation: str | None = None,
+                 dtype=jnp.float32, rngs: nnx.Rngs):
+        if implementation not in ATTENTION_IMPLEMENTATIONS:
+            raise ValueError(f"attention: implementation must be one of {ATTENTION_IMPLEMENTATIONS}, "
+                             f"got {implementation!r}")
         self.num_heads = num_heads
         self.num_kv_heads = num_kv_heads or num_heads
         self.head_dim = width // num_heads
         self.rope_theta = rope_theta
+        self.fused = fused
+        self.implementation = implementation
         kv = self.num_kv_heads * self.head_dim
-        self.q = nnx.Linear(width, width, use_bias=use_bias, dtype=dtype, rngs=rngs)
-        self.k = nnx.Linear(width, kv, use_bias=use_bias, dtype=dtype, rngs=rngs)
-        self.v = nnx.Linear(width, kv, use_bias=use_bias, dtype=dtype, rngs=rngs)
+        if fused:
+            self.qkv = nnx.Linear(width, width + 2 * kv, use_bias=use_bias, dtype=dtype, rngs=rngs)
+        else:
+            self.q = nnx.Linear(width, width, use_bias=use_bias, dtype=dtype, rngs=rngs)
+            self.k = nnx.Linear(width, kv, use_bias=use_bias, dtype=dtype, rngs=rngs)
+            self.v = nnx.Linear(width, kv, use_bias=use_bias, dtype=dtype, rngs=rngs)
         self.o = nnx.Linear(width, width, use_bias=False if rope_theta else True, dtype=dtype, rngs=rngs)
 
     def __call__(self, x: jax.Array, key_mask: jax.Array | None = None) -> jax.Array:
         lead, (s, d) = x.shape[:-2], x.shape[-2:]
         x2 = x.reshape((-1, s, d))
-        q = self.q(x2).reshape(x2.shape[0], s, self.num_heads, self.head_dim)
-        k = self.k(x2).reshape(x2.shape[0], s, self.num_kv_heads, self.head_dim)
-        v = self.v(x2).reshape(x2.shape[0], s, self.num_kv_heads, self.head_dim)
+        b, kv = x2.shape[0], self.num_kv_heads * self.head_dim
+        if self.fused:
+            q, k, v = jnp.split(self.qkv(x2), [d, d + kv], axis=-1)
+        else:
+            q, k, v = self.q(x2), self.k(x2), self.v(x2)
+        q = q.reshape(b, s, self.num_heads, self.head_dim)
+        k = k.reshape(b, s, self.num_kv_heads, self.head_dim)
+        v = v.reshape(b, s, self.num_kv_heads, self.head_dim)
         if self.rope_theta is not None:
             pos = jnp.arange(s)
             q, k = rope(q, pos, self.rope_theta), rope(k, pos, self.rope_theta)
-        mask = None
-        if key_mask is not None:
-            mask = key_mask.reshape((-1, 1, 1, s))  # (B, heads, S_q, S_k) by broadcasting
-        out = jax.nn.dot_product_attention(q, k, v, mask=mask)
-        return self.o(out.reshape(x2.shape[0], s, d)).reshape(lead + (s, d))
+        mask = None if key_mask is None else attention_mask(key_mask.reshape((-1, s)), self.implementation)
+        out = jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=self.implementation)
+        return self.o(out.reshape(b, s, d)).reshape(lead + (s, d))
+
+
+ATTENTION_IMPLEMENTATIONS = (None, "xla", "cudnn")
+
+
+def attention_mask(key_mask: jax.Array, implementation: str | None) -> jax.Array:
+    """(B, S) key mask -> the 4-D boolean mask `jax.nn.dot_product_attention` takes: (B, 1, 1, S),
+    broadcast over heads and queries; cuDNN takes no broadcast over queries, so (B, 1, S, S) there."""
+    b, s = key_mask.shape
+    mask = key_mask.reshape(b, 1, 1, s)
+    return jnp.broadcast_to(mask, (b, 1, s, s)) if implementation == "cudnn" else mask
 
 
 class MLP(nnx.Module):
@@ -73,15 +100,26 @@ class MLP(nnx.Module):
 
 
 class SwiGLU(nnx.Module):
-    """Qwen-style gated feed-forward: down(silu(gate(x)) * up(x))."""
+    """Qwen-style gated feed-forward: down(silu(gate(x)) * up(x)).
 
-    def __init__(self, width: int, hidden: int, *, dtype=jnp.float32, rngs: nnx.Rngs):
-        self.gate = nnx.Linear(width, hidden, use_bias=False, dtype=dtype, rngs=rngs)
-        self.up = nnx.Linear(width, hidden, use_bias=False, dtype=dtype, rngs=rngs)
+    fused: gate and up as one matmul (`gate_up`, kernel (d, 2 * hidden)); the same function.
+    """
+
+    def __init__(self, width: int, hidden: int, *, fused: bool = False, dtype=jnp.float32, rngs: nnx.Rngs):
+        self.fused = fused
+        if fused:
+            self.gate_up = nnx.Linear(width, 2 * hidden, use_bias=False, dtype=dtype, rngs=rngs)
+        else:
+            self.gate = nnx.Linear(width, hidden, use_bias=False, dtype=dtype, rngs=rngs)
+            self.up = nnx.Linear(width, hidden, use_bias=False, dtype=dtype, rngs=rngs)
         self.down = nnx.Linear(hidden, width, use_bias=False, dtype=dtype, rngs=rngs)
 
     def __call__(self, x):
-        return self.down(jax.nn.silu(self.gate(x)) * self.up(x))
+        if self.fused:
+            gate, up = jnp.split(self.gate_up(x), 2, axis=-1)
+        else:
+            gate, up = self.gate(x), self.up(x)
+        return self.down(jax.nn.silu(gate) * up)
 
 
 class PostNormBlock(nnx.Module):
@@ -115,15 +153,19 @@ class PreNormBlock(nnx.Module):
 
 
 class QwenBlock(nnx.Module):
-    """Qwen2-style decoder layer: RMSNorm, grouped-query attention with RoPE, SwiGLU."""
+    """Qwen2-style decoder layer: RMSNorm, grouped-query attention with RoPE, SwiGLU.
+
+    fused: the attention's q/k/v and the feed-forward's gate/up projections each as one matmul;
+    attention: `Attention`'s implementation.
+    """
 
     def __init__(self, width: int, mlp_dim: int, num_heads: int, num_kv_heads: int, rope_theta: float, *,
-                 dtype=jnp.float32, rngs: nnx.Rngs):
+                 fused: bool = False, attention: str | None = None, dtype=jnp.float32, rngs: nnx.Rngs):
         self.norm1 = nnx.RMSNorm(width, epsilon=1e-6, dtype=dtype, rngs=rngs)
-        self.attn = Attention(width, num_heads, num_kv_heads=num_kv_heads, rope_theta=rope_theta, dtype=dtype,
-                              rngs=rngs)
+        self.attn = Attention(width, num_heads, num_kv_heads=num_kv_heads, rope_theta=rope_theta, fused=fused,
+                              implementation=attention, dtype=dtype, rngs=rngs)
         self.norm2 = nnx.RMSNorm(width, epsilon=1e-6, dtype=dtype, rngs=rngs)
-        self.mlp = SwiGLU(width, mlp_dim, dtype=dtype, rngs=rngs)
+        self.mlp = SwiGLU(width, mlp_dim, fused=fused, dtype=dtype, rngs=rngs)
 
     def __call__(self, x, key_mask=None):
         x = x + self.attn(self.norm1(x), key_mask)

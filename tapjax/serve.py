@@ -133,7 +133,8 @@ class TapServer:
                          "num_policy": sampler.num_policy, "num_samples": sampler.num_samples,
                          "encoder": self.encoder, "instruction_dim": c.instruction_dim, "max_bytes": max_bytes,
                          "keys": dataclasses.asdict(keys), "batch_window_ms": batch_window_ms,
-                         "batch_sizes": list(self.batch_sizes), "devices": len(self.devices)}
+                         "batch_sizes": list(self.batch_sizes), "devices": len(self.devices),
+                         "device_kind": f"{self.devices[0].device_kind} ({self.devices[0].platform})"}
         self._fn = make_sample_and_select(sampler)
         self._queue: queue.Queue = queue.Queue()
         self._stop = threading.Event()

@@ -14,17 +14,19 @@ Two scoring modes compute the same scores:
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from tapjax import _checks
 from tapjax.backbones import check_instruction, make_backbone
 from tapjax.config import QwenBackboneConfig, VerifierConfig
-from tapjax.model import Model, model_fns
+from tapjax.model import Model, abstract_model, model_fns
 from tapjax.nn import HeadBlock
 
 
@@ -87,6 +89,67 @@ class Verifier(nnx.Module):
 # init(config, rngs) -> Verifier, init_model(config, key) -> Model, check(name, model).
 FNS = model_fns(Verifier, VerifierConfig)
 init, init_model, check = FNS
+
+
+def with_backbone(model: Model, **changes) -> Model:
+    """The verifier with its backbone config's fields changed (e.g. `attention="cudnn"`, `dtype=`,
+    `fused_projections=True`) and the same weights: fusing concatenates q/k/v (and gate/up) kernels
+    along their output axis, un-fusing splits them. Parameter dtypes are kept (`tapjax.model.cast`)."""
+    check("model", model)
+    bb = dataclasses.replace(model.config.backbone, **changes)
+    cfg = dataclasses.replace(model.config, backbone=bb)
+    pure = nnx.to_pure_dict(model.params)
+    old = getattr(model.config.backbone, "fused_projections", False)
+    if getattr(bb, "fused_projections", False) != old:
+        kv = bb.num_kv_heads * (bb.width // bb.num_heads) if isinstance(bb, QwenBackboneConfig) else None
+        pure["backbone"] = _convert_projections(pure["backbone"], fuse=not old, sizes=(bb.width, kv, kv),
+                                                hidden=bb.mlp_dim)
+    out = abstract_model(init_model, cfg)
+    params = out.params
+    nnx.replace_by_pure_dict(params, pure)
+    return out.replace(params=params)
+
+
+def for_inference(model: Model, dtype: str = "bfloat16", *, fused: bool = True, attention: str | None = None) -> Model:
+    """The verifier set up to score fast, with the same weights: its backbone computing in `dtype` with
+    its floating-point weights stored in `dtype` too (the head stays as it is), and, for the Qwen-shaped
+    backbone, q/k/v and gate/up fused (`fused`) and the attention kernel `attention` ("cudnn" on a GPU;
+    None keeps the config's). Scores agree with the float32 model within `dtype`'s precision."""
+    check("model", model)
+    changes = {"dtype": dtype}
+    if isinstance(model.config.backbone, QwenBackboneConfig):
+        changes["fused_projections"] = fused
+        if attention is not None:
+            changes["attention"] = attention
+    out = with_backbone(model, **changes)
+    dt = jnp.dtype(dtype)
+    params = jax.tree.map(lambda x: x, out.params)  # a new tree: the input's stays as it was
+    params["backbone"] = jax.tree.map(lambda x: x.astype(dt) if jnp.issubdtype(x.dtype, jnp.floating) else x,
+                                      params["backbone"])
+    return out.replace(params=params)
+
+
+def _convert_projections(tree: dict, *, fuse: bool, sizes: tuple, hidden: int) -> dict:
+    """Fused <-> separate projections in a pure parameter dict: {q, k, v} <-> qkv; {gate, up} <-> gate_up."""
+    groups = ((("q", "k", "v"), "qkv", sizes), (("gate", "up"), "gate_up", (hidden, hidden)))
+
+    def walk(t):
+        if not isinstance(t, dict):
+            return t
+        t = {k: walk(v) for k, v in t.items()}
+        for names, joined, widths in groups:
+            if fuse and all(n in t for n in names):
+                parts = [t.pop(n) for n in names]
+                t[joined] = {leaf: jax.numpy.concatenate([p[leaf] for p in parts], axis=-1) for leaf in parts[0]}
+            elif not fuse and joined in t:
+                part = t.pop(joined)
+                cuts = list(np.cumsum(widths)[:-1])
+                for leaf, arr in part.items():
+                    for n, piece in zip(names, jax.numpy.split(arr, cuts, axis=-1)):
+                        t.setdefault(n, {})[leaf] = piece
+        return t
+
+    return walk(tree)
 
 
 def check_inputs(config: VerifierConfig, obs, instruction, batch: int | None = None) -> None:

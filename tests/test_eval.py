@@ -6,6 +6,7 @@ import json
 import pathlib
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -293,3 +294,33 @@ def test_the_claims_table_reads_directions_from_paired_intervals(tmp_path):
     step = [v for c, v in rows.items() if c.startswith("executing the highest-scored")]
     assert step == ["no subtask completed; avg len not resolved (CI spans 0)"]
     assert rows["TapSampling beats the base policy (flow policy, seen instructions)"] == "not run"
+
+
+def test_device_profile_summarises_a_trace_of_repeated_calls(tmp_path):
+    from eval import device_profile
+
+    f = jax.jit(lambda x: jnp.tanh(x @ x) @ x)
+    r = device_profile.trace_calls(f, jnp.ones((64, 64)), calls=3, log_dir=tmp_path)
+    assert r["platform"] == jax.devices()[0].platform and r["calls"] == 3
+    assert r["launches_per_call"] >= 1 and r["busy_ms_per_call"] > 0
+    ms = [o["ms_per_call"] for o in r["top_ops"]]
+    assert ms == sorted(ms, reverse=True) and 0 < sum(o["share"] for o in r["top_ops"]) <= 1 + 1e-9
+    assert pathlib.Path(r["trace"]).is_file()
+    with pytest.raises(FileNotFoundError, match="no trace file"):
+        device_profile.summarise(tmp_path / "missing.xplane.pb", 3)
+    with pytest.raises(ValueError, match="calls must be >= 1"):
+        device_profile.summarise(pathlib.Path(r["trace"]), 0)
+
+
+@pytest.mark.slow
+def test_bench_shared_pass_measures_each_lever_and_profiles(tmp_path):
+    from eval import bench
+
+    r = bench.run(bench.BenchConfig(preset="tiny", only=("shared_pass",), repeats=1, profile_calls=2, out=tmp_path))
+    sp = r["shared_pass"]
+    assert set(sp["rows"]) == {"f32_weights", "bf16_weights", "fused"}  # no cuDNN row on a CPU
+    assert all(v[1] > 0 for v in sp["rows"].values()) and sp["best"] in sp["rows"]
+    assert sp["profile"]["f32_weights"]["launches_per_call"] >= 1
+    md = (tmp_path / "bench.md").read_text()
+    assert "levers" in md and "Profile of `f32_weights`" in md
+    assert json.loads((tmp_path / "bench.json").read_text())["shared_pass"]["best"] == sp["best"]

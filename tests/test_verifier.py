@@ -97,3 +97,59 @@ def test_bad_verifier_inputs_are_named(batch):
         verifier.score(model, obs.at[1, 2].set(jnp.nan), instr, chunks)
     with pytest.raises(ValueError, match="num_kv_heads"):
         tapjax.QwenBackboneConfig(num_kv_heads=3)
+
+
+# --- the shared pass's levers (eval.bench shared_pass): same function, faster set-ups ---------------
+
+def _qwen_scores(model, batch):
+    obs, _, chunks = batch
+    return model.module()(obs, TOKENS, jnp.concatenate([chunks, -chunks], axis=1))
+
+
+def test_fused_projections_compute_the_same_scores_and_convert_back_exactly(batch):
+    model = verifier.init_model(QWEN_VERIFIER, 0)
+    fused = verifier.with_backbone(model, fused_projections=True)
+    block = nnx.to_pure_dict(fused.params)["backbone"]["blocks"][0]
+    d, kv = TINY_QWEN.width, TINY_QWEN.num_kv_heads * TINY_QWEN.width // TINY_QWEN.num_heads
+    assert block["attn"]["qkv"]["kernel"].shape == (d, d + 2 * kv) and "q" not in block["attn"]
+    assert block["mlp"]["gate_up"]["kernel"].shape == (d, 2 * TINY_QWEN.mlp_dim)
+    np.testing.assert_allclose(_qwen_scores(fused, batch), _qwen_scores(model, batch), rtol=1e-5, atol=1e-6)
+    back = verifier.with_backbone(fused, fused_projections=False)
+    assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), back.params, model.params))
+
+
+def test_for_inference_stores_the_backbone_in_bfloat16_and_agrees_with_float32(batch):
+    model = verifier.init_model(QWEN_VERIFIER, 0)
+    fast = verifier.for_inference(model, "bfloat16")
+    assert {x.dtype for x in jax.tree.leaves(fast.params["backbone"])} == {jnp.dtype(jnp.bfloat16)}
+    assert {x.dtype for x in jax.tree.leaves(fast.params["head"])} == {jnp.dtype(jnp.float32)}  # head unchanged
+    assert fast.config.backbone.fused_projections and fast.config.backbone.dtype == "bfloat16"
+    ref, got = _qwen_scores(model, batch), _qwen_scores(fast, batch)
+    # bfloat16 keeps 8 bits of mantissa: ~0.4% per rounding, a few roundings deep
+    np.testing.assert_allclose(got, ref, atol=0.03 * float(jnp.abs(ref).max()))
+    assert not np.allclose(got, ref, atol=1e-7)  # it really computed in bfloat16
+    assert {x.dtype for x in jax.tree.leaves(model.params)} == {jnp.dtype(jnp.float32)}  # the input is untouched
+
+
+def test_the_cudnn_mask_is_the_xla_mask_broadcast_over_queries():
+    from tapjax.nn import attention_mask
+
+    key_mask = jnp.array([[True, True, False], [True, False, False]])
+    xla, cudnn = attention_mask(key_mask, "xla"), attention_mask(key_mask, "cudnn")
+    assert xla.shape == (2, 1, 1, 3) and cudnn.shape == (2, 1, 3, 3)
+    q, k, v = (jax.random.normal(jax.random.key(i), (2, 3, 2, 4)) for i in range(3))
+    np.testing.assert_allclose(jax.nn.dot_product_attention(q, k, v, mask=cudnn),
+                               jax.nn.dot_product_attention(q, k, v, mask=xla), rtol=1e-6)
+
+
+def test_lever_configs_refuse_what_cannot_run():
+    with pytest.raises(ValueError, match="attention.*float16 or bfloat16"):
+        tapjax.QwenBackboneConfig(attention="cudnn")  # float32
+    with pytest.raises(ValueError, match="attention"):
+        tapjax.QwenBackboneConfig(attention="flash")
+    with pytest.raises(ValueError, match="implementation must be one of"):
+        tapjax.nn.Attention(8, 2, implementation="flash", rngs=nnx.Rngs(0))
+    with pytest.raises(ValueError, match="floating-point dtype"):
+        tapjax.model.cast(verifier.init_model(QWEN_VERIFIER, 0), "int32")
+    with pytest.raises(ValueError, match="expected a tapjax.Model"):
+        verifier.for_inference(object())
