@@ -55,7 +55,12 @@ LEVERS = {
     "cudnn": "+ cuDNN's fused attention kernel (a GPU only)",
 }
 # XLA flags measured in a child process each, on the best lever row (a GPU only)
-XLA_FLAG_VARIANTS = {"no_command_buffers": "--xla_gpu_enable_command_buffer="}
+XLA_FLAG_VARIANTS = {
+    "no_command_buffers": "--xla_gpu_enable_command_buffer=",
+    "graphs_of_any_size": "--xla_gpu_graph_min_graph_size=1",
+    "every_command_buffer": "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,"
+                            "CONDITIONAL --xla_gpu_graph_min_graph_size=1",
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -194,6 +199,16 @@ def shared_pass(cfg, sizes, dtype) -> dict:
     if not ok:
         raise RuntimeError(f"shared_pass: no lever row ran: {out['rows']}")
     out["best"] = min(ok, key=lambda k: ok[k][ks[0]])  # the k = 1 figure is the target
+    # The host's share: the same call with the parameters as one flat list of arrays (the model's
+    # pytree is flattened once, outside), so a call flattens no nested State.
+    m = _verifier(sizes.qwen, dtype, out["best"])
+    obs, tok = _env_inputs(1, m.config)
+    leaves, treedef = jax.tree.flatten(m)
+    flat = jax.jit(lambda lv, o, t, c: jax.tree.unflatten(treedef, lv).module()(o, t, c, "shared"))
+    out["flat_params"] = {k: timing.time_fn(flat, leaves, obs, tok, jnp.zeros((1, k, 10, 7)),
+                                            repeats=cfg.repeats)["median_ms"] for k in ks}
+    out["flat_params"]["lever"] = out["best"]
+    del m, leaves
     first = next(iter(ok))
     out["profile"] = {}
     for lever in dict.fromkeys((first, out["best"])):
@@ -426,9 +441,12 @@ def run(cfg: BenchConfig) -> dict:
              ("batch", "batch_scaling", lambda: batch_scaling(cfg, sizes)),
              ("sampling", "sampling_ms", lambda: sampling_latency(cfg, sizes)),
              ("rollout", "rollout", lambda: rollout_throughput(cfg, sizes))]
+    res["section_s"] = {}
     for section, key, fn in steps:
         if section in todo:
+            t1 = time.perf_counter()
             res[key] = fn()
+            res["section_s"][section] = time.perf_counter() - t1
             print(section, json.dumps(res[key], default=float), flush=True)
             # Written after every section, so a run cut short keeps what it measured.
             files.write_text(cfg.out / f"{cfg.name}.json", json.dumps(res, indent=2, default=float))
@@ -525,6 +543,11 @@ def _shared_pass_md(sp: dict) -> list[str]:
             continue
         a, b = row[str(k1)] if str(k1) in row else row[k1], row[str(kn)] if str(kn) in row else row[kn]
         lines.append(f"| {name} | {sp['describe'][name]} | {a:.3f} | {b:.3f} | {b / a:.2f} |")
+    if "flat_params" in sp:
+        f = sp["flat_params"]
+        a, b = f[str(k1)] if str(k1) in f else f[k1], f[str(kn)] if str(kn) in f else f[kn]
+        lines.append(f"| {f['lever']}, parameters as a flat list | the host's share: no pytree flattening per call | "
+                     f"{a:.3f} | {b:.3f} | {b / a:.2f} |")
     for name, row in sp.get("xla_flags", {}).items():
         if "error" in row:
             lines.append(f"| {row['lever']} with `{row['flag']}` | {name} | failed: {row['error'][-120:]} | | |")
@@ -540,15 +563,16 @@ def _shared_pass_md(sp: dict) -> list[str]:
         dev = f", device time {pr['module_ms_per_call']:.3f} ms" if pr.get("module_ms_per_call") else ""
         lines += [f"### Profile of `{name}` at k = 1 ({pr['calls']} traced calls, `jax.profiler`; per call)", "",
                   f"Wall {pr['wall_ms_per_call']:.3f} ms (the profiler's cost included){dev}, kernels busy "
-                  f"{pr['busy_ms_per_call']:.3f} ms, {pr['launches_per_call']:.0f} kernel launches, "
-                  f"{pr['ops_per_call']:.0f} XLA ops.", "",
-                  "| op | count | ms | share |", "|---|---|---|---|"]
-        lines += [f"| `{o['name'][:80]}` | {o['count_per_call']:.0f} | {o['ms_per_call']:.3f} | {o['share']:.1%} |"
-                  for o in pr["top_ops"]]
+                  f"{pr['busy_ms_per_call']:.3f} ms, {pr['launches_per_call']:.0f} kernel launches"
+                  + (f", {pr['ops_per_call']:.0f} XLA ops." if pr.get("ops_per_call") else "."), ""]
+        if pr["top_ops"]:
+            lines += ["| op | count | ms | share |", "|---|---|---|---|"]
+            lines += [f"| `{o['name'][:80]}` | {o['count_per_call']:.0f} | {o['ms_per_call']:.3f} | {o['share']:.1%} |"
+                      for o in pr["top_ops"][:10]]
         if pr["top_kernels"] != pr["top_ops"]:
             lines += ["", "| kernel | count | ms | share |", "|---|---|---|---|"]
             lines += [f"| `{o['name'][:80]}` | {o['count_per_call']:.0f} | {o['ms_per_call']:.3f} | "
-                      f"{o['share']:.1%} |" for o in pr["top_kernels"]]
+                      f"{o['share']:.1%} |" for o in pr["top_kernels"][:10]]
         lines.append("")
     return lines
 

@@ -9,7 +9,7 @@ back with `jax.profiler.ProfileData`:
   "XLA Ops" one event per HLO op executed; "XLA Modules" one per executable run (its device time);
 - on a CPU, the XLA client threads' events stand for both (what this machine can check).
 Returns, per call: wall ms, device (module) ms, kernel launches, busy ms (the kernels' summed
-durations), and the ten ops (and kernels) with the most time: name, count and ms per call, share.
+durations), and the `top` ops (and kernels) with the most time: name, count and ms per call, share.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ def _top(events, calls: int, n: int = 10) -> list[dict]:
             for k, v in ms.most_common(n)]
 
 
-def summarise(xplane: pathlib.Path, calls: int, top: int = 10) -> dict:
+def summarise(xplane: pathlib.Path, calls: int, top: int = 40) -> dict:
     """The summary of a trace file of `calls` calls (see the module docstring)."""
     from jax.profiler import ProfileData
 
@@ -57,11 +57,13 @@ def summarise(xplane: pathlib.Path, calls: int, top: int = 10) -> dict:
         ops = [e for p in gpus for e in _events(p, lambda n: n == "XLA Ops")]
         modules = [e for p in gpus for e in _events(p, lambda n: n == "XLA Modules")]
         platform = "gpu"
+        lines = sorted({line.name for p in gpus for line in p.lines})
     else:
         host = [p for p in data.planes if p.name == "/host:CPU"]
         kernels = [e for p in host for e in _events(p, lambda n: n.startswith("tf_XLA"))
                    if not e[0].startswith(_CPU_SKIP)]
         ops, modules, platform = kernels, [], "cpu"
+        lines = sorted({line.name for p in host for line in p.lines})
     if not kernels:
         raise ValueError(f"profile: the trace {xplane} holds no device events (a profiler that could not attach?)")
     return {
@@ -70,13 +72,14 @@ def summarise(xplane: pathlib.Path, calls: int, top: int = 10) -> dict:
         "launches_per_call": len(kernels) / calls,
         "busy_ms_per_call": sum(d for _, d in kernels) / 1e6 / calls,
         "module_ms_per_call": sum(d for _, d in modules) / 1e6 / calls if modules else None,
-        "ops_per_call": len(ops) / calls,
+        "ops_per_call": len(ops) / calls if ops else None,  # None: the trace has no "XLA Ops" line
         "top_ops": _top(ops, calls, top),
         "top_kernels": _top(kernels, calls, top),
+        "lines": lines,  # the trace's line names on the device planes read
     }
 
 
-def trace_calls(fn: Callable, *args, calls: int = 20, log_dir: pathlib.Path | None = None, top: int = 10) -> dict:
+def trace_calls(fn: Callable, *args, calls: int = 20, log_dir: pathlib.Path | None = None, top: int = 40) -> dict:
     """Traces `calls` calls of the jitted `fn(*args)` (after compile + 2 warm-ups) and summarises them;
     "wall_ms_per_call" is the traced calls' wall time (the profiler's own cost included)."""
     for _ in range(3):

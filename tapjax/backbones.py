@@ -15,7 +15,7 @@ from flax import nnx
 
 from tapjax import _checks
 from tapjax.config import QwenBackboneConfig, StateBackboneConfig
-from tapjax.nn import PreNormBlock, QwenBlock
+from tapjax.nn import PreNormBlock, QwenBlock, rope_tables
 
 
 class StateTokenBackbone(nnx.Module):
@@ -96,8 +96,9 @@ class QwenShapedBackbone(nnx.Module):
         vis = self.obs_tokens[...].astype(self.dtype) + self.obs_in(obs)[..., None, :]  # (B, P, d)
         x = jnp.concatenate([vis, self.embed(tokens)], axis=-2)
         mask = jnp.concatenate([jnp.ones(vis.shape[:-1], bool), tokens != c.pad_id], axis=-1)
+        rope_cs = rope_tables(jnp.arange(x.shape[-2]), c.width // c.num_heads, c.rope_theta, x.dtype)  # once
         for blk in self.blocks:
-            x = blk(x, mask)
+            x = blk(x, mask, rope_cs)
         return self.norm(x), mask
 
 

@@ -16,15 +16,24 @@ def _split(key, n):
     return [None] * n if key is None else list(jax.random.split(key, n))
 
 
-def rope(x: jax.Array, positions: jax.Array, theta: float) -> jax.Array:
-    """Rotary position embedding (rotate-half form). x: (..., S, heads, dh); positions: (S,)."""
-    dh = x.shape[-1]
-    freqs = theta ** (-jnp.arange(0, dh // 2, dtype=jnp.float32) * 2.0 / dh)  # (dh/2,)
+def rope_tables(positions: jax.Array, head_dim: int, theta: float, dtype) -> tuple[jax.Array, jax.Array]:
+    """cos, sin of the rotary embedding's angles, (S, 1, dh/2) each in `dtype`: computed once per
+    forward pass and shared by every layer (`apply_rope`)."""
+    freqs = theta ** (-jnp.arange(0, head_dim // 2, dtype=jnp.float32) * 2.0 / head_dim)  # (dh/2,)
     angles = positions.astype(jnp.float32)[:, None] * freqs[None, :]  # (S, dh/2)
-    cos = jnp.cos(angles)[:, None, :].astype(x.dtype)  # (S, 1, dh/2)
-    sin = jnp.sin(angles)[:, None, :].astype(x.dtype)
+    return jnp.cos(angles)[:, None, :].astype(dtype), jnp.sin(angles)[:, None, :].astype(dtype)
+
+
+def apply_rope(x: jax.Array, cos: jax.Array, sin: jax.Array) -> jax.Array:
+    """Rotary position embedding (rotate-half form) with `rope_tables`. x: (..., S, heads, dh)."""
+    dh = x.shape[-1]
     x1, x2 = x[..., : dh // 2], x[..., dh // 2 :]
     return jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], axis=-1)
+
+
+def rope(x: jax.Array, positions: jax.Array, theta: float) -> jax.Array:
+    """Rotary position embedding (rotate-half form). x: (..., S, heads, dh); positions: (S,)."""
+    return apply_rope(x, *rope_tables(positions, x.shape[-1], theta, x.dtype))
 
 
 class Attention(nnx.Module):
@@ -58,7 +67,8 @@ class Attention(nnx.Module):
             self.v = nnx.Linear(width, kv, use_bias=use_bias, dtype=dtype, rngs=rngs)
         self.o = nnx.Linear(width, width, use_bias=False if rope_theta else True, dtype=dtype, rngs=rngs)
 
-    def __call__(self, x: jax.Array, key_mask: jax.Array | None = None) -> jax.Array:
+    def __call__(self, x: jax.Array, key_mask: jax.Array | None = None, rope_cs=None) -> jax.Array:
+        """rope_cs: `rope_tables` of positions 0..S-1 (computed here when None)."""
         lead, (s, d) = x.shape[:-2], x.shape[-2:]
         x2 = x.reshape((-1, s, d))
         b, kv = x2.shape[0], self.num_kv_heads * self.head_dim
@@ -70,8 +80,9 @@ class Attention(nnx.Module):
         k = k.reshape(b, s, self.num_kv_heads, self.head_dim)
         v = v.reshape(b, s, self.num_kv_heads, self.head_dim)
         if self.rope_theta is not None:
-            pos = jnp.arange(s)
-            q, k = rope(q, pos, self.rope_theta), rope(k, pos, self.rope_theta)
+            cos, sin = rope_cs if rope_cs is not None else rope_tables(jnp.arange(s), self.head_dim, self.rope_theta,
+                                                                       q.dtype)
+            q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
         mask = None if key_mask is None else attention_mask(key_mask.reshape((-1, s)), self.implementation)
         out = jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=self.implementation)
         return self.o(out.reshape(b, s, d)).reshape(lead + (s, d))
@@ -167,8 +178,8 @@ class QwenBlock(nnx.Module):
         self.norm2 = nnx.RMSNorm(width, epsilon=1e-6, dtype=dtype, rngs=rngs)
         self.mlp = SwiGLU(width, mlp_dim, fused=fused, dtype=dtype, rngs=rngs)
 
-    def __call__(self, x, key_mask=None):
-        x = x + self.attn(self.norm1(x), key_mask)
+    def __call__(self, x, key_mask=None, rope_cs=None):
+        x = x + self.attn(self.norm1(x), key_mask, rope_cs)
         return x + self.mlp(self.norm2(x))
 
 
