@@ -89,6 +89,9 @@ class BenchConfig:
 
 
 SECTIONS = SECTION_NAMES
+SECTION_KEYS = {"shared_pass": "shared_pass", "verification": "verify_ms", "sample_and_select": "sample_and_select",
+                "serve": "serve", "token_cache": "token_cache_ms", "batch": "batch_scaling", "sampling": "sampling_ms",
+                "rollout": "rollout"}  # section -> its key in the JSON
 
 
 def _env_inputs(b: int, config):
@@ -320,12 +323,12 @@ def sample_and_select_latency(cfg, sizes, dtype, lever) -> dict:
 
 def serve(cfg) -> dict:
     """`eval.serve_load` on this machine (the shipped set, batched at 1 / 4 / 16 clients, unbatched at
-    16), in a child process: its report lands beside the bench's as serve_load.{md,json}."""
+    16), in a child process: its report lands beside the bench's as <name>_serve_load.{md,json}."""
     import os
     import subprocess
     import sys
 
-    md = cfg.out / "serve_load.md"
+    md = cfg.out / f"{cfg.name}_serve_load.md"
     # The servers are children of the child: this process holds most of a GPU's memory.
     env = dict(os.environ, XLA_PYTHON_CLIENT_MEM_FRACTION="0.1")
     cmd = [sys.executable, "-m", "eval.serve_load", "--requests", str(cfg.serve_requests), "--out", str(md)]
@@ -335,7 +338,7 @@ def serve(cfg) -> dict:
     out = json.loads(md.with_suffix(".json").read_text())
     runs = {f"{mode} {x['clients']}": {k: x[k] for k in ("requests", "requests_per_s", "p50_ms", "p99_ms", "errors")}
             for mode, m in out["modes"].items() for x in m["runs"]}
-    return {"command": " ".join(["python -m eval.serve_load"] + cmd[3:]), "runs": runs,
+    return {"command": " ".join(["python -m eval.serve_load"] + cmd[3:]), "runs": runs, "report": md.name,
             "batched_over_unbatched": out["batched_over_unbatched"],
             "startup_s": {mode: m["startup_s"] for mode, m in out["modes"].items()}}
 
@@ -463,7 +466,10 @@ def _row(d: dict, ks) -> str:
 
 
 def markdown(r: dict) -> str:
-    lines = [f"# Benchmarks ({r['device']}, jax {r['jax']}, backbone dtype {r['dtype']}, preset {r['preset']})", "",
+    lines = [f"# Benchmarks ({r['device']}, jax {r['jax']}, backbone dtype {r['dtype']}, preset {r['preset']})", ""]
+    if r.get("provenance"):  # the command, commit and card, added to the JSON of a committed run
+        lines += [r["provenance"], ""]
+    lines += [
              f"Method: {r['method']}. CPU numbers are marked by the device line." if r["platform"] == "cpu" else
              f"Method: {r['method']}.", ""]
     if "shared_pass" in r:
@@ -509,7 +515,8 @@ def markdown(r: dict) -> str:
     if "serve" in r:
         sv = r["serve"]
         lines += ["## The server under load (`eval.serve_load`, localhost, the shipped set)", "",
-                  f"Command: `{sv['command']}`; its full report is serve_load.md beside this file.", "",
+                  f"Command: `{sv['command']}`; its full report is {sv.get('report', 'serve_load.md')} beside this "
+                  "file.", "",
                   "| server, clients | requests | req/s | p50 ms | p99 ms | errors |", "|---|---|---|---|---|---|"]
         lines += [f"| {name} | {x['requests']} | {x['requests_per_s']:.0f} | {x['p50_ms']:.2f} | {x['p99_ms']:.2f} | "
                   f"{x['errors']} |" for name, x in sv["runs"].items()]
@@ -520,6 +527,9 @@ def markdown(r: dict) -> str:
                   "|---|---|---|"]
         lines += [f"| {b} | {v['ms']:.2f} | {v['decisions_per_s']:,.0f} |" for b,
                   v in r["batch_scaling"].items()] + [""]
+    missing = [n for n, key in SECTION_KEYS.items() if key not in r]
+    if missing and r.get("provenance"):
+        lines += [f"Not in this run: {', '.join(missing)} (the call's time ran out before them).", ""]
     if "rollout" in r:
         ro = r["rollout"]
         lines += [f"## Rollouts (five-task chains; trained models: {ro['trained_models']})", "",
@@ -530,6 +540,11 @@ def markdown(r: dict) -> str:
         wall = [k for k in ro if k.startswith("chains_") and k.endswith("_s")]
         lines += [""] + [f"{k}: {ro[k]:.1f} s (avg len {ro['chains_avg_len']:.2f})" for k in wall] + [""]
     return "\n".join(lines) + "\n"
+
+
+def _k1(sp: dict, row: str) -> float:
+    r = sp["rows"][row]
+    return r[str(sp["k"][0])] if str(sp["k"][0]) in r else r[sp["k"][0]]
 
 
 def _shared_pass_md(sp: dict) -> list[str]:
@@ -562,8 +577,8 @@ def _shared_pass_md(sp: dict) -> list[str]:
             continue
         dev = f", device time {pr['module_ms_per_call']:.3f} ms" if pr.get("module_ms_per_call") else ""
         lines += [f"### Profile of `{name}` at k = 1 ({pr['calls']} traced calls, `jax.profiler`; per call)", "",
-                  f"Wall {pr['wall_ms_per_call']:.3f} ms (the profiler's cost included){dev}, kernels busy "
-                  f"{pr['busy_ms_per_call']:.3f} ms, {pr['launches_per_call']:.0f} kernel launches"
+                  f"Kernels busy {pr['busy_ms_per_call']:.3f} ms of the untraced {_k1(sp, name):.3f} ms call"
+                  f"{dev}, {pr['launches_per_call']:.0f} kernel launches"
                   + (f", {pr['ops_per_call']:.0f} XLA ops." if pr.get("ops_per_call") else "."), ""]
         if pr["top_ops"]:
             lines += ["| op | count | ms | share |", "|---|---|---|---|"]
