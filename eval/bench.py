@@ -86,6 +86,7 @@ class BenchConfig:
     xla_flag_variants: tuple[Literal[tuple(XLA_FLAG_VARIANTS)], ...] = tuple(XLA_FLAG_VARIANTS)
     profile_calls: int = 20  # traced calls of the shared pass (its device profile)
     serve_requests: int = 500  # serve: requests per client (eval.serve_load at 1, 4, 16 clients)
+    serve_timeout_s: float = 1800.0  # serve: the load test's limit (its servers compile before they listen)
 
 
 SECTIONS = SECTION_NAMES
@@ -174,8 +175,11 @@ def _verifier(backbone, dtype, lever: str = "f32_weights"):
 
 def _levers_that_apply(cfg, dtype) -> list[str]:
     gpu = jax.devices()[0].platform == "gpu"
-    rows = list(cfg.levers or LEVERS)
-    return [r for r in rows if r != "cudnn" or (gpu and dtype in ("bfloat16", "float16"))]
+    rows = [r for r in (cfg.levers or LEVERS) if r != "cudnn" or (gpu and dtype in ("bfloat16", "float16"))]
+    if not rows:
+        raise ValueError(f"levers: none of {list(cfg.levers)} runs here (cudnn needs a GPU and a bfloat16 or "
+                         f"float16 dtype; this is {jax.devices()[0].platform}, {dtype})")
+    return rows
 
 
 def shared_pass(cfg, sizes, dtype) -> dict:
@@ -226,12 +230,13 @@ def shared_pass(cfg, sizes, dtype) -> dict:
     out["xla_flags"] = {}
     if jax.devices()[0].platform == "gpu":
         for name in cfg.xla_flag_variants:
-            out["xla_flags"][name] = _child_shared_pass(cfg, out["best"], name)
+            out["xla_flags"][name] = _child_shared_pass(cfg, out["best"], name, ks)
     return out
 
 
-def _child_shared_pass(cfg, lever: str, variant: str) -> dict:
-    """`lever`'s shared pass in a child process whose XLA_FLAGS add XLA_FLAG_VARIANTS[variant]."""
+def _child_shared_pass(cfg, lever: str, variant: str, ks: tuple[int, int]) -> dict:
+    """`lever`'s shared pass at candidate counts `ks` in a child process whose XLA_FLAGS add
+    XLA_FLAG_VARIANTS[variant]."""
     import os
     import subprocess
     import sys
@@ -243,7 +248,7 @@ def _child_shared_pass(cfg, lever: str, variant: str) -> dict:
                    XLA_PYTHON_CLIENT_MEM_FRACTION="0.2")  # this process holds the rest of the GPU
         cmd = [sys.executable, "-m", "eval.bench", cfg.preset, "--only", "shared_pass", "--levers", lever,
                "--xla-flag-variants", "--profile-calls", "1", "--repeats", str(cfg.repeats), "--out", tmp,
-               "--name", "child"] + (["--dtype", cfg.dtype] if cfg.dtype else [])
+               "--name", "child", "--verify-k", *map(str, ks)] + (["--dtype", cfg.dtype] if cfg.dtype else [])
         r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
         path = pathlib.Path(tmp) / "child.json"
         if r.returncode != 0 or not path.exists():
@@ -332,7 +337,10 @@ def serve(cfg) -> dict:
     # The servers are children of the child: this process holds most of a GPU's memory.
     env = dict(os.environ, XLA_PYTHON_CLIENT_MEM_FRACTION="0.1")
     cmd = [sys.executable, "-m", "eval.serve_load", "--requests", str(cfg.serve_requests), "--out", str(md)]
-    r = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    try:
+        r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=cfg.serve_timeout_s)
+    except subprocess.TimeoutExpired as e:
+        raise RuntimeError(f"serve: eval.serve_load ran past --serve-timeout-s {cfg.serve_timeout_s}") from e
     if r.returncode != 0 or not md.with_suffix(".json").exists():
         raise RuntimeError(f"serve: eval.serve_load failed (rc {r.returncode}): {(r.stderr or r.stdout)[-600:]}")
     out = json.loads(md.with_suffix(".json").read_text())

@@ -71,7 +71,10 @@ def config_from_dict(d: dict, types: dict[str, type] | None = None):
 
 
 def config_diff(saved: dict, current: dict, prefix: str = "") -> list[str]:
-    """Field paths where two config dicts differ, e.g. ['model_config.latent_dim: 24 != 16']."""
+    """Field paths where two config dicts differ, e.g. ['model_config.latent_dim: 24 != 16'].
+
+    A field the saved config lacks (written before the field existed) counts as its default."""
+    saved = _with_defaults(saved)
     out = []
     for k in sorted(set(saved) | set(current)):
         a, b = saved.get(k, "<missing>"), current.get(k, "<missing>")
@@ -80,6 +83,17 @@ def config_diff(saved: dict, current: dict, prefix: str = "") -> list[str]:
         elif a != b:
             out.append(f"{prefix}{k}: saved {a!r} != now {b!r}")
     return out
+
+
+def _with_defaults(d):
+    t = CONFIG_TYPES.get(d.get("__type__")) if isinstance(d, dict) else None
+    if t is None:
+        return d
+    try:
+        ref = json.loads(json.dumps(config_to_dict(t()), default=str))
+    except TypeError:  # a config type with required fields: nothing to fill
+        return d
+    return {**{k: v for k, v in ref.items() if k not in d}, **d}
 
 
 INTEGRITY = "INTEGRITY.json"  # per step: every file's size and SHA-256, written after Orbax's commit

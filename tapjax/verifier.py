@@ -91,17 +91,29 @@ FNS = model_fns(Verifier, VerifierConfig)
 init, init_model, check = FNS
 
 
+# The backbone fields `with_backbone` may change: they change how the same weights compute, not
+# which weights there are.
+SETUP_FIELDS = {QwenBackboneConfig: ("dtype", "fused_projections", "attention")}
+
+
 def with_backbone(model: Model, **changes) -> Model:
-    """The verifier with its backbone config's fields changed (e.g. `attention="cudnn"`, `dtype=`,
-    `fused_projections=True`) and the same weights: fusing concatenates q/k/v (and gate/up) kernels
-    along their output axis, un-fusing splits them. Parameter dtypes are kept (`tapjax.model.cast`)."""
+    """The verifier with its backbone config's set-up fields changed (Qwen-shaped backbone: `dtype`,
+    `fused_projections`, `attention`; state backbone: `dtype`) and the same weights: fusing
+    concatenates q/k/v (and gate/up) kernels along their output axis, un-fusing splits them.
+    Parameter dtypes are kept (`tapjax.model.cast`)."""
     check("model", model)
-    bb = dataclasses.replace(model.config.backbone, **changes)
+    bb0 = model.config.backbone
+    allowed = SETUP_FIELDS.get(type(bb0), ("dtype",))
+    bad = sorted(set(changes) - set(allowed))
+    if bad:
+        raise ValueError(f"with_backbone: {type(bb0).__name__} fields {bad} cannot change with the same weights "
+                         f"(changeable: {list(allowed)})")
+    bb = dataclasses.replace(bb0, **changes)
     cfg = dataclasses.replace(model.config, backbone=bb)
     pure = nnx.to_pure_dict(model.params)
-    old = getattr(model.config.backbone, "fused_projections", False)
+    old = getattr(bb0, "fused_projections", False)
     if getattr(bb, "fused_projections", False) != old:
-        kv = bb.num_kv_heads * (bb.width // bb.num_heads) if isinstance(bb, QwenBackboneConfig) else None
+        kv = bb.num_kv_heads * (bb.width // bb.num_heads)
         pure["backbone"] = _convert_projections(pure["backbone"], fuse=not old, sizes=(bb.width, kv, kv),
                                                 hidden=bb.mlp_dim)
     out = abstract_model(init_model, cfg)
@@ -110,17 +122,22 @@ def with_backbone(model: Model, **changes) -> Model:
     return out.replace(params=params)
 
 
-def for_inference(model: Model, dtype: str = "bfloat16", *, fused: bool = True, attention: str | None = None) -> Model:
+def for_inference(model: Model, dtype: str = "bfloat16", *, fused: bool | None = None,
+                  attention: str | None = None) -> Model:
     """The verifier set up to score fast, with the same weights: its backbone computing in `dtype` with
     its floating-point weights stored in `dtype` too (the head stays as it is), and, for the Qwen-shaped
-    backbone, q/k/v and gate/up fused (`fused`) and the attention kernel `attention` ("cudnn" on a GPU;
-    None keeps the config's). Scores agree with the float32 model within `dtype`'s precision."""
+    backbone, q/k/v and gate/up fused (`fused`, default True) and the attention kernel `attention`
+    ("cudnn" on a GPU; None keeps the config's). Scores agree with the float32 model within `dtype`'s
+    precision. The state backbone takes `dtype` only."""
     check("model", model)
     changes = {"dtype": dtype}
     if isinstance(model.config.backbone, QwenBackboneConfig):
-        changes["fused_projections"] = fused
+        changes["fused_projections"] = True if fused is None else fused
         if attention is not None:
             changes["attention"] = attention
+    elif fused or attention is not None:
+        raise ValueError(f"for_inference: fused and attention set up the Qwen-shaped backbone; this verifier's is a "
+                         f"{type(model.config.backbone).__name__}")
     out = with_backbone(model, **changes)
     dt = jnp.dtype(dtype)
     params = jax.tree.map(lambda x: x, out.params)  # a new tree: the input's stays as it was

@@ -153,3 +153,22 @@ def test_lever_configs_refuse_what_cannot_run():
         tapjax.model.cast(verifier.init_model(QWEN_VERIFIER, 0), "int32")
     with pytest.raises(ValueError, match="expected a tapjax.Model"):
         verifier.for_inference(object())
+    qwen = verifier.init_model(QWEN_VERIFIER, 0)
+    with pytest.raises(ValueError, match=r"fields \['num_layers'\] cannot change with the same weights"):
+        verifier.with_backbone(qwen, num_layers=1)
+    state = verifier.init_model(TINY_VERIFIER, 0)
+    with pytest.raises(ValueError, match="StateBackboneConfig fields.*attention"):
+        verifier.with_backbone(state, attention="cudnn")
+    with pytest.raises(ValueError, match="set up the Qwen-shaped backbone"):
+        verifier.for_inference(state, attention="cudnn")
+    assert verifier.for_inference(state, "bfloat16").config.backbone.dtype == "bfloat16"
+
+
+def test_a_config_saved_before_a_field_existed_reads_as_its_default():
+    from tapjax import checkpoint
+
+    now = checkpoint.config_to_dict(TINY_QWEN)
+    old = {k: v for k, v in now.items() if k not in ("fused_projections", "attention")}
+    assert checkpoint.config_diff({"m": old}, {"m": now}) == []
+    changed = dict(old, width=64)
+    assert checkpoint.config_diff({"m": changed}, {"m": now}) == ["m.width: saved 64 != now 32"]
