@@ -61,6 +61,7 @@ def _closing_hand():
     return m, qpos, ctrl, np.stack(cpu)
 
 
+@pytest.mark.slow
 def test_mjx_trajectories_agree_with_cpu_mujoco():
     """300 physics steps (0.6 s) of the arm closing its hand over resting blocks, same controls:
     joint angles agree within 2e-3 rad and block positions within 1 mm (float32 MJX vs float64 C)."""
@@ -100,6 +101,7 @@ def test_warp_physics_agrees_with_cpu_mujoco():
     assert abs(q[ix.arm_qpos[0]] - qpos[ix.arm_qpos[0]]) > 0.1  # the arm really moved
 
 
+@pytest.mark.slow
 def test_c_kinematics_agree_with_mjx_kinematics():
     """The C path that a CPU reset and step use (`physics.make_kinematics(..., "mujoco")`) gives
     every field that `physics.kinematics` (MJX) sets, within float32 rounding (1e-5), batched and
@@ -137,6 +139,7 @@ def test_physics_backend_names_are_checked_and_warp_names_its_extra(monkeypatch)
         physics.make_stepper(env.mj_model, env.mjx_model, 2, "warp")
 
 
+@pytest.mark.slow
 def test_each_task_predicate_on_hand_made_states(env):
     ix = scene.ids()
     base = np.array(scene.random_qpos(jax.random.key(1)))
@@ -194,6 +197,7 @@ def test_each_task_predicate_on_hand_made_states(env):
     assert not case("place_blue_block_in_drawer", in_drawer)
 
 
+@pytest.mark.slow
 def test_experts_succeed_on_every_task(env):
     """One episode per task (21 episodes, CPU): the full per-task rates (>= 95%) come from
     `python -m eval.env_speed` on a GPU; here every task's expert must succeed at least once."""
@@ -203,6 +207,7 @@ def test_experts_succeed_on_every_task(env):
     assert ok.all(), [t for t, s in zip(env.tasks, ok) if not s]
 
 
+@pytest.mark.slow
 def test_chain_switches_instruction_on_success_and_stops_on_failure(chain_env):
     run = _rollout_fn(chain_env, chain_env.max_steps)
     keys = jnp.stack([jax.random.key(4), jax.random.key(5)])

@@ -83,6 +83,7 @@ def test_overwritten_bytes_keep_the_size_and_are_still_refused(run):
     assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(model.params))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("damage", ["truncate", "delete", "manifest", "meta", "integrity"])
 def test_other_damage_is_named_and_resume_falls_back(run, dataset, damage):
     d = checkpoint.step_dir(run, 100)
@@ -128,6 +129,7 @@ def test_rotation_never_deletes_the_newest_intact_step(tmp_path):
     assert checkpoint.steps(ck) == [3] and checkpoint.verify_step(ck, 3) is None
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("when", [0.0, 0.05, 0.3])
 def test_a_kill_at_any_point_of_a_save_loses_nothing(tmp_path, when):
     """A child saves step 1 (small), then a large step 2, and is SIGKILLed `when` s after step 2
@@ -164,6 +166,7 @@ def test_a_kill_at_any_point_of_a_save_loses_nothing(tmp_path, when):
     assert checkpoint.latest_intact_step(ck, warn=False) in (1, 2)
 
 
+@pytest.mark.slow
 def test_a_fresh_run_into_a_used_folder_is_refused(run, dataset):
     before = (run.parent / "metrics.jsonl").read_text()
     with pytest.raises(ValueError, match=r"already holds a run .*--resume .*--overwrite"):
@@ -213,6 +216,7 @@ def test_values_that_used_to_pass_the_checks_are_refused():
         tapjax.vae.encode(wrong, jnp.zeros((1, 10, 7)))
 
 
+@pytest.mark.slow
 def test_environment_faults_are_flagged_not_hidden():
     env = tapjax.envs.make("tabletop", max_steps=5)
     with pytest.raises(ValueError, match="task: expected an int"):
@@ -226,6 +230,7 @@ def test_environment_faults_are_flagged_not_hidden():
     assert bool(jnp.all(jnp.isfinite(s2.obs["state"])))
 
 
+@pytest.mark.slow
 def test_small_lies_are_now_errors(tmp_path):
     r = subprocess.run([sys.executable, "-m", "train.export", "--out", str(tmp_path)], capture_output=True, text=True,
                        cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=300)

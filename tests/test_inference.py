@@ -31,6 +31,7 @@ def test_shapes_and_the_candidate_pool(models, batch):
     assert set(np.unique(out.action[..., -1])) <= {-1.0, 1.0}  # gripper binarised
 
 
+@pytest.mark.slow
 def test_jit_and_no_jit_agree(models, batch):
     obs, instr, chunks = batch
     key = jax.random.key(1)

@@ -97,6 +97,7 @@ def test_bad_policy_config_and_inputs_are_named(inputs):
         policies.sample(m, obs.at[0, 0].set(jnp.nan), instr, jax.random.key(0))
 
 
+@pytest.mark.slow
 def test_the_token_policy_kv_cache_draws_what_full_passes_draw(inputs):
     """Sampling with a key/value cache is the same computation as H * A full causal passes: the
     same tokens for the same key (greedy and sampled)."""
@@ -140,6 +141,7 @@ def test_dct_round_trip_error_is_the_rounding_and_low_frequencies_come_first():
     assert np.all(full[0] == 128) and np.all(full[1] != 128) and np.all(np.abs(full[3:] - 128) <= 1)
 
 
+@pytest.mark.slow
 def test_a_dct_token_policy_samples_chunks_with_the_cache_and_without():
     obs = jax.random.normal(jax.random.key(0), (2, OBS))
     instr = jnp.asarray(tapjax.language.embed(["lift the red block", "open the drawer"]))

@@ -95,6 +95,7 @@ def _tiny_exports(folder: pathlib.Path) -> None:
     pretrained.export(folder / "verifier.npz", v, meta(v))
 
 
+@pytest.mark.slow
 def test_ship_writes_a_loadable_set_and_keeps_the_old_one_on_failure(tmp_path):
     from train import ship
 

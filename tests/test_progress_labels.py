@@ -42,6 +42,7 @@ def lift_states():
     return env, jax.tree.map(lambda *x: jnp.concatenate(x), out[0], out[30], out[55])
 
 
+@pytest.mark.slow
 def test_the_experts_chunk_earns_h_over_t_and_a_harmful_chunk_scores_below_zero(lift_states):
     env, states = lift_states
     cap = 100

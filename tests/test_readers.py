@@ -167,6 +167,7 @@ def test_unknown_and_missing_datasets_are_named(tmp_path):
         read_episodes(tmp_path / "junk")
 
 
+@pytest.mark.slow
 def test_the_vae_trainer_runs_on_a_lerobot_spec(tmp_path):
     """python -m train.vae tiny --data lerobot:PATH on a dataset from elsewhere (openpi column names)."""
     eps = [Episode(np.tanh(RNG.normal(size=(20, 7))).astype(np.float32), RNG.normal(size=(20, 5)).astype(np.float32),

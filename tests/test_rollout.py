@@ -63,6 +63,7 @@ def short_reset_step(short_env):
     return jax.jit(short_env.reset), jax.jit(short_env.step)
 
 
+@pytest.mark.slow
 def test_the_host_loop_compiles_each_piece_once(short_env):
     """Two protocols, two episode lengths, two batches each: one compiled reset, one act per
     protocol and one decision, whatever the episode length (the pieces' inputs keep one sharding
@@ -105,6 +106,7 @@ def test_the_host_loop_compiles_each_piece_once(short_env):
     assert sizes() == (resets1, acts1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("protocol", ["chunk", "hi3"])
 def test_rollout_matches_a_plain_python_loop(short_env, short_reset_step, protocol):
     """4 environments, fixed chunks per decision: the host-loop rollout == env.step in a Python loop
@@ -265,6 +267,7 @@ def _tiny_tap():
     return tapjax.TapModels(verifier=tapjax.verifier.init_model(t.verifier, 1), vae=tapjax.vae.init_model(t.vae, 2))
 
 
+@pytest.mark.slow
 def test_tap_decider_knobs_select_the_base_draw_and_the_lowest():
     pol, tap = _tiny_policy(), _tiny_tap()
     b = 3

@@ -197,6 +197,7 @@ def test_concurrent_requests_are_batched_and_a_vanished_client_disturbs_no_one(s
     np.testing.assert_allclose(replies[0]["scores"][:4], replies[1]["scores"][:4], rtol=1e-5, atol=1e-6)  # same chunks
 
 
+@pytest.mark.slow
 def test_the_server_stops_on_sigterm(tmp_path):
     import os
     import signal as sig
@@ -254,6 +255,7 @@ def test_the_worked_example_wraps_a_framework_policy():
     assert out.candidates.shape == (1, 8, 10, 7) and out.action.shape == (1, 10, 7)
 
 
+@pytest.mark.slow
 def test_a_batch_split_over_two_devices_answers_as_one_device_does():
     """With two CPU devices a batch of 4 runs as 2 + 2 on both (each holding the models) and a
     single request on one; the replies equal those of a one-device server with the same seed."""

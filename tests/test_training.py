@@ -77,6 +77,7 @@ def _losses(out):
     return [json.loads(ln)["loss"] for ln in (out / "metrics.jsonl").read_text().splitlines()]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["policy-flow", "policy-token", "vae", "verifier"])
 def test_each_trainer_lowers_its_loss(kind, dataset, tmp_path):
     """From the first 50 steps to the last 50, the mean training loss drops by a third or more;
@@ -97,6 +98,7 @@ def test_each_trainer_lowers_its_loss(kind, dataset, tmp_path):
         assert summary["val_forward_mean"] > 0 > summary["val_reversed_mean"]
 
 
+@pytest.mark.slow
 def test_resume_equals_uninterrupted_training(dataset, tmp_path):
     """200 steps in one run vs 100 steps, stop, --resume to 200: the same parameters and EMA."""
     optim = dataclasses.replace(QUICK, ema_decay=0.9)
@@ -112,6 +114,7 @@ def test_resume_equals_uninterrupted_training(dataset, tmp_path):
         [50, 100, 150, 200]
 
 
+@pytest.mark.slow
 def test_resume_refuses_a_checkpoint_of_another_config(dataset, tmp_path):
     vae.train(_cfg("vae", dataset, tmp_path, optim=QUICK, stop_at=100))
     with pytest.raises(ValueError, match=r"another config.*lr"):
@@ -154,6 +157,7 @@ def test_one_and_eight_devices_give_the_same_losses(dataset, tmp_path):
     np.testing.assert_allclose(val, one["val_l1"], rtol=2e-4)
 
 
+@pytest.mark.slow
 def test_a_kill_during_save_leaves_the_previous_checkpoint_loadable(tmp_path):
     """A child saves step 1, then starts saving a large step 2 and is SIGKILLed while Orbax writes it."""
     code = f"""

@@ -87,6 +87,7 @@ def test_dropout_and_sampling_only_with_a_key():
     assert f(model, actions, jax.random.key(1))[0] != f(model, actions, jax.random.key(2))[0]
 
 
+@pytest.mark.slow
 def test_vae_overfits_a_handful_of_chunks():
     """Eight chunks, 600 Adam steps: the deterministic reconstruction MSE falls below 2e-3
     (the chunks themselves have variance about 0.35, so this is 170x below predicting the mean)."""
