@@ -11,6 +11,7 @@ import pytest  # noqa: E402
 
 import configs  # noqa: E402
 import tapjax  # noqa: E402
+from tapjax.rollout import host as rollout_host  # noqa: E402
 
 # TAPJAX_COMPILE_LOG=<dir>: every XLA compile of this process (tests, not their child processes)
 # goes to <dir>/<pid>.tsv as "test id, function, seconds": where a suite's compile time goes
@@ -36,6 +37,11 @@ if os.environ.get("TAPJAX_COMPILE_LOG"):
 @pytest.hookimpl(tryfirst=True)
 def pytest_runtest_setup(item):
     _current_test[0] = item.nodeid
+
+# scripts/test.sh runs XLA's CPU backend at optimisation level 0 (compiles dominate the suite); the
+# rollouts' decision pieces, which run at every decision of every episode, compile at level 1: about
+# the same compile time, code about as fast as the default level's.
+rollout_host.DECISION_COMPILER_OPTIONS["xla_backend_optimization_level"] = 1
 
 H, A = 10, 7
 _TINY = configs.get("tiny")

@@ -63,6 +63,29 @@ def short_reset_step(short_env):
     return jax.jit(short_env.reset), jax.jit(short_env.step)
 
 
+def test_the_decision_piece_compiles_with_the_processs_decision_options(monkeypatch):
+    """host.DECISION_COMPILER_OPTIONS reach the decision piece's compile (the suite's conftest sets
+    optimisation level 1 there): an option XLA does not know fails that compile, by its name, and
+    with none the same piece computes the decider's chunk."""
+    mesh = R.env_mesh(jax.devices()[:1])
+    obs, instruction = jnp.arange(6.0).reshape(2, 3), jnp.zeros((2, 4))
+
+    def decide(params, obs, instruction, key, knobs):
+        return jnp.broadcast_to(obs[:, :1, None], (2, 10, 7)), {}
+
+    monkeypatch.setattr(host, "DECISION_COMPILER_OPTIONS", {"xla_tapjax_no_such_option": 1})
+    monkeypatch.setattr(host, "DECIDES", {})
+    piece, _ = host.decide_piece(decide, mesh)
+    with pytest.raises(Exception, match="xla_tapjax_no_such_option"):
+        piece(None, obs, instruction, jax.random.key(0), jnp.int32(0), None)
+    monkeypatch.setattr(host, "DECISION_COMPILER_OPTIONS", {})
+    monkeypatch.setattr(host, "DECIDES", {})
+    piece, _ = host.decide_piece(decide, mesh)
+    chunk, aux = piece(None, obs, instruction, jax.random.key(0), jnp.int32(0), None)
+    np.testing.assert_array_equal(chunk[:, 3, 2], [0.0, 3.0])
+    assert bool(aux["_ok"].all())
+
+
 @pytest.mark.slow
 def test_the_host_loop_compiles_each_piece_once(short_env):
     """Two protocols, two episode lengths, two batches each: one compiled reset, one act per

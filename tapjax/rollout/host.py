@@ -39,6 +39,12 @@ from tapjax.rollout.schedule import RolloutConfig, check_fits
 RESETS: dict = {}
 ACTS: dict = {}
 DECIDES: dict = {}
+# XLA compiler options of the decision pieces compiled from now on (`jax.jit`'s `compiler_options`),
+# e.g. {"xla_backend_optimization_level": 1}: a process that lowers XLA's CPU optimisation for
+# compile speed (the test suite runs at level 0) keeps the piece that runs at every decision fast
+# (the experiments' TapSampling decision ran about 10x slower at level 0 than at 1 on a CPU, for
+# about the same compile time).
+DECISION_COMPILER_OPTIONS: dict = {}
 
 
 def mesh_of(keys: jax.Array) -> Mesh:
@@ -88,7 +94,8 @@ def decide_piece(decide: Callable, mesh: Mesh) -> tuple[Callable, Callable]:
         def host_decision(params, state, instruction, key, i, knobs):
             return decision(decide, params, state, instruction, key, knobs_at(knobs, i))
 
-        DECIDES[piece_key] = (jax.jit(host_decision, out_shardings=replicated),
+        DECIDES[piece_key] = (jax.jit(host_decision, out_shardings=replicated,
+                                      compiler_options=dict(DECISION_COMPILER_OPTIONS) or None),
                               jax.jit(place, out_shardings=replicated))
     return DECIDES[piece_key]
 
