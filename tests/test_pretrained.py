@@ -105,12 +105,39 @@ def test_ship_writes_a_loadable_set_and_keeps_the_old_one_on_failure(tmp_path):
     results.mkdir()
     (results / "main_table.json").write_text(json.dumps({"tuning": {"flow": {"threshold": 0.04}}, "rows": {},
                                                          "chains": 0, "protocol": "hi3"}))
+    # a second run's table: the token policy at a fixed threshold (no tuning chains), one row
+    arms = {a: {"avg_len": v} for a, v in (("base", 1.25), ("policy_ensemble", 1.5), ("tap_tuned[demo]", 1.75),
+                                           ("tap_m0[demo]", 2.0))}
+    gain = {"gain": 0.5, "gain_ci": [0.25, 0.75]}
+    token = tmp_path / "token"
+    token.mkdir()
+    (token / "main_table.json").write_text(json.dumps({
+        "tuning": {"token": {"held_out_chains": 0, "threshold": 0.0}, "flow": {"threshold": 0.08}},
+        "chains": 3, "protocol": "hi3", "device": "test GPU",
+        "rows": {"token/hi3/seen": {"policy": "token", "instructions": "seen", "arms": arms,
+                                    "threshold_tuned": {"demo": 0.0},
+                                    "gain_vs_base": {"tap_tuned[demo]": gain},
+                                    "gain_vs_policy_ensemble": {"tap_tuned[demo]": gain, "tap_m0[demo]": gain}}}}))
+    (src / "policy-token").mkdir()  # the token policy trained on its own: its trainer's summary beside it
+    (src / "policy-token" / "summary.json").write_text(json.dumps({"train_loss": 1.5, "val_loss": 1.75}))
     out = tmp_path / "shipped"
-    ship.main(ship.ShipConfig(src, out=out, results=results, commit="abc1234", device="test CPU"))
+    ship.main(ship.ShipConfig(src, out=out, results=(results, token), commit="abc1234", device="test CPU"))
     got = pretrained.load(folder=out)
-    assert got.meta["verifier"]["extra"]["tuned_threshold"] == {"flow": 0.04}  # eval.demo's default
+    # eval.demo's default: the first folder's tuned threshold; a fixed one is not recorded as tuned
+    assert got.meta["verifier"]["extra"]["tuned_threshold"] == {"flow": 0.04}
     card = (out / "MODEL_CARD.md").read_text()
     assert "abc1234" in card and "test CPU" in card and "MiB" in card
+    assert "| policy-token | 1 | 2 | 1.5000 | val_loss 1.7500 |" in card
+    assert "| token | seen | demo | 1.25 | 1.50 | 1.75 (0.0, fixed) | +0.50 [+0.25, +0.75] |" in card
+    assert "3 chains" in card and "test GPU" in card
+    # the set records the summaries its card read: a re-ship from a copy of the set keeps the rows
+    record = json.loads((out / "TRAINING.json").read_text())["stages"]
+    assert record["policy-token"] == {"train_loss": 1.5, "val_loss": 1.75} and "vae" not in record
+    again = tmp_path / "again"
+    shutil.copytree(out, again)
+    ship.main(ship.ShipConfig(again, out=tmp_path / "shipped2", results=(results, token)))
+    row = "| policy-token | 1 | 2 | 1.5000 | val_loss 1.7500 |"
+    assert row in (tmp_path / "shipped2" / "MODEL_CARD.md").read_text()
     before = {p.name: p.read_bytes() for p in out.iterdir()}
     (src / "vae.npz").unlink()
     with pytest.raises(SystemExit, match="no checkpoint for 'vae'"):
