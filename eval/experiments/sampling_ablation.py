@@ -35,17 +35,18 @@ def run(runner: Runner, tuning: Tuning) -> dict:
 
 
 def decision_latency(runner: Runner, p: str, b: int = 1) -> dict[str, float]:
-    """Per-decision latency (one environment) of each sampling strategy, each compiled alone."""
+    """Per-decision latency (one environment) of each sampling strategy, each compiled alone as the
+    rollouts compile their decisions (`rollout.decision_jit`)."""
     m = runner.models.policies[p]
     env = runner.chain_env
     s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), b), jnp.zeros((b,), jnp.int32))
     obs, ins = s.obs["state"], s.obs["instruction"]
     out = {}
-    base = jax.jit(lambda pm, o, t, key: rollout.policy_decider(m.config)(pm, o, t, key)[0])
+    base = rollout.decision_jit(lambda pm, o, t, key: rollout.policy_decider(m.config)(pm, o, t, key)[0])
     out["none"] = timing.time_fn(base, m, obs, ins, jax.random.key(1))["median_ms"]
     for strategy in ("gaussian", "posterior", "policy"):
         dec = rollout.tap_decider(runner.sampler(strategy=strategy), m.config)
         arm_knobs = jax.tree.map(jnp.asarray, rollout.knobs_for(b, 0.0, dec.num_candidates))
-        fn = jax.jit(lambda params, o, t, key, arm_knobs, dec=dec: dec(params, o, t, key, arm_knobs)[0])
+        fn = rollout.decision_jit(lambda params, o, t, key, arm_knobs, dec=dec: dec(params, o, t, key, arm_knobs)[0])
         out[strategy] = timing.time_fn(fn, (m, runner.models.tap), obs, ins, jax.random.key(1), arm_knobs)["median_ms"]
     return out

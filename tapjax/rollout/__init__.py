@@ -11,6 +11,7 @@ One job per module:
   loop       the one execution loop (`run_cycles`) and its per-step bookkeeping; Record
   device     the loop as one jitted program (lax.while_loop / scan / cond)
   host       the loop in Python over jitted pieces shared by every rollout of the process
+             (decision_jit: the XLA options of the programs that run at every decision)
   make       make_rollout: an env and a decider on one of the two
   batching   run_batched: fixed-size batches split over the devices (env_mesh, shard, batch_size)
   deciders   policy_decider, tap_decider, knobs_for: what picks each decision's chunk
@@ -27,6 +28,7 @@ from tapjax.rollout.deciders import (
     policy_decider,
     tap_decider,
 )
+from tapjax.rollout.host import decision_jit
 from tapjax.rollout.loop import Record
 from tapjax.rollout.make import make_rollout
 from tapjax.rollout.schedule import LOOPS, PROTOCOLS, RolloutConfig, default_loop, planned_action, rollout_config
@@ -38,6 +40,7 @@ __all__ = [
     "PROTOCOLS",
     "Record",
     "RolloutConfig",
+    "decision_jit",
     "as_knobs",
     "batch_size",
     "cat_knobs",

@@ -80,6 +80,12 @@ def env_pieces(env, config: RolloutConfig, mesh: Mesh):
     return RESETS[env_key], ACTS[act_key]
 
 
+def decision_jit(fn: Callable, **kw) -> Callable:
+    """`jax.jit(fn, **kw)` with the process's DECISION_COMPILER_OPTIONS: for the programs that run at
+    every decision (the host loop's decision piece, a measurement of a decision's latency)."""
+    return jax.jit(fn, compiler_options=dict(DECISION_COMPILER_OPTIONS) or None, **kw)
+
+
 def decide_piece(decide: Callable, mesh: Mesh) -> tuple[Callable, Callable]:
     """The jitted decision `(params, state, instruction, key, i, knobs) -> (chunk, aux)` of a
     decider (decision i of the episode), shared by every host-loop rollout of that decider on
@@ -94,8 +100,7 @@ def decide_piece(decide: Callable, mesh: Mesh) -> tuple[Callable, Callable]:
         def host_decision(params, state, instruction, key, i, knobs):
             return decision(decide, params, state, instruction, key, knobs_at(knobs, i))
 
-        DECIDES[piece_key] = (jax.jit(host_decision, out_shardings=replicated,
-                                      compiler_options=dict(DECISION_COMPILER_OPTIONS) or None),
+        DECIDES[piece_key] = (decision_jit(host_decision, out_shardings=replicated),
                               jax.jit(place, out_shardings=replicated))
     return DECIDES[piece_key]
 
