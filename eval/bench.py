@@ -550,9 +550,9 @@ def markdown(r: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _k1(sp: dict, row: str) -> float:
-    r = sp["rows"][row]
-    return r[str(sp["k"][0])] if str(sp["k"][0]) in r else r[sp["k"][0]]
+def _at(row: dict, k: int) -> float:
+    """A row's figure at candidate count k (keyed by the int in memory, by its string in a JSON file)."""
+    return row[str(k)] if str(k) in row else row[k]
 
 
 def _shared_pass_md(sp: dict) -> list[str]:
@@ -564,18 +564,18 @@ def _shared_pass_md(sp: dict) -> list[str]:
         if "error" in row:
             lines.append(f"| {name} | {sp['describe'][name]} | failed: {row['error'][:120]} | | |")
             continue
-        a, b = row[str(k1)] if str(k1) in row else row[k1], row[str(kn)] if str(kn) in row else row[kn]
+        a, b = _at(row, k1), _at(row, kn)
         lines.append(f"| {name} | {sp['describe'][name]} | {a:.3f} | {b:.3f} | {b / a:.2f} |")
     if "flat_params" in sp:
         f = sp["flat_params"]
-        a, b = f[str(k1)] if str(k1) in f else f[k1], f[str(kn)] if str(kn) in f else f[kn]
+        a, b = _at(f, k1), _at(f, kn)
         lines.append(f"| {f['lever']}, parameters as a flat list | the host's share: no pytree flattening per call | "
                      f"{a:.3f} | {b:.3f} | {b / a:.2f} |")
     for name, row in sp.get("xla_flags", {}).items():
         if "error" in row:
             lines.append(f"| {row['lever']} with `{row['flag']}` | {name} | failed: {row['error'][-120:]} | | |")
             continue
-        a, b = row[str(k1)], row[str(kn)]
+        a, b = _at(row, k1), _at(row, kn)
         lines.append(f"| {row['lever']} with `{row['flag']}` | {name} (a child process) | {a:.3f} | {b:.3f} | "
                      f"{b / a:.2f} |")
     lines += ["", f"Fastest row: `{sp['best']}` (the set-up of the verification and sample_and_select sections).", ""]
@@ -585,7 +585,8 @@ def _shared_pass_md(sp: dict) -> list[str]:
             continue
         dev = f", device time {pr['module_ms_per_call']:.3f} ms" if pr.get("module_ms_per_call") else ""
         lines += [f"### Profile of `{name}` at k = 1 ({pr['calls']} traced calls, `jax.profiler`; per call)", "",
-                  f"Kernels busy {pr['busy_ms_per_call']:.3f} ms of the untraced {_k1(sp, name):.3f} ms call"
+                  f"Kernels busy {pr['busy_ms_per_call']:.3f} ms of the untraced "
+                  f"{_at(sp['rows'][name], k1):.3f} ms call"
                   f"{dev}, {pr['launches_per_call']:.0f} kernel launches"
                   + (f", {pr['ops_per_call']:.0f} XLA ops." if pr.get("ops_per_call") else "."), ""]
         if pr["top_ops"]:

@@ -105,9 +105,10 @@ def _chain_rows(r: dict) -> list[list[str]]:
     return rows
 
 
-def card(cfg: ShipConfig, meta: dict[str, dict], sizes: dict[str, int], stages: dict[str, dict]) -> str:
+def card(cfg: ShipConfig, meta: dict[str, dict], sizes: dict[str, int], stages: dict[str, dict],
+         res: list[tuple[str, dict]]) -> str:
+    """The model card: `stages` from `summaries`, `res` from `_results`."""
     training = files.read_json(cfg.training) if cfg.training else {}
-    res = _results(cfg)
     col = stages.get("collect", {})
     lines = [f"# Model card: the `{cfg.name}` set", "",
              "Inference-only exports of the models the GPU pipeline trains, loaded with "
@@ -178,9 +179,9 @@ def main(cfg: ShipConfig) -> pathlib.Path:
     for f in (cfg.training, *cfg.results):
         if f is not None and not f.exists():
             raise SystemExit(f"ship: {f} does not exist")
-    stages = summaries(cfg)
+    stages, res = summaries(cfg), _results(cfg)
     tuning = {}  # each policy's tuning: the first --results folder whose main table tuned it
-    for kind, r in _results(cfg):
+    for kind, r in res:
         for p, t in r.get("tuning", {}).items() if kind == "main_table" else ():
             if _tuned(t):
                 tuning.setdefault(p, t)
@@ -212,7 +213,7 @@ def main(cfg: ShipConfig) -> pathlib.Path:
         shutil.rmtree(tmp)
         raise SystemExit(f"ship: the set is {total:.1f} MiB, over --max-mb {cfg.max_mb}")
     pretrained.write_manifest(tmp)
-    (tmp / "MODEL_CARD.md").write_text(card(cfg, meta, sizes, stages))
+    (tmp / "MODEL_CARD.md").write_text(card(cfg, meta, sizes, stages, res))
     files.write_text(tmp / RECORD, json.dumps({"stages": {s: st for s, st in stages.items()
                                                           if s == "collect" or s in meta}}, indent=2) + "\n")
     pretrained.load(folder=tmp)  # the set loads as users will load it
