@@ -12,6 +12,7 @@ on success). Writes bench.json, bench.md and bench.png.
 from __future__ import annotations
 
 import dataclasses
+import gzip
 import json
 import pathlib
 import time
@@ -65,6 +66,9 @@ XLA_FLAG_VARIANTS = {
     # every matmul through XLA's Triton emitter, which can fuse the SwiGLU product and the norms into
     # the matmuls that read them (cuBLAS takes materialised operands)
     "triton_gemm_any": "--xla_gpu_triton_gemm_any=true",
+    # XLA's latency-hiding scheduler, which starts an async call (the backbone on its own stream) as
+    # early and waits for it as late as the program allows
+    "latency_hiding": "--xla_gpu_enable_latency_hiding_scheduler=true",
 }
 
 
@@ -89,6 +93,9 @@ class BenchConfig:
     # measured in child processes (a GPU only; () for none)
     levers: tuple[Literal[tuple(LEVERS)], ...] = ()
     xla_flag_variants: tuple[Literal[tuple(XLA_FLAG_VARIANTS)], ...] = tuple(XLA_FLAG_VARIANTS)
+    # sample_and_select: XLA-flag variants of the whole section, a child process each (a GPU only)
+    ss_xla_flag_variants: tuple[Literal[tuple(XLA_FLAG_VARIANTS)], ...] = ()
+    e2e_k: tuple[int, ...] | None = None  # override the preset's sample_and_select candidate counts
     profile_calls: int = 20  # traced calls of the shared pass (its device profile)
     serve_requests: int = 500  # serve: requests per client (eval.serve_load at 1, 4, 16 clients)
     serve_timeout_s: float = 1800.0  # serve: the load test's limit (its servers compile before they listen)
@@ -233,6 +240,16 @@ def shared_pass(cfg, sizes, dtype) -> dict:
         except Exception as e:  # a profiler that cannot attach (no CUPTI) loses only the profile
             out["profile"][lever] = {"error": f"{type(e).__name__}: {str(e)[:300]}"}
         del m
+    if jax.devices()[0].platform == "gpu":  # the best row's compiled program at k = 1, to read its fusions
+        m = _verifier(sizes.qwen, dtype, out["best"])
+        obs, tok = _env_inputs(1, m.config)
+        try:
+            text = _score_fn("shared").lower(m, obs, tok, jnp.zeros((1, 1, 10, 7))).compile().as_text()
+            with gzip.open(cfg.out / f"{cfg.name}_shared_pass_{out['best']}_k1.hlo.txt.gz", "wt") as f:
+                f.write(text)
+        except Exception as e:  # the text is a record, not a result
+            print("shared_pass: no compiled text:", type(e).__name__, str(e)[:200], flush=True)
+        del m
     out["xla_flags"] = {}
     if jax.devices()[0].platform == "gpu":
         for name in cfg.xla_flag_variants:
@@ -240,9 +257,9 @@ def shared_pass(cfg, sizes, dtype) -> dict:
     return out
 
 
-def _child_shared_pass(cfg, lever: str, variant: str, ks: tuple[int, int]) -> dict:
-    """`lever`'s shared pass at candidate counts `ks` in a child process whose XLA_FLAGS add
-    XLA_FLAG_VARIANTS[variant]."""
+def _child_section(cfg, section: str, lever: str, variant: str, args: list[str]) -> tuple[str, dict | str]:
+    """Bench `section` with the verifier set up as `lever`, in a child process whose XLA_FLAGS add
+    XLA_FLAG_VARIANTS[variant]: (the flag, the child's JSON of that section, or its error's tail)."""
     import os
     import subprocess
     import sys
@@ -252,15 +269,32 @@ def _child_shared_pass(cfg, lever: str, variant: str, ks: tuple[int, int]) -> di
     with tempfile.TemporaryDirectory() as tmp:
         env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + flag).strip(),
                    XLA_PYTHON_CLIENT_MEM_FRACTION="0.2")  # this process holds the rest of the GPU
-        cmd = [sys.executable, "-m", "eval.bench", cfg.preset, "--only", "shared_pass", "--levers", lever,
-               "--xla-flag-variants", "--profile-calls", "1", "--repeats", str(cfg.repeats), "--out", tmp,
-               "--name", "child", "--verify-k", *map(str, ks)] + (["--dtype", cfg.dtype] if cfg.dtype else [])
+        cmd = [sys.executable, "-m", "eval.bench", cfg.preset, "--only", section, "--levers", lever,
+               "--xla-flag-variants", "--ss-xla-flag-variants", "--profile-calls", "1", "--repeats", str(cfg.repeats),
+               "--out", tmp, "--name", "child", *args] + (["--dtype", cfg.dtype] if cfg.dtype else [])
         r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
         path = pathlib.Path(tmp) / "child.json"
         if r.returncode != 0 or not path.exists():
-            return {"flag": flag, "lever": lever, "error": (r.stderr or r.stdout)[-400:]}
-        row = json.loads(path.read_text())["shared_pass"]["rows"][lever]
-    return {"flag": flag, "lever": lever, **row}
+            return flag, (r.stderr or r.stdout)[-400:]
+        return flag, json.loads(path.read_text())[SECTION_KEYS[section]]
+
+
+def _child_shared_pass(cfg, lever: str, variant: str, ks: tuple[int, int]) -> dict:
+    """`lever`'s shared pass at candidate counts `ks` under XLA_FLAG_VARIANTS[variant] (a child process)."""
+    flag, got = _child_section(cfg, "shared_pass", lever, variant, ["--verify-k", *map(str, ks)])
+    if isinstance(got, str):
+        return {"flag": flag, "lever": lever, "error": got}
+    return {"flag": flag, "lever": lever, **got["rows"][lever]}
+
+
+def _child_sample_and_select(cfg, lever: str, variant: str) -> dict:
+    """The sample_and_select section's timings under XLA_FLAG_VARIANTS[variant] (a child process)."""
+    flag, got = _child_section(cfg, "sample_and_select", lever, variant, ["--e2e-k", *map(str, cfg.e2e_k or ())]
+                               if cfg.e2e_k else [])
+    if isinstance(got, str):
+        return {"flag": flag, "error": got}
+    return {"flag": flag, **{k: v for k, v in got.items() if isinstance(v, float)}, **(
+        {"errors": got["errors"]} if got.get("errors") else {})}
 
 
 def _score_fn(mode: str, chunk: int | None = None):
@@ -317,26 +351,50 @@ def sample_and_select_latency(cfg, sizes, dtype, lever) -> dict:
 
     out = {"qwen_lever": lever}
     n = SamplerConfig.num_policy
-    decide = {}  # k -> the timed call (profiled below as it was timed, not compiled again)
+    decide, jitted = {}, {}  # (k, stream) -> the timed call (profiled below as it was timed, not compiled again)
     args = (models, obs, tok, jax.random.key(0), None, pol)
+    # backbone_stream 1: the backbone pass on a second GPU stream, beside the draws and the VAE (a
+    # GPU only: elsewhere it is the same program run in order)
+    streams = (0, 1) if jax.devices()[0].platform == "gpu" else (0,)
     for k in sizes.e2e_k:
-        sample_and_select = make_sample_and_select(SamplerConfig(num_policy=n, num_samples=k - n, gripper_dims=(-1,)),
-                                                   fn)
-        decide[k] = lambda *a, f=sample_and_select: f(*a).action
-        out[f"k{k}_ms"] = timing.time_fn(decide[k], *args, repeats=cfg.repeats)["median_ms"]
+        for stream in streams:
+            sample_and_select = make_sample_and_select(
+                SamplerConfig(num_policy=n, num_samples=k - n, gripper_dims=(-1,), backbone_stream=stream), fn)
+            decide[k, stream] = lambda *a, f=sample_and_select: f(*a).action
+            jitted[k, stream] = sample_and_select
+            name = f"k{k}_ms" if stream == 0 else f"k{k}_stream{stream}_ms"
+            try:
+                out[name] = timing.time_fn(decide[k, stream], *args, repeats=cfg.repeats)["median_ms"]
+            except Exception as e:  # the stream annotation is XLA's experimental feature: a failure is reported
+                out.setdefault("errors", {})[name] = f"{type(e).__name__}: {str(e)[:300]}"
     backbone = jax.jit(lambda m, o, t: m.module().features(o, t))
     draws = jax.jit(lambda p, o, t, key: sampling.sample_policy(fn, p, o, t, key, 4))
     out["backbone_ms"] = timing.time_fn(backbone, ver, obs, tok, repeats=cfg.repeats)["median_ms"]
     out["policy_draws_ms"] = timing.time_fn(draws, pol, obs, tok, jax.random.key(0), repeats=cfg.repeats)["median_ms"]
     out["floor_ms"] = out["backbone_ms"] + out["policy_draws_ms"]
     for k in sizes.e2e_k:
-        out[f"k{k}_over_floor"] = out[f"k{k}_ms"] / out["floor_ms"]
+        for stream in streams:
+            name = f"k{k}" if stream == 0 else f"k{k}_stream{stream}"
+            if f"{name}_ms" in out:
+                out[f"{name}_over_floor"] = out[f"{name}_ms"] / out["floor_ms"]
+    if jax.devices()[0].platform == "gpu" and cfg.ss_xla_flag_variants:
+        out["xla_flags"] = {name: _child_sample_and_select(cfg, lever, name) for name in cfg.ss_xla_flag_variants}
+    k = sizes.e2e_k[0]
+    for stream in streams[1:]:  # the compiled program of each stream set-up, to read where XLA put the backbone
+        for s in (0, stream):
+            try:
+                text = jitted[k, s].lower(*args).compile().as_text()
+                with gzip.open(cfg.out / f"{cfg.name}_sample_and_select_k{k}_stream{s}.hlo.txt.gz", "wt") as f:
+                    f.write(text)
+            except Exception as e:  # the text is a record, not a result
+                print("sample_and_select: no compiled text:", type(e).__name__, str(e)[:200], flush=True)
     # Where the time beyond the floor goes: kernels (busy time, launches) or the host.
     from eval import device_profile
 
-    k = sizes.e2e_k[0]
-    calls = {f"sample_and_select_k{k}": (decide[k], args),
-             "backbone": (backbone, (ver, obs, tok)), "policy_draws": (draws, (pol, obs, tok, jax.random.key(0)))}
+    calls = {f"sample_and_select_k{k}": (decide[k, 0], args)}
+    calls.update({f"sample_and_select_k{k}_stream{s}": (decide[k, s], args) for s in streams[1:]
+                  if f"k{k}_stream{s}_ms" in out})
+    calls.update({"backbone": (backbone, (ver, obs, tok)), "policy_draws": (draws, (pol, obs, tok, jax.random.key(0)))})
     out["profile"] = {}
     for name, (g, args) in calls.items():
         try:
@@ -424,13 +482,16 @@ def rollout_throughput(cfg, sizes) -> dict:
             knobs = (lambda m: rollout.knobs_for(m, sampler.threshold, sampler.num_candidates)) if tapping else (
                 lambda m: None)
             ids = np.arange(b) % chains.NUM_EVAL_CHAINS
-            rollout.run_batched(run, params, ids, np.zeros(b, int), knobs(b), b, mesh)  # compile + warm-up
+            # Compile + warm-up: the same program (stop_at given either way), stopped after one control
+            # step, so the warm-up costs a compile and one cycle, not a whole rollout.
+            rollout.run_batched(run, params, ids, np.zeros(b, int), knobs(b), b, mesh, stop_at=np.ones(b, int))
             # TapSampling at the largest batch: the timed run is the `chains` chains' run itself
             # (rolled out `big` at a time), so the section runs TapSampling twice, not three times.
             if tapping and b == big:
                 ids = np.arange(n) % chains.NUM_EVAL_CHAINS
             t0 = time.perf_counter()
-            rec = rollout.run_batched(run, params, ids, np.full(len(ids), 2), knobs(len(ids)), b, mesh)
+            rec = rollout.run_batched(run, params, ids, np.full(len(ids), 2), knobs(len(ids)), b, mesh,
+                                      stop_at=np.full(len(ids), np.iinfo(np.int32).max))  # no limit
             dt = time.perf_counter() - t0
             steps = int(rec.steps_at.sum())
             out["env_steps_per_s"][arm][b] = steps / dt
@@ -461,7 +522,7 @@ def run(cfg: BenchConfig) -> dict:
     if bad:
         raise ValueError(f"only: unknown section(s) {bad}; known: {list(SECTIONS)}")
     overrides = {"verify_k": cfg.verify_k, "robomonkey_k": cfg.rm_k, "sample_k": cfg.sample_k, "batch": cfg.batch,
-                 "rollout_b": cfg.rollout_b, "chains": cfg.chains}
+                 "rollout_b": cfg.rollout_b, "chains": cfg.chains, "e2e_k": cfg.e2e_k}
     for name, v in overrides.items():
         sizes_ = (v,) if isinstance(v, int) else v
         if v is not None and ((not sizes_ and name != "robomonkey_k") or any(x < 1 for x in sizes_)):
@@ -563,7 +624,20 @@ def markdown(r: dict) -> str:
         lines += ["## sample_and_select vs its floor (one env, qwen-shaped verifier, N = 4 flow draws)", "",
                   f"Qwen-shaped verifier set up as lever row `{e.get('qwen_lever', 'f32_weights')}`.", "",
                   "| | ms |", "|---|---|"] + [f"| {k} | {v:.3f} |" for k, v in e.items()
-                                             if k not in ("qwen_lever", "profile")] + [""]
+                                             if k not in ("qwen_lever", "profile", "errors", "xla_flags")] + [""]
+        lines += [f"{k} failed: {v}" for k, v in e.get("errors", {}).items()] + ([""] if e.get("errors") else [])
+        if any("stream" in k for k in e):
+            lines += ["`stream1`: `SamplerConfig(backbone_stream=1)`, the verifier's backbone pass on a second GPU "
+                      "stream beside the policy draws and the Action-VAE; the floor is the two run one after "
+                      "the other, so a decision can take less than it.", ""]
+        if e.get("xla_flags"):
+            keys = [k for k in e if k.endswith("_ms") or k.endswith("_over_floor")]
+            lines += ["The same section under XLA-flag variants (a child process each):", "",
+                      "| variant | flag | " + " | ".join(keys) + " |", "|---|---|" + "---|" * len(keys)]
+            for name, row in e["xla_flags"].items():
+                lines.append(f"| {name} | `{row['flag']}` | " + (f"failed: {row['error'][-120:]} |" if "error" in row
+                             else " | ".join(f"{row[k]:.3f}" if k in row else "" for k in keys) + " |"))
+            lines.append("")
         if e.get("profile"):
             n = max((pr.get("calls", 0) for pr in e["profile"].values()), default=0)
             lines += [f"Profiles ({n} traced calls each, `jax.profiler`; per call):", "",

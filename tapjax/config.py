@@ -302,6 +302,11 @@ class SamplerConfig:
     majority vote of the N chunks, and the selected chunk gets their sign (0 -> +1) unless
     `sign_gripper` is False, which leaves them continuous for an executor that averages
     overlapping chunks first and takes the sign after (the authors' `rollout_hi3`; `tapjax.rollout`).
+    `backbone_stream` (scoring "shared" only): 0 runs every step on the device's one compute stream,
+    one after another; n >= 1 puts the verifier's backbone pass, which reads only (obs, instruction),
+    on GPU stream n (XLA's stream annotation, `jax.experimental.compute_on`), so that it runs beside
+    the policy draws and the sampler, which do not need it; the head waits for both. The same
+    numbers either way; a CPU ignores it.
     """
 
     num_policy: int = 4  # N
@@ -319,6 +324,7 @@ class SamplerConfig:
     # posterior strategy: each mixture component's std times this (1: the paper's; 0: its mean, i.e. the
     # Action-VAE's reconstruction of that policy chunk)
     posterior_scale: float = 1.0
+    backbone_stream: int = 0  # 0: one stream; n >= 1: the verifier's backbone on GPU stream n, beside the draws
 
     @property
     def num_candidates(self) -> int:
@@ -360,6 +366,9 @@ class SamplerConfig:
                self.gaussian_std_floor)
         _check(isinstance(self.posterior_scale, (int, float)) and math.isfinite(self.posterior_scale)
                and self.posterior_scale >= 0, n, "posterior_scale", "a finite number >= 0", self.posterior_scale)
+        _check(isinstance(self.backbone_stream, int) and not isinstance(self.backbone_stream, bool)
+               and self.backbone_stream >= 0, n, "backbone_stream", "an int >= 0 (0: the compute stream)",
+               self.backbone_stream)
 
 
 def threshold_or_default(tuned: float | None) -> float:

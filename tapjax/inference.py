@@ -140,9 +140,30 @@ def _sample_more(d: _Draw, key, which) -> jax.Array:
     return out
 
 
+def _features(verifier: Model, obs, instruction):
+    return verifier.module().features(obs, instruction)
+
+
+def backbone_features(verifier: Model, obs: jax.Array, instruction: jax.Array, stream: int = 0):
+    """The verifier's backbone pass, features (B, T, d_b) and mask (B, T), inside a traced function:
+    on the compute stream (stream 0), or as one call on GPU stream `stream` that the compute
+    stream's work runs beside until its results are needed (`SamplerConfig.backbone_stream`)."""
+    if stream == 0:
+        return _features(verifier, obs, instruction)
+    from jax.experimental.compute_on import compute_on
+
+    with compute_on(f"gpu_stream:{stream}"):
+        return jax.jit(_features)(verifier, obs, instruction)
+
+
 def _pipeline(models: TapModels, obs, instruction, key, policy_chunks, policy_params, knobs: Knobs, *,
               config: SamplerConfig, policy: PolicyFn | None) -> SampleSelectOutput:
     k_policy, k_sample, k_select = jax.random.split(key, 3)
+    # 2a. The verifier's backbone reads (obs, instruction) only: issued first, so that on its own
+    # stream (config.backbone_stream) it runs beside the sampling below.
+    shared = config.scoring == "shared"
+    if shared:
+        features, mask = backbone_features(models.verifier, obs, instruction, config.backbone_stream)
     # 1. Sampling: N chunks from the policy, M more from the sampler of each environment.
     if policy_chunks is None:
         chunks = sample_policy(policy, policy_params, obs, instruction, k_policy, config.num_policy)
@@ -154,8 +175,11 @@ def _pipeline(models: TapModels, obs, instruction, key, policy_chunks, policy_pa
         chunks = policy_chunks
     draw = _Draw(models, policy, policy_params, obs, instruction, chunks, config)
     candidates = jnp.concatenate([chunks, _sample_more(draw, k_sample, knobs.sampler)], axis=1)  # (B, K, H, A)
-    # 2. Verification: the backbone reads (obs, instruction) once; the head scores all K candidates.
-    scores = models.verifier.module()(obs, instruction, candidates, config.scoring)  # (B, K)
+    # 2b. Verification: the backbone read (obs, instruction) once; the head scores all K candidates.
+    if shared:
+        scores = models.verifier.module().score_features(features, mask, candidates)  # (B, K)
+    else:
+        scores = models.verifier.module()(obs, instruction, candidates, config.scoring)
     # 3. Selection, on the active candidates, by signed score.
     active = jnp.arange(config.num_candidates)[None, :] < knobs.active[:, None]
     scores = jnp.where(active, scores, jnp.nan)

@@ -89,6 +89,25 @@ def test_scoring_modes_give_the_same_scores(models, batch):
     np.testing.assert_allclose(shared.scores, per.scores, rtol=1e-4, atol=1e-5)
 
 
+def test_the_backbone_on_its_own_stream_gives_the_same_decision(models, batch):
+    """backbone_stream = 1 marks the backbone's ops for GPU stream 1 (the marks are in the lowered
+    program; a CPU runs them in order) and changes no number: same candidates, scores and action."""
+    obs, instr, chunks = batch
+    key = jax.random.key(8)
+    cfg = dataclasses.replace(CFG, backbone_stream=1)
+    one = tapjax.sample_and_select(models, obs, instr, key, CFG, policy_chunks=chunks)
+    two = tapjax.sample_and_select(models, obs, instr, key, cfg, policy_chunks=chunks)
+    for a, b in zip(one, two):
+        np.testing.assert_array_equal(a, b)
+    lowered = {s: inference._jitted.lower(models, obs, instr, key, chunks, None,
+                                          inference.default_knobs(c, 3), config=c, policy=None).as_text()
+               for s, c in ((0, CFG), (1, cfg))}
+    assert "_xla_stream_annotation" not in lowered[0]
+    assert '_xla_stream_annotation = "1"' in lowered[1]
+    with pytest.raises(ValueError, match="backbone_stream"):
+        dataclasses.replace(CFG, backbone_stream=-1)
+
+
 def test_selected_action_follows_select(models, batch):
     obs, instr, chunks = batch
     out = tapjax.sample_and_select(models, obs, instr, jax.random.key(8), CFG, policy_chunks=chunks)
