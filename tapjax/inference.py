@@ -150,10 +150,12 @@ def backbone_features(verifier: Model, obs: jax.Array, instruction: jax.Array, s
     stream's work runs beside until its results are needed (`SamplerConfig.backbone_stream`)."""
     if stream == 0:
         return _features(verifier, obs, instruction)
-    from jax.experimental.compute_on import compute_on
+    from jax.experimental import compute_on
 
-    with compute_on(f"gpu_stream:{stream}"):
-        return jax.jit(_features)(verifier, obs, instruction)
+    # The function form: compute_on2 in jax 0.10 (whose compute_on is a context manager), compute_on after.
+    on = getattr(compute_on, "compute_on2", compute_on.compute_on)
+    return on(_features, compute_type=f"gpu_stream:{stream}", out_memory_spaces=jax.memory.Space.Device)(
+        verifier, obs, instruction)
 
 
 def _pipeline(models: TapModels, obs, instruction, key, policy_chunks, policy_params, knobs: Knobs, *,
