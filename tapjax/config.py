@@ -304,7 +304,7 @@ class SamplerConfig:
     overlapping chunks first and takes the sign after (the authors' `rollout_hi3`; `tapjax.rollout`).
     `backbone_stream` (scoring "shared" only): 0 runs every step on the device's one compute stream,
     one after another; n >= 1 puts the verifier's backbone pass, which reads only (obs, instruction),
-    on GPU stream n (XLA's stream annotation, `jax.experimental.compute_on`), so that it runs beside
+    on GPU stream n (XLA's stream annotation of that one call), so that it runs beside
     the policy draws and the sampler, which do not need it; the head waits for both. The same
     numbers either way; a CPU ignores it.
     """

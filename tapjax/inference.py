@@ -147,15 +147,18 @@ def _features(verifier: Model, obs, instruction):
 def backbone_features(verifier: Model, obs: jax.Array, instruction: jax.Array, stream: int = 0):
     """The verifier's backbone pass, features (B, T, d_b) and mask (B, T), inside a traced function:
     on the compute stream (stream 0), or as one call on GPU stream `stream` that the compute
-    stream's work runs beside until its results are needed (`SamplerConfig.backbone_stream`)."""
+    stream's work runs beside until its results are needed (`SamplerConfig.backbone_stream`).
+
+    The stream is XLA's annotation of that one call (frontend attributes `_xla_stream_annotation`
+    and `inlineable`, attached by `jax.experimental.xla_metadata` to the call's op alone). Not
+    `jax.experimental.compute_on`: it marks every op inside too, and the jnp helpers' own calls,
+    marked, become async calls nested in the first, which XLA (jax 0.11) refuses to compile."""
     if stream == 0:
         return _features(verifier, obs, instruction)
-    from jax.experimental import compute_on
+    from jax.experimental.xla_metadata import set_xla_metadata
 
-    # The function form: compute_on2 in jax 0.10 (whose compute_on is a context manager), compute_on after.
-    on = getattr(compute_on, "compute_on2", compute_on.compute_on)
-    return on(_features, compute_type=f"gpu_stream:{stream}", out_memory_spaces=jax.memory.Space.Device)(
-        verifier, obs, instruction)
+    out = jax.jit(_features)(verifier, obs, instruction)  # one call op, the backbone inside
+    return set_xla_metadata(out, _xla_stream_annotation=str(stream), inlineable="false")
 
 
 def _pipeline(models: TapModels, obs, instruction, key, policy_chunks, policy_params, knobs: Knobs, *,

@@ -90,8 +90,9 @@ def test_scoring_modes_give_the_same_scores(models, batch):
 
 
 def test_the_backbone_on_its_own_stream_gives_the_same_decision(models, batch):
-    """backbone_stream = 1 marks the backbone's ops for GPU stream 1 (the marks are in the lowered
-    program; a CPU runs them in order) and changes no number: same candidates, scores and action."""
+    """backbone_stream = 1 marks the backbone's call for GPU stream 1 (one op of the lowered program
+    carries the mark: none inside it, which XLA would make nested async calls; a CPU runs it in order)
+    and changes no number: same candidates, scores and action."""
     obs, instr, chunks = batch
     key = jax.random.key(8)
     cfg = dataclasses.replace(CFG, backbone_stream=1)
@@ -103,7 +104,7 @@ def test_the_backbone_on_its_own_stream_gives_the_same_decision(models, batch):
                                           inference.default_knobs(c, 3), config=c, policy=None).as_text()
                for s, c in ((0, CFG), (1, cfg))}
     assert "_xla_stream_annotation" not in lowered[0]
-    assert '_xla_stream_annotation = "1"' in lowered[1]
+    assert lowered[1].count('_xla_stream_annotation = "1"') == 1
     with pytest.raises(ValueError, match="backbone_stream"):
         dataclasses.replace(CFG, backbone_stream=-1)
 
