@@ -338,63 +338,68 @@ def verification_latency(cfg, sizes, dtype, lever) -> dict:
 
 def sample_and_select_latency(cfg, sizes, dtype, lever) -> dict:
     """One decision (N = 4 flow-policy draws, posterior to K, qwen-shaped verifier) vs its floor:
-    one backbone pass + the N policy draws, timed in the same run."""
-    pol = _default_policy("flow")
+    one backbone pass + the N policy draws, timed in the same run. On a GPU also each set-up of the
+    overlap (`_SS_SETUPS`): the backbone on a second stream, the flow's steps unrolled, or both,
+    each against the floor of its own policy set-up."""
+    pol0 = _default_policy("flow")
     ver = _verifier(sizes.qwen, dtype, lever)
     models = TapModels(verifier=ver, vae=vae_lib.init_model(configs.get("default").vae, 0))
     obs, tok = _env_inputs(1, ver.config)  # the qwen-shaped backbone reads token ids ...
-    _, emb = _env_inputs(1, pol.config)  # ... the policy the instruction's embedding
-    flow = policies.policy_fn(pol.config)
-
-    def fn(p, o, t, key):
-        return flow(p, o, emb, key)
-
+    _, emb = _env_inputs(1, pol0.config)  # ... the policy the instruction's embedding
     out = {"qwen_lever": lever}
     n = SamplerConfig.num_policy
-    decide, jitted = {}, {}  # (k, stream) -> the timed call (profiled below as it was timed, not compiled again)
-    args = (models, obs, tok, jax.random.key(0), None, pol)
-    # backbone_stream 1: the backbone pass on a second GPU stream, beside the draws and the VAE (a
-    # GPU only: elsewhere it is the same program run in order)
-    streams = (0, 1) if jax.devices()[0].platform == "gpu" else (0,)
-    for k in sizes.e2e_k:
-        for stream in streams:
-            sample_and_select = make_sample_and_select(
-                SamplerConfig(num_policy=n, num_samples=k - n, gripper_dims=(-1,), backbone_stream=stream), fn)
-            decide[k, stream] = lambda *a, f=sample_and_select: f(*a).action
-            jitted[k, stream] = sample_and_select
-            name = f"k{k}_ms" if stream == 0 else f"k{k}_stream{stream}_ms"
-            try:
-                out[name] = timing.time_fn(decide[k, stream], *args, repeats=cfg.repeats)["median_ms"]
-            except Exception as e:  # the stream annotation is XLA's experimental feature: a failure is reported
-                out.setdefault("errors", {})[name] = f"{type(e).__name__}: {str(e)[:300]}"
+    gpu = jax.devices()[0].platform == "gpu"
+    setups = _SS_SETUPS if gpu else _SS_SETUPS[:1]  # elsewhere the stream is the same program run in order
     backbone = jax.jit(lambda m, o, t: m.module().features(o, t))
-    draws = jax.jit(lambda p, o, t, key: sampling.sample_policy(fn, p, o, t, key, 4))
     out["backbone_ms"] = timing.time_fn(backbone, ver, obs, tok, repeats=cfg.repeats)["median_ms"]
-    out["policy_draws_ms"] = timing.time_fn(draws, pol, obs, tok, jax.random.key(0), repeats=cfg.repeats)["median_ms"]
-    out["floor_ms"] = out["backbone_ms"] + out["policy_draws_ms"]
-    for k in sizes.e2e_k:
-        for stream in streams:
-            name = f"k{k}" if stream == 0 else f"k{k}_stream{stream}"
-            if f"{name}_ms" in out:
-                out[f"{name}_over_floor"] = out[f"{name}_ms"] / out["floor_ms"]
-    if jax.devices()[0].platform == "gpu" and cfg.ss_xla_flag_variants:
+    decide, jitted, floors = {}, {}, {}  # (k, set-up) -> the timed call (profiled as it was timed)
+    for unroll in dict.fromkeys(u for u, _ in setups):
+        pol = policies.with_setup(pol0, flow_unroll=True) if unroll else pol0
+        flow = policies.policy_fn(pol.config)
+        fn = lambda p, o, t, key, flow=flow: flow(p, o, emb, key)  # noqa: E731
+        draws = jax.jit(lambda p, o, t, key, fn=fn: sampling.sample_policy(fn, p, o, t, key, n))
+        tag = "_unrolled" if unroll else ""
+        out[f"policy_draws{tag}_ms"] = timing.time_fn(draws, pol, obs, tok, jax.random.key(0),
+                                                      repeats=cfg.repeats)["median_ms"]
+        out[f"floor{tag}_ms"] = floors[unroll] = out["backbone_ms"] + out[f"policy_draws{tag}_ms"]
+        if not unroll:
+            floor_draws = (draws, (pol, obs, tok, jax.random.key(0)))
+        for k in sizes.e2e_k:
+            for u, stream in setups:
+                if u != unroll:
+                    continue
+                sample_and_select = make_sample_and_select(
+                    SamplerConfig(num_policy=n, num_samples=k - n, gripper_dims=(-1,), backbone_stream=stream), fn)
+                args = (models, obs, tok, jax.random.key(0), None, pol)
+                decide[k, u, stream] = (lambda *a, f=sample_and_select: f(*a).action, args)
+                jitted[k, u, stream] = sample_and_select
+                name = f"k{k}{tag}" + (f"_stream{stream}" if stream else "")
+                try:
+                    out[f"{name}_ms"] = timing.time_fn(decide[k, u, stream][0], *args, repeats=cfg.repeats)["median_ms"]
+                    out[f"{name}_over_floor"] = out[f"{name}_ms"] / floors[unroll]
+                except Exception as e:  # the stream annotation is XLA's experimental feature: reported
+                    out.setdefault("errors", {})[f"{name}_ms"] = f"{type(e).__name__}: {str(e)[:300]}"
+    if gpu and cfg.ss_xla_flag_variants:
         out["xla_flags"] = {name: _child_sample_and_select(cfg, lever, name) for name in cfg.ss_xla_flag_variants}
     k = sizes.e2e_k[0]
-    for stream in streams[1:]:  # the compiled program of each stream set-up, to read where XLA put the backbone
-        for s in (0, stream):
+    if gpu:  # the compiled program of each set-up, to read where XLA put the backbone's call
+        for (kk, u, stream), f in jitted.items():
+            if kk != k:
+                continue
             try:
-                text = jitted[k, s].lower(*args).compile().as_text()
-                with gzip.open(cfg.out / f"{cfg.name}_sample_and_select_k{k}_stream{s}.hlo.txt.gz", "wt") as f:
-                    f.write(text)
+                text = f.lower(*decide[kk, u, stream][1]).compile().as_text()
+                name = f"{cfg.name}_sample_and_select_k{k}{'_unrolled' if u else ''}_stream{stream}.hlo.txt.gz"
+                with gzip.open(cfg.out / name, "wt") as fh:
+                    fh.write(text)
             except Exception as e:  # the text is a record, not a result
                 print("sample_and_select: no compiled text:", type(e).__name__, str(e)[:200], flush=True)
     # Where the time beyond the floor goes: kernels (busy time, launches) or the host.
     from eval import device_profile
 
-    calls = {f"sample_and_select_k{k}": (decide[k, 0], args)}
-    calls.update({f"sample_and_select_k{k}_stream{s}": (decide[k, s], args) for s in streams[1:]
-                  if f"k{k}_stream{s}_ms" in out})
-    calls.update({"backbone": (backbone, (ver, obs, tok)), "policy_draws": (draws, (pol, obs, tok, jax.random.key(0)))})
+    calls = {f"sample_and_select_k{k}{'_unrolled' if u else ''}{f'_stream{st}' if st else ''}": decide[k, u, st]
+             for u, st in setups if (k, u, st) in decide
+             and f"k{k}{'_unrolled' if u else ''}{f'_stream{st}' if st else ''}_ms" in out}
+    calls.update({"backbone": (backbone, (ver, obs, tok)), "policy_draws": floor_draws})
     out["profile"] = {}
     for name, (g, args) in calls.items():
         try:
@@ -404,6 +409,10 @@ def sample_and_select_latency(cfg, sizes, dtype, lever) -> dict:
         except Exception as e:  # a profiler that cannot attach loses only the profile
             out["profile"][name] = {"error": f"{type(e).__name__}: {str(e)[:300]}"}
     return out
+
+
+# sample_and_select's set-ups: (the flow's Euler steps unrolled, the backbone's GPU stream)
+_SS_SETUPS = ((False, 0), (False, 1), (True, 0), (True, 1))
 
 
 def serve(cfg) -> dict:
@@ -626,10 +635,12 @@ def markdown(r: dict) -> str:
                   "| | ms |", "|---|---|"] + [f"| {k} | {v:.3f} |" for k, v in e.items()
                                              if k not in ("qwen_lever", "profile", "errors", "xla_flags")] + [""]
         lines += [f"{k} failed: {v}" for k, v in e.get("errors", {}).items()] + ([""] if e.get("errors") else [])
-        if any("stream" in k for k in e):
+        if any("stream" in k or "unrolled" in k for k in e):
             lines += ["`stream1`: `SamplerConfig(backbone_stream=1)`, the verifier's backbone pass on a second GPU "
-                      "stream beside the policy draws and the Action-VAE; the floor is the two run one after "
-                      "the other, so a decision can take less than it.", ""]
+                      "stream beside the policy draws and the Action-VAE; `unrolled`: the flow policy's Euler steps "
+                      "as straight-line code (`PolicyConfig.flow_unroll`), timed against `floor_unrolled_ms` (its "
+                      "own draws). A floor is the backbone and the draws run one after the other, so a decision "
+                      "with the two overlapped can take less than it.", ""]
         if e.get("xla_flags"):
             keys = [k for k in e if k.endswith("_ms") or k.endswith("_over_floor")]
             lines += ["The same section under XLA-flag variants (a child process each):", "",

@@ -230,6 +230,10 @@ class PolicyConfig:
     num_heads: int = 4  # the decoder's attention heads (width must be a multiple)
     num_layers: int = 4  # the decoder's blocks
     flow_steps: int = 10  # flow: Euler steps from noise to a chunk
+    # flow: the Euler steps as straight-line code instead of a device loop (the same numbers, a longer
+    # compile): nothing for XLA's scheduler to wait on, so a stream beside it (SamplerConfig.backbone_stream)
+    # can overlap the draws
+    flow_unroll: bool = False
     num_bins: int = 256  # token: bins per action dimension
     action_low: float = -1.0  # token: the bins' range, low end (flow: the clip)
     action_high: float = 1.0  # token: the bins' range, high end (flow: the clip)
@@ -255,6 +259,7 @@ class PolicyConfig:
         for f in ("horizon", "action_dim", "width", "mlp_dim", "num_heads", "num_layers", "flow_steps", "num_bins"):
             v = getattr(self, f)
             _check(isinstance(v, int) and v >= 1, n, f, "a positive int", v)
+        _check(isinstance(self.flow_unroll, bool), n, "flow_unroll", "a bool", self.flow_unroll)
         _check(isinstance(self.backbone, StateBackboneConfig), n, "backbone", "a StateBackboneConfig",
                type(self.backbone).__name__)
         _check(self.width % self.num_heads == 0, n, "width", f"a multiple of num_heads={self.num_heads}", self.width)

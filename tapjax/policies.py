@@ -17,6 +17,7 @@ one backbone pass:
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Callable, NamedTuple
 
@@ -27,7 +28,7 @@ from flax import nnx
 from tapjax import _checks
 from tapjax.backbones import StateTokenBackbone, check_instruction
 from tapjax.config import PolicyConfig
-from tapjax.model import Model, model_fns
+from tapjax.model import Model, abstract_model, fill, model_fns
 from tapjax.nn import MLP, HeadBlock
 
 
@@ -85,7 +86,11 @@ class FlowPolicy(nnx.Module):
             t = jnp.full((b, num_draws), i * dt)
             return x + dt * self.velocity(mem, mask, x, t)
 
-        x = jax.lax.fori_loop(0, c.flow_steps, euler, x)
+        if c.flow_unroll:
+            for i in range(c.flow_steps):
+                x = euler(i, x)
+        else:
+            x = jax.lax.fori_loop(0, c.flow_steps, euler, x)
         return jnp.clip(x, c.action_low, c.action_high)
 
     def loss(self, obs, instruction, actions, key):
@@ -220,6 +225,23 @@ def _build(config: PolicyConfig, rngs: nnx.Rngs) -> nnx.Module:
 # init(config, rngs) -> FlowPolicy | TokenPolicy, init_model(config, key) -> Model, check(name, model).
 FNS = model_fns(_build, PolicyConfig)
 init, init_model, check = FNS
+
+
+# The config fields `with_setup` may change: how the same weights compute, not which weights there are.
+SETUP_FIELDS = ("flow_unroll",)
+
+
+def with_setup(model: Model, **changes) -> Model:
+    """The policy with set-up fields of its config changed (`SETUP_FIELDS`: `flow_unroll`) and the
+    same weights. (A `Model`'s module reads its config from the graph definition, so replacing
+    `model.config` alone changes nothing it computes.)"""
+    check("model", model)
+    bad = sorted(set(changes) - set(SETUP_FIELDS))
+    if bad:
+        raise ValueError(f"with_setup: policy config fields {bad} cannot change with the same weights "
+                         f"(changeable: {list(SETUP_FIELDS)})")
+    out = abstract_model(init_model, dataclasses.replace(model.config, **changes))
+    return out.replace(params=fill(out.params, model.params))
 
 
 @functools.partial(jax.jit, static_argnames="num_draws")

@@ -40,6 +40,24 @@ def test_samples_have_the_chunk_shape_stay_in_range_and_differ(kind, inputs):
     np.testing.assert_array_equal(x, y)  # same key, same chunks
 
 
+def test_the_unrolled_flow_draws_what_the_loop_draws(inputs):
+    """flow_unroll writes the same Euler steps as straight-line code: the same chunks, and the
+    steps' while loop gone from the program."""
+    obs, instr = inputs
+    m = policies.init_model(_cfg("flow"), 1)
+    u = policies.with_setup(m, flow_unroll=True)
+    assert u.config.flow_unroll and not m.config.flow_unroll
+    key = jax.random.key(3)
+    np.testing.assert_allclose(policies.sample(u, obs, instr, key, num_draws=2),
+                               policies.sample(m, obs, instr, key, num_draws=2), rtol=1e-5, atol=1e-6)
+    text = {k: jax.jit(lambda mm: mm.module().sample(obs, instr, key, 2)).lower(mm).as_text()
+            for k, mm in (("loop", m), ("unrolled", u))}
+    # one while loop fewer: the Euler steps' (the random draws may lower to loops of their own)
+    assert text["loop"].count("stablehlo.while") == text["unrolled"].count("stablehlo.while") + 1
+    with pytest.raises(ValueError, match="num_layers"):
+        policies.with_setup(m, num_layers=3)
+
+
 def test_greedy_token_policy_is_deterministic_across_keys(inputs):
     obs, instr = inputs
     m = policies.init_model(_cfg("token", temperature=0.0), 1)
