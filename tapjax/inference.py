@@ -149,8 +149,9 @@ def backbone_features(verifier: Model, obs: jax.Array, instruction: jax.Array, s
     on the compute stream (stream 0), or as one call on GPU stream `stream` that the compute
     stream's work runs beside until its results are needed (`SamplerConfig.backbone_stream`).
 
-    The stream is XLA's annotation of that one call (frontend attributes `_xla_stream_annotation`
-    and `inlineable`, attached by `jax.experimental.xla_metadata` to the call's op alone). Not
+    The stream is XLA's annotation of that one call (frontend attributes `_xla_stream_annotation`,
+    `inlineable` and `scheduler_hint`, attached by `jax.experimental.xla_metadata` to the call's op
+    alone). Not
     `jax.experimental.compute_on`: it marks every op inside too, and the jnp helpers' own calls,
     marked, become async calls nested in the first, which XLA (jax 0.11) refuses to compile."""
     if stream == 0:
@@ -158,7 +159,10 @@ def backbone_features(verifier: Model, obs: jax.Array, instruction: jax.Array, s
     from jax.experimental.xla_metadata import set_xla_metadata
 
     out = jax.jit(_features)(verifier, obs, instruction)  # one call op, the backbone inside
-    return set_xla_metadata(out, _xla_stream_annotation=str(stream), inlineable="false")
+    # scheduler_hint: XLA's latency-hiding scheduler waits for the call as late as its results are
+    # needed (by default XLA placed the wait before the policy's draws, so nothing ran beside it)
+    return set_xla_metadata(out, _xla_stream_annotation=str(stream), inlineable="false",
+                            scheduler_hint="force_delay_async")
 
 
 def _pipeline(models: TapModels, obs, instruction, key, policy_chunks, policy_params, knobs: Knobs, *,

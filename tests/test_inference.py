@@ -105,6 +105,7 @@ def test_the_backbone_on_its_own_stream_gives_the_same_decision(models, batch):
                for s, c in ((0, CFG), (1, cfg))}
     assert "_xla_stream_annotation" not in lowered[0]
     assert lowered[1].count('_xla_stream_annotation = "1"') == 1
+    assert lowered[1].count('scheduler_hint = "force_delay_async"') == 1
     with pytest.raises(ValueError, match="backbone_stream"):
         dataclasses.replace(CFG, backbone_stream=-1)
 
