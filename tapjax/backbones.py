@@ -58,10 +58,15 @@ class StateTokenBackbone(nnx.Module):
         words = self.instruction_in(instruction.astype(jnp.float32))
         words = words.reshape(words.shape[:-1] + (c.instruction_tokens, c.width))
         x = jnp.concatenate([obs_tok, words], axis=-2).astype(self.dtype)
-        mask = jnp.ones(x.shape[:-1], bool)  # (B, G + instruction_tokens)
+        mask = self.token_mask(obs, instruction)
         for blk in self.blocks:
             x = blk(x, mask)
         return self.norm(x), mask
+
+    def token_mask(self, obs: jax.Array, instruction: jax.Array) -> jax.Array:
+        """(B, G + instruction_tokens) bool: every token is real."""
+        c = self.config
+        return jnp.ones(obs.shape[:-1] + (len(c.obs_token_sizes) + c.instruction_tokens,), bool)
 
 
 class QwenShapedBackbone(nnx.Module):
@@ -95,11 +100,17 @@ class QwenShapedBackbone(nnx.Module):
         tokens = instruction
         vis = self.obs_tokens[...].astype(self.dtype) + self.obs_in(obs)[..., None, :]  # (B, P, d)
         x = jnp.concatenate([vis, self.embed(tokens)], axis=-2)
-        mask = jnp.concatenate([jnp.ones(vis.shape[:-1], bool), tokens != c.pad_id], axis=-1)
+        mask = self.token_mask(obs, instruction)
         rope_cs = rope_tables(jnp.arange(x.shape[-2]), c.width // c.num_heads, c.rope_theta, x.dtype)  # once
         for blk in self.blocks:
             x = blk(x, mask, rope_cs)
         return self.norm(x), mask
+
+    def token_mask(self, obs: jax.Array, instruction: jax.Array) -> jax.Array:
+        """(B, P + L) bool: the observation tokens, then the instruction's non-padding ids."""
+        c = self.config
+        return jnp.concatenate([jnp.ones(obs.shape[:-1] + (c.num_obs_tokens,), bool), instruction != c.pad_id],
+                               axis=-1)
 
 
 def make_backbone(config: StateBackboneConfig | QwenBackboneConfig, rngs: nnx.Rngs) -> nnx.Module:

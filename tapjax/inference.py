@@ -158,11 +158,14 @@ def backbone_features(verifier: Model, obs: jax.Array, instruction: jax.Array, s
         return _features(verifier, obs, instruction)
     from jax.experimental.xla_metadata import set_xla_metadata
 
-    out = jax.jit(_features)(verifier, obs, instruction)  # one call op, the backbone inside
+    # One call op with one result, the backbone inside: of a call with two results XLA made each
+    # result's get-tuple-element an async call of its own on the stream, waited for at once.
+    features = jax.jit(lambda v, o, i: _features(v, o, i)[0])(verifier, obs, instruction)
     # scheduler_hint: XLA's latency-hiding scheduler waits for the call as late as its results are
-    # needed (by default XLA placed the wait before the policy's draws, so nothing ran beside it)
-    return set_xla_metadata(out, _xla_stream_annotation=str(stream), inlineable="false",
-                            scheduler_hint="force_delay_async")
+    # needed (without it XLA waited before the policy's draws, so nothing ran beside it)
+    features = set_xla_metadata(features, _xla_stream_annotation=str(stream), inlineable="false",
+                                scheduler_hint="force_delay_async")
+    return features, verifier.module().backbone.token_mask(obs, instruction)  # the mask: cheap, this stream
 
 
 def _pipeline(models: TapModels, obs, instruction, key, policy_chunks, policy_params, knobs: Knobs, *,
