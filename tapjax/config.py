@@ -374,6 +374,8 @@ class SamplerConfig:
         _check(isinstance(self.backbone_stream, int) and not isinstance(self.backbone_stream, bool)
                and self.backbone_stream >= 0, n, "backbone_stream", "an int >= 0 (0: the compute stream)",
                self.backbone_stream)
+        _check(self.backbone_stream == 0 or self.scoring == "shared", n, "backbone_stream",
+               "0 with scoring 'per_candidate' (the backbone then reads each candidate)", self.backbone_stream)
 
 
 def threshold_or_default(tuned: float | None) -> float:

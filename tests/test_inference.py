@@ -108,6 +108,8 @@ def test_the_backbone_on_its_own_stream_gives_the_same_decision(models, batch):
     assert lowered[1].count('scheduler_hint = "force_delay_async"') == 1
     with pytest.raises(ValueError, match="backbone_stream"):
         dataclasses.replace(CFG, backbone_stream=-1)
+    with pytest.raises(ValueError, match="per_candidate"):
+        dataclasses.replace(CFG, backbone_stream=1, scoring="per_candidate")
 
 
 def test_selected_action_follows_select(models, batch):
