@@ -272,7 +272,10 @@ def _child_section(cfg, section: str, lever: str, variant: str, args: list[str])
         cmd = [sys.executable, "-m", "eval.bench", cfg.preset, "--only", section, "--levers", lever,
                "--xla-flag-variants", "--ss-xla-flag-variants", "--profile-calls", "1", "--repeats", str(cfg.repeats),
                "--out", tmp, "--name", "child", *args] + (["--dtype", cfg.dtype] if cfg.dtype else [])
-        r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+        try:
+            r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+        except subprocess.TimeoutExpired:  # the variant is lost, not the section
+            return flag, "the child process ran past 600 s"
         path = pathlib.Path(tmp) / "child.json"
         if r.returncode != 0 or not path.exists():
             return flag, (r.stderr or r.stdout)[-400:]
@@ -353,6 +356,7 @@ def sample_and_select_latency(cfg, sizes, dtype, lever) -> dict:
     backbone = jax.jit(lambda m, o, t: m.module().features(o, t))
     out["backbone_ms"] = timing.time_fn(backbone, ver, obs, tok, repeats=cfg.repeats)["median_ms"]
     decide, jitted, floors = {}, {}, {}  # (k, set-up) -> the timed call (profiled as it was timed)
+    floor_draws = {}  # unrolled or not -> the floor's draws call
     for unroll in dict.fromkeys(u for u, _ in setups):
         pol = policies.with_setup(pol0, flow_unroll=True) if unroll else pol0
         flow = policies.policy_fn(pol.config)
@@ -362,8 +366,7 @@ def sample_and_select_latency(cfg, sizes, dtype, lever) -> dict:
         out[f"policy_draws{tag}_ms"] = timing.time_fn(draws, pol, obs, tok, jax.random.key(0),
                                                       repeats=cfg.repeats)["median_ms"]
         out[f"floor{tag}_ms"] = floors[unroll] = out["backbone_ms"] + out[f"policy_draws{tag}_ms"]
-        if not unroll:
-            floor_draws = (draws, (pol, obs, tok, jax.random.key(0)))
+        floor_draws[unroll] = (draws, (pol, obs, tok, jax.random.key(0)))
         for k in sizes.e2e_k:
             for u, stream in setups:
                 if u != unroll:
@@ -399,7 +402,8 @@ def sample_and_select_latency(cfg, sizes, dtype, lever) -> dict:
     calls = {f"sample_and_select_k{k}{'_unrolled' if u else ''}{f'_stream{st}' if st else ''}": decide[k, u, st]
              for u, st in setups if (k, u, st) in decide
              and f"k{k}{'_unrolled' if u else ''}{f'_stream{st}' if st else ''}_ms" in out}
-    calls.update({"backbone": (backbone, (ver, obs, tok)), "policy_draws": floor_draws})
+    calls.update({"backbone": (backbone, (ver, obs, tok)),
+                  **{f"policy_draws{'_unrolled' if u else ''}": call for u, call in floor_draws.items()}})
     out["profile"] = {}
     for name, (g, args) in calls.items():
         try:
@@ -491,8 +495,8 @@ def rollout_throughput(cfg, sizes) -> dict:
             knobs = (lambda m: rollout.knobs_for(m, sampler.threshold, sampler.num_candidates)) if tapping else (
                 lambda m: None)
             ids = np.arange(b) % chains.NUM_EVAL_CHAINS
-            # Compile + warm-up: the same program (stop_at given either way), stopped after one control
-            # step, so the warm-up costs a compile and one cycle, not a whole rollout.
+            # Compile + warm-up: the same program (stop_at given either way), stopped after its first
+            # control step's cycle, so the warm-up costs a compile and one cycle, not a whole rollout.
             rollout.run_batched(run, params, ids, np.zeros(b, int), knobs(b), b, mesh, stop_at=np.ones(b, int))
             # TapSampling at the largest batch: the timed run is the `chains` chains' run itself
             # (rolled out `big` at a time), so the section runs TapSampling twice, not three times.
@@ -537,6 +541,9 @@ def run(cfg: BenchConfig) -> dict:
         if v is not None and ((not sizes_ and name != "robomonkey_k") or any(x < 1 for x in sizes_)):
             raise ValueError(f"{name}: expected positive sizes{'' if name == 'robomonkey_k' else ', at least one'}, "
                              f"got {v!r}")
+    if cfg.e2e_k is not None and min(cfg.e2e_k) < SamplerConfig.num_policy:
+        raise ValueError(f"e2e_k: expected candidate counts K >= N = {SamplerConfig.num_policy} (the policy's "
+                         f"draws come first), got {cfg.e2e_k!r}")
     sizes = dataclasses.replace(sizes, **{k: v for k, v in overrides.items() if v is not None})
     dev = jax.devices()[0]
     dtype = cfg.dtype or ("bfloat16" if dev.platform == "gpu" else "float32")
@@ -640,9 +647,11 @@ def markdown(r: dict) -> str:
                       "stream beside the policy draws and the Action-VAE; `unrolled`: the flow policy's Euler steps "
                       "as straight-line code (`PolicyConfig.flow_unroll`), timed against `floor_unrolled_ms` (its "
                       "own draws). A floor is the backbone and the draws run one after the other, so a decision "
-                      "with the two overlapped can take less than it.", ""]
+                      "with the two overlapped can take less than it. Compare set-ups by their milliseconds: each "
+                      "ratio has its own floor.", ""]
         if e.get("xla_flags"):
-            keys = [k for k in e if k.endswith("_ms") or k.endswith("_over_floor")]
+            keys = list(dict.fromkeys(k for d in (e, *e["xla_flags"].values()) for k in d
+                                      if k.endswith("_ms") or k.endswith("_over_floor")))
             lines += ["The same section under XLA-flag variants (a child process each):", "",
                       "| variant | flag | " + " | ".join(keys) + " |", "|---|---|" + "---|" * len(keys)]
             for name, row in e["xla_flags"].items():

@@ -230,9 +230,9 @@ class PolicyConfig:
     num_heads: int = 4  # the decoder's attention heads (width must be a multiple)
     num_layers: int = 4  # the decoder's blocks
     flow_steps: int = 10  # flow: Euler steps from noise to a chunk
-    # flow: the Euler steps as straight-line code instead of a device loop (the same numbers, a longer
-    # compile): nothing for XLA's scheduler to wait on, so a stream beside it (SamplerConfig.backbone_stream)
-    # can overlap the draws
+    # flow: the Euler steps as straight-line code instead of a device loop (the same chunks, a longer
+    # compile): no loop for XLA's scheduler to wait on before a stream beside it
+    # (SamplerConfig.backbone_stream) could overlap the draws
     flow_unroll: bool = False
     num_bins: int = 256  # token: bins per action dimension
     action_low: float = -1.0  # token: the bins' range, low end (flow: the clip)
@@ -260,6 +260,8 @@ class PolicyConfig:
             v = getattr(self, f)
             _check(isinstance(v, int) and v >= 1, n, f, "a positive int", v)
         _check(isinstance(self.flow_unroll, bool), n, "flow_unroll", "a bool", self.flow_unroll)
+        _check(not self.flow_unroll or self.kind == "flow", n, "flow_unroll", "False for kind 'token' (it unrolls "
+               "the flow's Euler steps)", self.flow_unroll)
         _check(isinstance(self.backbone, StateBackboneConfig), n, "backbone", "a StateBackboneConfig",
                type(self.backbone).__name__)
         _check(self.width % self.num_heads == 0, n, "width", f"a multiple of num_heads={self.num_heads}", self.width)
@@ -309,9 +311,10 @@ class SamplerConfig:
     overlapping chunks first and takes the sign after (the authors' `rollout_hi3`; `tapjax.rollout`).
     `backbone_stream` (scoring "shared" only): 0 runs every step on the device's one compute stream,
     one after another; n >= 1 puts the verifier's backbone pass, which reads only (obs, instruction),
-    on GPU stream n (XLA's stream annotation of that one call), so that it runs beside
+    on GPU stream n (XLA's stream annotation of that one call), so that it can run beside
     the policy draws and the sampler, which do not need it; the head waits for both. The same
-    numbers either way; a CPU ignores it.
+    numbers either way; a CPU ignores it. Measured on an H100 and an H200
+    (results/gpu_20261222/ss_stream/), XLA waited for the call before the draws: no faster yet.
     """
 
     num_policy: int = 4  # N
@@ -375,7 +378,8 @@ class SamplerConfig:
                and self.backbone_stream >= 0, n, "backbone_stream", "an int >= 0 (0: the compute stream)",
                self.backbone_stream)
         _check(self.backbone_stream == 0 or self.scoring == "shared", n, "backbone_stream",
-               "0 with scoring 'per_candidate' (the backbone then reads each candidate)", self.backbone_stream)
+               "0 with scoring 'per_candidate' (the backbone then reads each candidate): use scoring 'shared' "
+               "or backbone_stream 0", self.backbone_stream)
 
 
 def threshold_or_default(tuned: float | None) -> float:

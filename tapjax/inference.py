@@ -159,10 +159,11 @@ def backbone_features(verifier: Model, obs: jax.Array, instruction: jax.Array, s
     from jax.experimental.xla_metadata import set_xla_metadata
 
     # One call op with one result, the backbone inside: of a call with two results XLA made each
-    # result's get-tuple-element an async call of its own on the stream, waited for at once.
+    # result's get-tuple-element an async call of its own on the stream, waited for at once (b36b42e;
+    # this one-result form has not yet run on a GPU).
     features = jax.jit(lambda v, o, i: _features(v, o, i)[0])(verifier, obs, instruction)
-    # scheduler_hint: XLA's latency-hiding scheduler waits for the call as late as its results are
-    # needed (without it XLA waited before the policy's draws, so nothing ran beside it)
+    # scheduler_hint: asks XLA's latency-hiding scheduler to wait for the call as late as its results
+    # are needed (under the default scheduler, with or without it, XLA waited before the policy's draws)
     features = set_xla_metadata(features, _xla_stream_annotation=str(stream), inlineable="false",
                                 scheduler_hint="force_delay_async")
     return features, verifier.module().backbone.token_mask(obs, instruction)  # the mask: cheap, this stream

@@ -88,7 +88,7 @@ class FlowPolicy(nnx.Module):
 
         if c.flow_unroll:
             for i in range(c.flow_steps):
-                x = euler(i, x)
+                x = euler(jnp.int32(i), x)  # an int32, as the loop's counter is: t = i * dt the same
         else:
             x = jax.lax.fori_loop(0, c.flow_steps, euler, x)
         return jnp.clip(x, c.action_low, c.action_high)

@@ -101,7 +101,7 @@ def test_the_backbone_on_its_own_stream_gives_the_same_decision(models, batch):
     for a, b in zip(one, two):
         np.testing.assert_array_equal(a, b)
     lowered = {s: inference._jitted.lower(models, obs, instr, key, chunks, None,
-                                          inference.default_knobs(c, 3), config=c, policy=None).as_text()
+                                          inference.default_knobs(c, obs.shape[0]), config=c, policy=None).as_text()
                for s, c in ((0, CFG), (1, cfg))}
     assert "_xla_stream_annotation" not in lowered[0]
     assert lowered[1].count('_xla_stream_annotation = "1"') == 1

@@ -48,14 +48,16 @@ def test_the_unrolled_flow_draws_what_the_loop_draws(inputs):
     u = policies.with_setup(m, flow_unroll=True)
     assert u.config.flow_unroll and not m.config.flow_unroll
     key = jax.random.key(3)
-    np.testing.assert_allclose(policies.sample(u, obs, instr, key, num_draws=2),
-                               policies.sample(m, obs, instr, key, num_draws=2), rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(policies.sample(u, obs, instr, key, num_draws=2),
+                                  policies.sample(m, obs, instr, key, num_draws=2))
     text = {k: jax.jit(lambda mm: mm.module().sample(obs, instr, key, 2)).lower(mm).as_text()
             for k, mm in (("loop", m), ("unrolled", u))}
     # one while loop fewer: the Euler steps' (the random draws may lower to loops of their own)
     assert text["loop"].count("stablehlo.while") == text["unrolled"].count("stablehlo.while") + 1
     with pytest.raises(ValueError, match="num_layers"):
         policies.with_setup(m, num_layers=3)
+    with pytest.raises(ValueError, match="flow_unroll"):
+        _cfg("token", flow_unroll=True)
 
 
 def test_greedy_token_policy_is_deterministic_across_keys(inputs):

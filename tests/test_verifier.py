@@ -199,3 +199,19 @@ def test_a_config_saved_before_a_field_existed_reads_as_its_default():
     assert checkpoint.config_diff({"m": old}, {"m": now}) == []
     changed = dict(old, width=64)
     assert checkpoint.config_diff({"m": changed}, {"m": now}) == ["m.width: saved 64 != now 32"]
+
+
+def test_the_backbone_on_a_stream_gives_the_qwen_features_and_the_padding_mask(batch):
+    """The stream call returns the features alone and the mask comes from `token_mask` beside it: the
+    same features, and the mask True on the observation tokens and the instruction's non-padding ids."""
+    from tapjax import inference
+
+    obs = batch[0]
+    model = verifier.init_model(QWEN_VERIFIER, 0)
+    f0, m0 = jax.jit(lambda m, o, t: inference.backbone_features(m, o, t, 0))(model, obs, TOKENS)
+    f1, m1 = jax.jit(lambda m, o, t: inference.backbone_features(m, o, t, 1))(model, obs, TOKENS)
+    np.testing.assert_array_equal(f0, f1)
+    np.testing.assert_array_equal(m0, m1)
+    p = TINY_QWEN.num_obs_tokens
+    assert m1.shape == (3, p + 6) and bool(m1[:, :p].all())
+    np.testing.assert_array_equal(m1[:, p:], np.asarray(TOKENS) != TINY_QWEN.pad_id)  # row 1: 2 ids, 4 pads

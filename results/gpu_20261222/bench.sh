@@ -6,7 +6,8 @@
 # JSON after every section; /tmp/bench is packed into $OUT/bench.tgz every 15 s and at the end, so a
 # machine taken back mid-call keeps what was measured. Run from the project root:
 #   OUT=/tmp/out COMMIT=<hash> bash results/gpu_20261222/bench.sh
-# XLA_VARIANTS: the shared pass's XLA-flag variants (default none); SS_VARIANTS: sample_and_select's;
+# XLA_VARIANTS: the shared pass's XLA-flag variants; SS_VARIANTS: sample_and_select's (both default none:
+# each is a child process that compiles its section again);
 # BENCH_FLAGS: more flags (e.g. --only shared_pass sample_and_select).
 set -uo pipefail
 OUT=${OUT:-results/gpu_20261222/out}; mkdir -p "$OUT"
@@ -20,7 +21,7 @@ pack() { tar czf "$OUT/bench.part" -C $B . && mv -f "$OUT/bench.part" "$OUT/benc
 ( while sleep 15; do pack; done ) & P=$!
 timeout "${BENCH_S:-570}" python3 -m eval.bench default --models tapjax/assets/pretrained/tabletop --repeats 5 \
   --verify-k 1 16 64 256 --rm-k 1 16 --sample-k 4 16 64 256 --rollout-b 1024 --chains 1000 \
-  --xla-flag-variants ${XLA_VARIANTS-} --ss-xla-flag-variants ${SS_VARIANTS-no_command_buffers latency_hiding} \
+  --xla-flag-variants ${XLA_VARIANTS-} --ss-xla-flag-variants ${SS_VARIANTS-} \
   --out $B ${BENCH_FLAGS:-}
 echo "bench rc $? at $SECONDS s"
 kill $P 2>/dev/null; pack
