@@ -18,9 +18,9 @@ export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=${JAX_PERSISTENT_CACHE_MIN_COM
 # same (tests/conftest.py sets rollout.host.DECISION_COMPILER_OPTIONS): a fresh clone's `bash .ci/run`
 # took 12:07 and 13:33 at 267f397 and aa09c6e (tests 11:09 and 12:34, 251 tests), 12:22 at 853d4bb
 # (tests 11:22, 254 tests), 11:50 at 45b1e0a (tests 10:53) and 11:40 at b71aaf9 (tests 10:44, 257 tests)
-# on an idle 2-core machine, 14:42 before (15cd2f0); on a slower day 13:58 at 7750a27 and 14:42 at
-# 9fb9bda (tests 12:43 and 13:30, 259 tests), where tests whose code had not changed ran 15-35% longer
-# (test_mjx_trajectories_agree_with_cpu_mujoco 32 -> 43 s).
+# on an idle 2-core machine, 14:42 before (15cd2f0); 13:58 at 7750a27 and 14:42 at 9fb9bda (tests 12:43
+# and 13:30, 259 tests) in an hour when tests whose code had not changed ran 15-35% longer
+# (test_mjx_trajectories_agree_with_cpu_mujoco 32 -> 43 s), then 12:38 at c0ddb7c (tests 11:38, 260 tests).
 case " ${XLA_FLAGS:-} " in
   *xla_backend_optimization_level*) ;;
   *) export XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_backend_optimization_level=0" ;;
