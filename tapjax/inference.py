@@ -151,9 +151,8 @@ def backbone_features(verifier: Model, obs: jax.Array, instruction: jax.Array, s
 
     The stream is XLA's annotation of that one call (frontend attributes `_xla_stream_annotation`,
     `inlineable` and `scheduler_hint`, attached by `jax.experimental.xla_metadata` to the call's op
-    alone). Not
-    `jax.experimental.compute_on`: it marks every op inside too, and the jnp helpers' own calls,
-    marked, become async calls nested in the first, which XLA (jax 0.11) refuses to compile."""
+    alone). Not `jax.experimental.compute_on`: it marks every op inside too, and the jnp helpers' own
+    calls, marked, become async calls nested in the first, which XLA (jax 0.11) refuses to compile."""
     if stream == 0:
         return _features(verifier, obs, instruction)
     from jax.experimental.xla_metadata import set_xla_metadata
@@ -161,12 +160,18 @@ def backbone_features(verifier: Model, obs: jax.Array, instruction: jax.Array, s
     # One call op with one result, the backbone inside: of a call with two results XLA made each
     # result's get-tuple-element an async call of its own on the stream, waited for at once (b36b42e;
     # this one-result form has not yet run on a GPU).
-    features = jax.jit(lambda v, o, i: _features(v, o, i)[0])(verifier, obs, instruction)
+    features = _features_only(verifier, obs, instruction)
     # scheduler_hint: asks XLA's latency-hiding scheduler to wait for the call as late as its results
     # are needed (under the default scheduler, with or without it, XLA waited before the policy's draws)
     features = set_xla_metadata(features, _xla_stream_annotation=str(stream), inlineable="false",
                                 scheduler_hint="force_delay_async")
     return features, verifier.module().backbone.token_mask(obs, instruction)  # the mask: cheap, this stream
+
+
+@jax.jit
+def _features_only(verifier: Model, obs, instruction):
+    """The backbone's features alone, as one jitted call (its own op in the program that calls it)."""
+    return _features(verifier, obs, instruction)[0]
 
 
 def _pipeline(models: TapModels, obs, instruction, key, policy_chunks, policy_params, knobs: Knobs, *,
